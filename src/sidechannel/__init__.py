@@ -1,0 +1,17 @@
+"""sidechannel: CNNs that take a main-channel grid plus a short side-channel vector.
+
+Implements Zhou & Hauser, "Incorporating Side-Channel Information into Convolutional
+Neural Networks for Robotic Tasks" (ICRA 2017): the fusion architectures (Section III),
+the test problems (Section IV) and the comparison (Section V).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("sidechannel")
+except PackageNotFoundError:  # running from a source tree without install
+    __version__ = "0.0.0+unknown"
+
+from sidechannel.errors import UserError  # noqa: E402
+
+__all__ = ["UserError", "__version__"]

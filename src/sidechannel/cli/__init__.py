@@ -1,0 +1,31 @@
+"""The `sidechannel` command line.
+
+Each sub-command lives in its own module of this package and registers itself on `app`.
+A `UserError` becomes one line on stderr and exit status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from sidechannel.errors import UserError
+
+app = typer.Typer(
+    help="CNNs with side-channel inputs (Zhou & Hauser, ICRA 2017): models, problems, comparisons.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Sub-command modules register on `app` when imported.
+from sidechannel.cli import models_cmd  # noqa: E402,F401
+
+
+def main() -> None:
+    try:
+        app()
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)

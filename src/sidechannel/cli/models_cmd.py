@@ -1,0 +1,1 @@
+"""`sidechannel models`: the size table (filled in below)."""

@@ -1,0 +1,42 @@
+"""Activation map (paper Section III-B, Fig. 2): a fully connected net maps the side
+channel to a map of the main channel's shape, which multiplies the main channel
+elementwise before a standard CNN."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sidechannel.errors import UserError
+from sidechannel.models.base import SideChannelNet
+from sidechannel.models.blocks import ConvStage, Head, mlp
+from sidechannel.models.registry import register_model
+
+_OUT_ACT = {"sigmoid": torch.sigmoid, "relu": torch.relu, "none": lambda t: t}
+
+
+@register_model("activation")
+class ActivationMap(SideChannelNet):
+    """Options:
+    hidden:  neurons per hidden layer of the map net (the paper's "Activation X": 10, 1000, 2000).
+    depth:   hidden layers of the map net (the paper does not say; 2 here).
+    out_act: nonlinearity on the map: "sigmoid" (default; relevance in (0, 1)), "relu", "none".
+    """
+
+    def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 1000, depth: int = 2, out_act: str = "sigmoid"):
+        super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
+        if out_act not in _OUT_ACT:
+            raise UserError(f"activation: out_act must be one of {', '.join(_OUT_ACT)}, got {out_act!r}")
+        self.out_act = out_act
+        self.map_net = mlp(side_dim, [hidden] * depth, math.prod(self.main_shape))
+        r = self.resolved
+        self.conv = ConvStage(r.conv, self.main_shape[0])
+        self.head = Head(r.flat_features, r.fc, out_dim)
+
+    def activation_map(self, side: torch.Tensor) -> torch.Tensor:
+        """(B, d) -> (B, *main_shape): the learned relevance of each main-channel element."""
+        return _OUT_ACT[self.out_act](self.map_net(side)).view(-1, *self.main_shape)
+
+    def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        return self.head(self.conv(main * self.activation_map(side)))

@@ -1,0 +1,160 @@
+"""The paper's layer notation (Table I), parsed and checked against a main-channel shape.
+
+`C3/50-M2-C4/30-M2-F100-F100` reads: a convolution with 50 kernels of side 3, a 2x
+max-pool, a convolution with 30 kernels of side 4, a 2x max-pool, then two fully
+connected layers of width 100. `Cx/y` takes a scalar side or a tuple shape such as
+`C(2,2,3)/50`; `Mx` pools with rate x per side (a tuple is accepted as well); `Fx` is a
+fully connected layer of width x. Convolutions are valid (unpadded) and every layer is
+followed by ReLU, as in the paper (Section III-A). The output layer is not written: its
+size follows from the task.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from sidechannel.errors import UserError
+
+
+@dataclass(frozen=True)
+class Conv:
+    kernel: tuple[int, ...]  # one entry per spatial axis
+    channels: int
+    token: str
+
+
+@dataclass(frozen=True)
+class Pool:
+    rate: tuple[int, ...]
+    token: str
+
+
+@dataclass(frozen=True)
+class FC:
+    width: int
+    token: str
+
+
+Layer = Conv | Pool | FC
+
+_SIZE = r"(\d+|\(\s*\d+(?:\s*,\s*\d+)*\s*\))"
+_CONV = re.compile(rf"C{_SIZE}/(\d+)")
+_POOL = re.compile(rf"M{_SIZE}")
+_FC = re.compile(r"F(\d+)")
+
+
+def _size(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.strip("()").split(","))
+
+
+def _tokens(spec: str) -> list[str]:
+    # Split on '-' outside parentheses; no token contains a '-' of its own.
+    if not spec or not spec.strip():
+        raise UserError("empty layer spec; expected tokens like C3/50-M2-F100")
+    return [t.strip() for t in spec.strip().split("-")]
+
+
+def parse_spec(spec: str) -> list[Layer]:
+    """Parse a layer string into layers, without any shape check."""
+    layers: list[Layer] = []
+    for token in _tokens(spec):
+        if m := _CONV.fullmatch(token):
+            layer: Layer = Conv(_size(m[1]), int(m[2]), token)
+        elif m := _POOL.fullmatch(token):
+            layer = Pool(_size(m[1]), token)
+        elif m := _FC.fullmatch(token):
+            layer = FC(int(m[1]), token)
+        else:
+            raise UserError(
+                f"bad layer token {token!r} in spec {spec!r}; expected Cx/y (x a side or a "
+                "tuple like (2,2,3), y kernels), Mx (pool rate) or Fx (width)"
+            )
+        if any(v <= 0 for v in _values(layer)):
+            raise UserError(f"layer token {token!r} in spec {spec!r} has a zero size")
+        if layers and isinstance(layers[-1], FC) and not isinstance(layer, FC):
+            raise UserError(
+                f"layer token {token!r} in spec {spec!r} comes after a fully connected "
+                "layer; convolutions and pools must all come first"
+            )
+        layers.append(layer)
+    return layers
+
+
+def _values(layer: Layer) -> tuple[int, ...]:
+    if isinstance(layer, Conv):
+        return (*layer.kernel, layer.channels)
+    if isinstance(layer, Pool):
+        return layer.rate
+    return (layer.width,)
+
+
+@dataclass(frozen=True)
+class ResolvedSpec:
+    """A spec checked against a main-channel shape.
+
+    conv:   the Conv/Pool layers, each with its kernel or rate expanded to the grid's rank.
+    fc:     widths of the fully connected layers.
+    shapes: the (channels, *spatial) tensor shape before the first layer and after each
+            conv-stage layer; shapes[-1] is what the FC stage flattens.
+    """
+
+    conv: list[Conv | Pool]
+    fc: list[int]
+    shapes: list[tuple[int, ...]]
+
+    @property
+    def flat_features(self) -> int:
+        return math.prod(self.shapes[-1])
+
+    @property
+    def pool_indices(self) -> list[int]:
+        """Position in `conv` of each pooling layer, in order."""
+        return [i for i, layer in enumerate(self.conv) if isinstance(layer, Pool)]
+
+
+def _expand(size: tuple[int, ...], rank: int, token: str, shape: tuple[int, ...]) -> tuple[int, ...]:
+    if len(size) == 1:
+        return size * rank
+    if len(size) != rank:
+        raise UserError(
+            f"layer {token!r} gives a {len(size)}-tuple but its input {shape} has "
+            f"{rank} spatial axes"
+        )
+    return size
+
+
+def resolve_spec(spec: str | list[Layer], main_shape: tuple[int, ...]) -> ResolvedSpec:
+    """Check `spec` against `main_shape` = (c, *spatial) and compute every layer's shape.
+
+    Raises UserError naming the token and the shape it met when a kernel or pool is
+    larger than its input or a tuple has the wrong rank."""
+    layers = parse_spec(spec) if isinstance(spec, str) else list(spec)
+    if len(main_shape) not in (3, 4):
+        raise UserError(
+            f"main-channel shape {tuple(main_shape)} must be (c, h, w) or (c, l, w, h)"
+        )
+    rank = len(main_shape) - 1
+    shape = tuple(int(v) for v in main_shape)
+    shapes = [shape]
+    conv: list[Conv | Pool] = []
+    fc: list[int] = []
+    for layer in layers:
+        if isinstance(layer, FC):
+            fc.append(layer.width)
+            continue
+        if isinstance(layer, Conv):
+            k = _expand(layer.kernel, rank, layer.token, shape)
+            if any(ki > si for ki, si in zip(k, shape[1:])):
+                raise UserError(f"kernel of {layer.token!r} is larger than its input {shape}")
+            shape = (layer.channels, *(si - ki + 1 for si, ki in zip(shape[1:], k)))
+            conv.append(Conv(k, layer.channels, layer.token))
+        else:
+            r = _expand(layer.rate, rank, layer.token, shape)
+            if any(ri > si for ri, si in zip(r, shape[1:])):
+                raise UserError(f"pool of {layer.token!r} is larger than its input {shape}")
+            shape = (shape[0], *(si // ri for si, ri in zip(shape[1:], r)))
+            conv.append(Pool(r, layer.token))
+        shapes.append(shape)
+    return ResolvedSpec(conv, fc, shapes)

@@ -1,0 +1,124 @@
+"""The problem interface and registry (paper Section IV, Table I).
+
+A problem is data, not a code path: its entry knows the grid shape, the side-channel
+size, the task type, the output range, the paper's network and Table II numbers, and
+how to generate labelled examples. The trainer and the reports only ask the problem.
+
+Each concrete problem is a frozen dataclass whose fields are its generator parameters
+(every choice the paper leaves open, with the documented default), and whose class
+docstring is its spec table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import numpy as np
+
+from sidechannel.errors import UserError
+
+Task = Literal["classification", "regression"]
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Labelled examples.
+
+    main:   (n, *grid_shape) uint8 occupancy, 1 = occupied.
+    side:   (n, side_dim) float32 side-channel vector in the problem's natural units.
+    target: (n,) int64 class labels (classification) or float32 values (regression).
+    """
+
+    main: np.ndarray
+    side: np.ndarray
+    target: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Base class of every problem. Subclasses set the class variables below and
+    implement `generate`; their dataclass fields are the generator parameters."""
+
+    id: ClassVar[str]  # registry id with version, e.g. "2d-block-v1"
+    name: ClassVar[str]  # the paper's name, e.g. "2D Block"
+    grid_shape: ClassVar[tuple[int, ...]]  # main channel without the channel axis
+    side_dim: ClassVar[int]
+    task: ClassVar[Task]
+    num_classes: ClassVar[int] = 0  # classification only
+    target_range: ClassVar[tuple[float, float]]  # min and max possible target
+    spec: ClassVar[str]  # the network of Table I in the paper's layer notation
+    # Table II of the paper: architecture -> error (fraction for classification,
+    # RMSE for regression); None where the paper reports "T!" (did not converge).
+    paper_errors: ClassVar[dict[str, float | None]] = {}
+
+    @property
+    def main_shape(self) -> tuple[int, ...]:
+        """Model input shape of the main channel: (1, *grid_shape)."""
+        return (1, *self.grid_shape)
+
+    @property
+    def out_dim(self) -> int:
+        """Model output size: number of classes, or 1 for regression."""
+        return self.num_classes if self.task == "classification" else 1
+
+    def side_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension (low, high) of the side channel, used to normalize it.
+
+        Subclasses override this when the side channel is not grid coordinates."""
+        raise NotImplementedError
+
+    def generate(self, n: int, rng: np.random.Generator) -> Batch:
+        """Return `n` labelled examples; every random draw comes from `rng`."""
+        raise NotImplementedError
+
+    def params(self) -> dict:
+        """The generator parameters, as plain data (stored in dataset files)."""
+        return dataclasses.asdict(self)
+
+
+_REGISTRY: dict[str, type[Problem]] = {}
+
+
+def register_problem(cls: type[Problem]) -> type[Problem]:
+    """Class decorator adding a problem to the registry; a duplicate id is an error."""
+    if cls.id in _REGISTRY:
+        raise ValueError(f"problem id {cls.id!r} is registered twice")
+    _REGISTRY[cls.id] = cls
+    return cls
+
+
+def list_problems() -> list[str]:
+    """Registered problem ids, in registration order."""
+    return list(_REGISTRY)
+
+
+def _resolve(problem_id: str) -> str:
+    """Accept an exact id or an id without its version (latest version wins)."""
+    if problem_id in _REGISTRY:
+        return problem_id
+    versions = sorted(k for k in _REGISTRY if k.rsplit("-v", 1)[0] == problem_id)
+    if versions:
+        return versions[-1]
+    raise UserError(
+        f"unknown problem {problem_id!r}; known problems: {', '.join(_REGISTRY) or '(none)'}"
+    )
+
+
+def get_problem(problem_id: str, **params) -> Problem:
+    """Build a problem by id ("2d-block-v1", or "2d-block" for the latest version),
+    overriding generator parameters by keyword."""
+    cls = _REGISTRY[_resolve(problem_id)]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(params) - fields)
+    if unknown:
+        raise UserError(
+            f"problem {cls.id} has no parameter {', '.join(unknown)}; "
+            f"its parameters are: {', '.join(sorted(fields)) or '(none)'}"
+        )
+    return cls(**params)
+
