@@ -19,6 +19,13 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+
+
+@app.callback()
+def _root() -> None:
+    """CNNs with side-channel inputs (Zhou & Hauser, ICRA 2017)."""
+
+
 # Sub-command modules register on `app` when imported.
 from sidechannel.cli import models_cmd  # noqa: E402,F401
 

@@ -1,1 +1,76 @@
-"""`sidechannel models`: the size table (filled in below)."""
+"""`sidechannel models`: the architectures' size table for one network and input shape."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from sidechannel.cli import app
+from sidechannel.errors import UserError
+
+
+def parse_shape(text: str) -> tuple[int, ...]:
+    """`"1x20x20"` -> (1, 20, 20)."""
+    try:
+        shape = tuple(int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"bad shape {text!r}; expected channels x sizes, e.g. 1x20x20 or 1x20x20x20") from None
+    if len(shape) not in (3, 4) or min(shape) < 1:
+        raise UserError(f"bad shape {text!r}; expected 3 or 4 positive sizes, e.g. 1x20x20 or 1x52x52x34")
+    return shape
+
+
+def _human(value: float, unit: str = "") -> str:
+    for prefix in ("", "K", "M", "G", "T"):
+        if abs(value) < 1000:
+            return f"{value:.3g}{prefix}{unit}"
+        value /= 1000
+    return f"{value:.3g}P{unit}"
+
+
+@app.command()
+def models(
+    problem: Annotated[Optional[str], typer.Option(help="Take shapes and spec from this problem (e.g. 2d-block).")] = None,
+    main: Annotated[Optional[str], typer.Option(help="Main-channel shape, e.g. 1x20x20 or 1x20x20x20.")] = None,
+    side: Annotated[Optional[int], typer.Option(help="Side-channel size d.")] = None,
+    spec: Annotated[Optional[str], typer.Option(help="Layers in the paper's notation, e.g. C3/50-M2-C4/30-M2-F100-F100.")] = None,
+    out_dim: Annotated[int, typer.Option(help="Outputs: classes, or 1 for regression.")] = 2,
+    arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=10 (repeatable; default all).")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the table as JSON here.")] = None,
+) -> None:
+    """Print parameters, forward+backward FLOPs and activation memory per example."""
+    import torch
+
+    from sidechannel.models import build_model, list_models
+    from sidechannel.models.summary import model_size
+
+    if problem is not None:
+        from sidechannel.problems import get_problem
+
+        p = get_problem(problem)
+        main_shape, side_dim, out_dim = p.main_shape, p.side_dim, p.out_dim
+        spec = spec or p.spec
+        title = f"{p.id}: main {'x'.join(map(str, main_shape))}, side {side_dim}, {spec}"
+    else:
+        if main is None or side is None or spec is None:
+            raise UserError("give --problem, or all of --main, --side and --spec")
+        main_shape, side_dim = parse_shape(main), side
+        title = f"main {main}, side {side_dim}, {spec}"
+    torch.manual_seed(0)
+    rows = []
+    for name in arch or list_models():
+        model = build_model(name, main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
+        rows.append({"arch": name, **model_size(model).as_dict()})
+    table = Table(title=title)
+    for col in ("architecture", "parameters", "FLOPs/example (fwd+bwd)", "activation memory/example"):
+        table.add_column(col, justify="left" if col == "architecture" else "right")
+    for r in rows:
+        table.add_row(r["arch"], f"{r['params']:,}", _human(r["flops_per_example"]), _human(r["activation_bytes_per_example"], "B"))
+    Console().print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps({"title": title, "rows": rows}, indent=2) + "\n")

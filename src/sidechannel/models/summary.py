@@ -1,0 +1,61 @@
+"""Sizes of a model, computed rather than guessed: parameters, forward+backward FLOPs per
+example, and activation memory per example.
+
+FLOPs come from `torch.utils.flop_counter.FlopCounterMode` over one forward and backward
+pass. Activation memory is the bytes of the tensors autograd saves for the backward
+pass (`torch.autograd.graph.saved_tensors_hooks`), taken at two batch sizes so that the
+parameters, which autograd also saves, cancel out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+
+@dataclass(frozen=True)
+class ModelSize:
+    params: int
+    flops_per_example: float  # forward + backward
+    activation_bytes_per_example: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _saved_bytes(model: nn.Module, main: torch.Tensor, side: torch.Tensor) -> int:
+    seen: dict[tuple[int, int], int] = {}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        # Views of one storage are saved once; count the storage by its address.
+        key = (t.untyped_storage().data_ptr(), t.untyped_storage().nbytes())
+        seen[key] = t.untyped_storage().nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        model(main, side).sum().backward()
+    model.zero_grad(set_to_none=True)
+    return sum(seen.values())
+
+
+def _inputs(model: nn.Module, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    main = torch.rand(batch, *model.main_shape, generator=gen)
+    side = torch.rand(batch, model.side_dim, generator=gen) * 2 - 1
+    return main, side.requires_grad_(True)
+
+
+def model_size(model: nn.Module, batch: int = 2) -> ModelSize:
+    """Measure `model` (a SideChannelNet) on random inputs of `batch` examples."""
+    params = sum(p.numel() for p in model.parameters())
+    main, side = _inputs(model, batch)
+    with FlopCounterMode(display=False) as counter:
+        model(main, side).sum().backward()
+    model.zero_grad(set_to_none=True)
+    flops = counter.get_total_flops() / batch
+    one = _saved_bytes(model, *_inputs(model, 1))
+    two = _saved_bytes(model, *_inputs(model, 2))
+    return ModelSize(params, flops, float(two - one))
