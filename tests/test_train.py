@@ -1,0 +1,146 @@
+"""The trainer: determinism, resume after SIGKILL, divergence, bad resumes, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import toy_problem  # noqa: F401  (registers the toy problems)
+from sidechannel.errors import UserError
+from sidechannel.models import build_model
+from sidechannel.train import TrainConfig, batch_indices, error, load_checkpoint, train
+
+TESTS = Path(__file__).parent
+BASE = TrainConfig(
+    problem="toy-lookup-v1", arch="mixin", train_size=5000, test_size=400, batch_size=32,
+    steps=300, eval_every=25, eval_subset=200, smooth=4, checkpoint_every=100, device="cpu",
+)
+
+
+def weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(run / "checkpoint.pt")["model"]
+
+
+def assert_same_weights(a: Path, b: Path) -> None:
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+
+
+def test_a_run_learns_and_reports(tmp_path):
+    summary = train(replace(BASE, steps=600), tmp_path / "run", progress=False)
+    assert summary["test_error"] < 0.1  # the grid alone gives about 25%
+    assert summary["steps"] == 600 and summary["params"] > 0
+    rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(25, 601, 25))
+    # The smoothed error is the moving average of the last `smooth` raw errors.
+    assert rows[-1]["smoothed_error"] == pytest.approx(np.mean([r["test_error"] for r in rows[-4:]]))
+    preds = np.load(tmp_path / "run" / "predictions.npz")
+    assert error("classification", preds["prediction"], preds["target"]) == pytest.approx(summary["test_error"])
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["spec"] == "C3/4-F16"
+
+
+def test_regression_error_is_rmse_in_problem_units(tmp_path):
+    summary = train(replace(BASE, problem="toy-distance-v1", steps=400), tmp_path / "r", progress=False)
+    preds = np.load(tmp_path / "r" / "predictions.npz")
+    rmse = float(np.sqrt(np.mean((preds["prediction"] - preds["target"]) ** 2)))
+    assert summary["test_error"] == pytest.approx(rmse, rel=1e-5)
+    assert summary["test_error"] < 1.0  # range [0, 12]; predicting the mean gives about 1.9
+
+
+def test_same_seed_same_run_and_seed_matters(tmp_path):
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        train(replace(BASE, seed=seed, steps=100), tmp_path / name, progress=False)
+    assert_same_weights(tmp_path / "a", tmp_path / "b")
+    assert not torch.equal(weights(tmp_path / "a")["head.fc.0.weight"], weights(tmp_path / "c")["head.fc.0.weight"])
+
+
+def test_batches_are_epoch_permutations():
+    seen = np.concatenate([batch_indices(7, s, 100, 10) for s in range(10)])
+    assert sorted(seen) == list(range(100))  # one epoch visits every example once
+    assert not np.array_equal(batch_indices(7, 0, 100, 10), batch_indices(7, 10, 100, 10))
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
+    cfg = replace(BASE, steps=3000, checkpoint_every=100, eval_every=200)
+    run = tmp_path / "killed"
+    code = (
+        "import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, %r); import toy_problem; "
+        "from sidechannel.train import train, config_from_dict; "
+        "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], progress=False)" % str(TESTS)
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run)])
+    deadline = time.time() + 120
+    while not (run / "checkpoint.pt").exists():
+        assert proc.poll() is None and time.time() < deadline, "training ended before its first checkpoint"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(run / "checkpoint.pt")["step"]
+    assert 0 < killed_at < cfg.steps, "the kill must land mid-training"
+    train(cfg, run, resume=True, progress=False)
+    train(cfg, tmp_path / "straight", progress=False)
+    assert_same_weights(run, tmp_path / "straight")
+    steps = [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(200, 3001, 200))  # no duplicate or missing log lines
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
+    cfg = replace(BASE, lr=1e6, steps=2000, checkpoint_every=1, arch="mixin", problem="toy-distance-v1")
+    with pytest.raises(UserError, match=r"loss became (nan|inf) at step \d+ .* last good checkpoint \(step \d+\)"):
+        train(cfg, tmp_path / "nan", progress=False)
+    state = load_checkpoint(tmp_path / "nan" / "checkpoint.pt")
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+def test_bad_resumes_and_folders(tmp_path):
+    train(replace(BASE, steps=50), tmp_path / "run", progress=False)
+    with pytest.raises(UserError, match="differs in lr"):
+        train(replace(BASE, steps=50, lr=0.5), tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(UserError, match="already holds a run; pass --resume"):
+        train(replace(BASE, steps=50), tmp_path / "run", progress=False)
+    with pytest.raises(UserError, match="no checkpoint at"):
+        train(BASE, tmp_path / "nothing", resume=True, progress=False)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="not a readable sidechannel checkpoint"):
+        train(BASE, tmp_path / "bad", resume=True, progress=False)
+    with pytest.raises(UserError, match="unknown architecture"):
+        train(replace(BASE, arch="nope"), tmp_path / "x", progress=False)
+    with pytest.raises(UserError, match="unknown problem"):
+        train(replace(BASE, problem="nope"), tmp_path / "y", progress=False)
+    with pytest.raises(UserError, match="larger than its input"):
+        train(replace(BASE, spec="C9/4-F8"), tmp_path / "z", progress=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
+    cfg = replace(BASE, steps=20, batch_size=16, eval_every=10, checkpoint_every=10)
+    torch.multiprocessing.spawn(
+        toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True
+    )
+    train(cfg, tmp_path / "single", progress=False)
+    wa, wb = weights(tmp_path / "ddp"), weights(tmp_path / "single")
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6, msg=k)
+    # ... and they did move: the weights are not just both the initialization.
+    torch.manual_seed(cfg.seed)
+    init = build_model(cfg.arch, main_shape=(1, 6, 6), side_dim=2, out_dim=2, spec="C3/4-F16").state_dict()
+    assert not torch.allclose(init["head.fc.0.weight"], wa["head.fc.0.weight"])

@@ -1,0 +1,67 @@
+"""A tiny problem for trainer tests: is the grid fuller than the side-channel threshold?
+
+It is learnable in a few hundred steps, so training tests stay fast; it is registered
+only where the tests import this module.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from sidechannel.problems import Batch, Problem, register_problem, list_problems
+
+
+@dataclass(frozen=True)
+class ToyLookup(Problem):
+    """| grid | 6 x 6; each example draws a density p ~ U(0.2, 0.8), cells occupied with probability p |
+    | side | (t, u), t ~ U(0.2, 0.8) the threshold, u ~ U(0, 6) unused |
+    | label | 1 iff the occupied fraction exceeds t: neither channel predicts it alone |"""
+
+    id = "toy-lookup-v1"
+    name = "Toy lookup"
+    grid_shape = (6, 6)
+    side_dim = 2
+    task = "classification"
+    num_classes = 2
+    target_range = (0.0, 1.0)
+    spec = "C3/4-F16"
+    paper_errors = {}
+
+    def side_range(self):
+        return np.array([0.2, 0.0]), np.array([0.8, 6.0])
+
+    def generate(self, n, rng):
+        p = rng.uniform(0.2, 0.8, (n, 1, 1))
+        main = (rng.random((n, 6, 6)) < p).astype(np.uint8)
+        side = np.stack([rng.uniform(0.2, 0.8, n), rng.uniform(0, 6, n)], 1).astype(np.float32)
+        return Batch(main, side, (main.mean((1, 2)) > side[:, 0]).astype(np.int64))
+
+
+@dataclass(frozen=True)
+class ToyDistance(ToyLookup):
+    """Regression twin: the target is 6 x the occupied fraction + u, in [0, 12]."""
+
+    id = "toy-distance-v1"
+    task = "regression"
+    num_classes = 0
+    target_range = (0.0, 12.0)
+
+    def generate(self, n, rng):
+        b = super().generate(n, rng)
+        return Batch(b.main, b.side, (6 * b.main.mean((1, 2)) + b.side[:, 1]).astype(np.float32))
+
+
+if ToyLookup.id not in list_problems():
+    register_problem(ToyLookup)
+    register_problem(ToyDistance)
+
+
+def ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> None:
+    """Entry point of one rank in the DDP test (spawned, so it must be importable)."""
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    from sidechannel.train import config_from_dict, train
+
+    train(config_from_dict(cfg_dict), out, progress=False)
