@@ -80,6 +80,16 @@ class Problem:
         """The generator parameters, as plain data (stored in dataset files)."""
         return dataclasses.asdict(self)
 
+    def axes_kwargs(self) -> dict:
+        """Keyword arguments for the matplotlib Axes that `draw` draws into, e.g.
+        {"projection": "3d"}; `sidechannel show` creates the Axes with them."""
+        return {}
+
+    def draw(self, ax, batch: Batch, i: int) -> None:
+        """Draw example `i` of `batch` on `ax`: the grid, the segment or path, the label
+        in the title (the pictures of `sidechannel show`)."""
+        raise NotImplementedError(f"problem {self.id} has no picture")
+
 
 _REGISTRY: dict[str, type[Problem]] = {}
 
@@ -121,4 +131,47 @@ def get_problem(problem_id: str, **params) -> Problem:
             f"its parameters are: {', '.join(sorted(fields)) or '(none)'}"
         )
     return cls(**params)
+
+
+def parse_params(problem_id: str, items: list[str]) -> dict:
+    """Turn command-line `key=value` strings into generator parameters of a problem.
+
+    Each value is read as the type of the parameter's default: int, float, bool
+    (true/false, 1/0, yes/no), str, or a tuple of those written as comma-separated
+    values ("2,6")."""
+    cls = _REGISTRY[_resolve(problem_id)]
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    params = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UserError(f"parameter {item!r} is not of the form key=value")
+        if key not in defaults:
+            raise UserError(
+                f"problem {cls.id} has no parameter {key}; "
+                f"its parameters are: {', '.join(sorted(defaults)) or '(none)'}"
+            )
+        params[key] = _coerce(key, text.strip(), defaults[key])
+    return params
+
+
+def _coerce(key: str, text: str, default):
+    if isinstance(default, tuple):
+        parts = [p for p in text.strip("()[] ").split(",") if p.strip()]
+        if len(parts) != len(default):
+            raise UserError(f"parameter {key} takes {len(default)} comma-separated values, got {text!r}")
+        return tuple(_coerce(key, p.strip(), d) for p, d in zip(parts, default))
+    if isinstance(default, bool):
+        lowered = text.lower()
+        if lowered in ("true", "1", "yes"):
+            return True
+        if lowered in ("false", "0", "no"):
+            return False
+        raise UserError(f"parameter {key} is true or false, got {text!r}")
+    kind = type(default) if default is not None else str
+    try:
+        return kind(text)
+    except ValueError:
+        raise UserError(f"parameter {key} takes a value of type {kind.__name__}, got {text!r}") from None
 
