@@ -6,5 +6,6 @@ Importing this package registers every built-in problem.
 from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem
 
 # Each module below registers its problems on import.
+from sidechannel.problems import line_collision  # noqa: E402,F401  (2D Block, 2D Indep, 3D Block)
 
 __all__ = ["Batch", "Problem", "Task", "get_problem", "list_problems", "register_problem"]

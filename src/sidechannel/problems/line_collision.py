@@ -1,0 +1,279 @@
+"""Straight-line collision prediction: 2D Block, 2D Indep, 3D Block (paper Section IV-a,
+Table I, Fig. 6).
+
+Is the straight segment from start to goal collision-free in an occupancy grid? The
+label is defined against the grid itself, exactly: the closed segment collides iff it
+meets the interior of an occupied cell (see `geometry.segments_hit`). Neither the grid
+(where are the obstacles?) nor the side channel (where is the segment?) predicts the
+label alone; that coupling is what the paper's architectures are compared on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from sidechannel.errors import UserError
+from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit
+
+_SPEC = "C3/50-M2-C4/30-M2-F100-F100"  # Table I, shared by the three problems
+
+
+def _boxes(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> np.ndarray:
+    """(n, *shape) uint8 grids, each the union of `count` axis-aligned boxes whose side
+    lengths (in cells, per axis) are uniform in [size[0], size[1]] and whose position is
+    uniform among those that fit in the grid."""
+    dims = len(shape)
+    sides = rng.integers(size[0], size[1] + 1, size=(n, count, dims))
+    lo = np.floor(rng.random((n, count, dims)) * (np.asarray(shape) - sides + 1)).astype(np.int64)
+    occ = np.zeros((n, *shape), dtype=np.uint8)
+    paint_boxes(occ, lo, lo + sides)
+    return occ
+
+
+def _points_in_cells(cells: np.ndarray, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Uniform points strictly inside the given flat cells, on the 1/LATTICE lattice: (n, D)."""
+    index = np.stack(np.unravel_index(cells, shape), axis=-1)
+    offset = rng.integers(1, LATTICE, size=index.shape)
+    return (index * LATTICE + offset) / LATTICE
+
+
+class _LineCollision(Problem):
+    """Shared machinery; each subclass supplies its obstacles and its end points."""
+
+    task: ClassVar[str] = "classification"
+    num_classes: ClassVar[int] = 2
+    target_range: ClassVar[tuple[float, float]] = (0.0, 1.0)
+    spec: ClassVar[str] = _SPEC
+
+    def side_range(self) -> tuple[np.ndarray, np.ndarray]:
+        dims = len(self.grid_shape)
+        high = np.tile(np.asarray(self.grid_shape, dtype=np.float32), 2)
+        return np.zeros(2 * dims, dtype=np.float32), high
+
+    def obstacles(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, *grid_shape) uint8 occupancy grids."""
+        raise NotImplementedError
+
+    def endpoints(self, occ: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start and goal (n, D) float64 on the lattice for each grid, and a mask of the
+        grids that have no room for them (to be redrawn)."""
+        raise NotImplementedError
+
+    def generate(self, n: int, rng: np.random.Generator) -> Batch:
+        occ = self.obstacles(n, rng)
+        start, goal, bad = self.endpoints(occ, rng)
+        while bad.any():  # a grid with no free cell for an end point: draw it again
+            rows = np.flatnonzero(bad)
+            occ[rows] = self.obstacles(len(rows), rng)
+            start[rows], goal[rows], bad[rows] = self.endpoints(occ[rows], rng)
+        label = segments_hit(occ, start, goal)
+        side = np.concatenate([start, goal], axis=1).astype(np.float32)  # exact: lattice values
+        return Batch(main=occ, side=side, target=label.astype(np.int64))
+
+    def draw(self, ax, batch: Batch, i: int) -> None:
+        w, h = self.grid_shape[:2]
+        grid = batch.main[i]
+        side = batch.side[i]
+        dims = len(self.grid_shape)
+        start, goal = side[:dims], side[dims:]
+        if dims == 2:
+            ax.imshow(grid.T, origin="lower", cmap="gray_r", vmin=0, vmax=1, extent=(0, w, 0, h), interpolation="nearest")
+        else:
+            # Top view: how many of the column's cells are occupied, darker = more.
+            depth = grid.sum(axis=2).T
+            ax.imshow(depth, origin="lower", cmap="gray_r", vmin=0, vmax=self.grid_shape[2], extent=(0, w, 0, h), interpolation="nearest")
+        hit = bool(batch.target[i])
+        color = "tab:red" if hit else "tab:green"
+        ax.plot([start[0], goal[0]], [start[1], goal[1]], color=color, lw=2)
+        ax.plot(start[0], start[1], "o", color=color, ms=7, label="start")
+        ax.plot(goal[0], goal[1], "s", color=color, ms=7, label="goal")
+        ax.set_xlim(0, w)
+        ax.set_ylim(0, h)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title("collides" if hit else "free", color=color)
+
+
+class _LineCollision2D(_LineCollision):
+    grid_shape: ClassVar[tuple[int, ...]] = (20, 20)
+    side_dim: ClassVar[int] = 4
+
+    def endpoints(self, occ, rng):
+        n = len(occ)
+        if self.endpoints_free:
+            free = occ.reshape(n, -1) == 0
+            start_cell = pick_free_cells(free, rng.random(n))
+            goal_cell = pick_free_cells(free, rng.random(n))
+        else:
+            start_cell = rng.integers(0, occ[0].size, size=n)
+            goal_cell = rng.integers(0, occ[0].size, size=n)
+        bad = (start_cell < 0) | (goal_cell < 0)
+        start_cell[bad] = goal_cell[bad] = 0
+        start = _points_in_cells(start_cell, self.grid_shape, rng)
+        goal = _points_in_cells(goal_cell, self.grid_shape, rng)
+        return start, goal, bad
+
+
+def _check_boxes(count: int, size: tuple[int, int], shape: tuple[int, ...]) -> None:
+    if count < 0:
+        raise UserError(f"num_boxes must be >= 0, got {count}")
+    if not 1 <= size[0] <= size[1] <= min(shape):
+        raise UserError(f"box_size must be (min, max) with 1 <= min <= max <= {min(shape)}, got {size}")
+
+
+@register_problem
+@dataclass(frozen=True)
+class Block2D(_LineCollision2D):
+    """2D Block: is the segment start -> goal free among random rectangles? (Fig. 6 left)
+
+    | Item          | Value                                                            |
+    |---------------|------------------------------------------------------------------|
+    | Main channel  | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1)  |
+    | Side channel  | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
+    | Obstacles     | union of `num_boxes` (6) grid-aligned rectangles; each side      |
+    |               | length uniform in `box_size` ([2, 6]) cells, position uniform    |
+    |               | among those inside the grid; rectangles may overlap              |
+    | Start, goal   | independent, uniform over the free area (`endpoints_free`) or    |
+    |               | the whole workspace; multiples of 2**-16 cell, never on a face   |
+    | Target        | int64: 1 iff the closed segment meets the interior of an         |
+    |               | occupied cell (exact traversal); touching only a corner or a     |
+    |               | face is free, and so is running exactly along a grid line        |
+    | Balance       | 48% collide (defaults); a grid-only predictor errs >= ~35%       |
+    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
+
+    Version history: v1, first version.
+    """
+
+    id: ClassVar[str] = "2d-block-v1"
+    name: ClassVar[str] = "2D Block"
+    paper_errors: ClassVar[dict[str, float | None]] = {
+        "activation": 0.017, "mixin": 0.058, "stack": 0.038, "kernel": 0.046, "baseline": 0.272,
+    }
+
+    num_boxes: int = 6
+    """Rectangles per grid (they may overlap)."""
+    box_size: tuple[int, int] = (2, 6)
+    """Inclusive range of each rectangle side, in cells."""
+    endpoints_free: bool = True
+    """Draw start and goal in free cells only (else anywhere in the workspace)."""
+
+    def __post_init__(self):
+        _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
+
+    def obstacles(self, n, rng):
+        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+
+@register_problem
+@dataclass(frozen=True)
+class Indep2D(_LineCollision2D):
+    """2D Indep: is the segment start -> goal free among independently occupied cells?
+    (Fig. 6 right)
+
+    | Item          | Value                                                            |
+    |---------------|------------------------------------------------------------------|
+    | Main channel  | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1)  |
+    | Side channel  | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
+    | Obstacles     | each cell occupied independently with probability `density`     |
+    |               | (0.06)                                                           |
+    | Start, goal   | independent, uniform over the free area (`endpoints_free`) or    |
+    |               | the whole workspace; multiples of 2**-16 cell, never on a face   |
+    | Target        | int64: 1 iff the closed segment meets the interior of an         |
+    |               | occupied cell (exact traversal); touching only a corner or a     |
+    |               | face is free, and so is running exactly along a grid line        |
+    | Balance       | 49% collide (defaults); a grid-only predictor errs >= ~45%       |
+    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
+
+    Version history: v1, first version.
+    """
+
+    id: ClassVar[str] = "2d-indep-v1"
+    name: ClassVar[str] = "2D Indep"
+    paper_errors: ClassVar[dict[str, float | None]] = {
+        "activation": 0.068, "mixin": 0.226, "stack": 0.183, "kernel": None, "baseline": 0.338,
+    }
+
+    density: float = 0.06
+    """Probability that a cell is occupied."""
+    endpoints_free: bool = True
+    """Draw start and goal in free cells only (else anywhere in the workspace)."""
+
+    def __post_init__(self):
+        if not 0.0 <= self.density < 1.0:
+            raise UserError(f"density must be in [0, 1), got {self.density}")
+
+    def obstacles(self, n, rng):
+        # float32 draws: twice as fast as float64, and 2**-24 resolution is plenty here.
+        return (rng.random((n, *self.grid_shape), dtype=np.float32) < self.density).astype(np.uint8)
+
+
+@register_problem
+@dataclass(frozen=True)
+class Block3D(_LineCollision):
+    """3D Block: is the segment from the top face to the bottom face free among random
+    cuboids?
+
+    | Item          | Value                                                            |
+    |---------------|------------------------------------------------------------------|
+    | Main channel  | (20, 20, 20) uint8, 1 = occupied; cell (i, j, k) is             |
+    |               | [i, i+1) x [j, j+1) x [k, k+1); axis 2 is height z               |
+    | Side channel  | (x0, y0, z0, x1, y1, z1) float32 in cells, start then goal;      |
+    |               | z0 = 20 (top face), z1 = 0 (bottom face)                         |
+    | Obstacles     | union of `num_boxes` (12) grid-aligned cuboids; each side length |
+    |               | uniform in `box_size` ([2, 5]) cells, position uniform among     |
+    |               | those inside the grid; cuboids may overlap                       |
+    | Start, goal   | (x, y) independent, uniform over the face; with `endpoints_free` |
+    |               | only above (below) a free cell of the top (bottom) layer;        |
+    |               | multiples of 2**-16 cell, never on a cell edge                   |
+    | Target        | int64: 1 iff the closed segment meets the interior of an         |
+    |               | occupied cell (exact traversal); touching only an edge, corner   |
+    |               | or face is free                                                  |
+    | Balance       | 50% collide (defaults); a grid-only predictor errs >= ~40%       |
+    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
+
+    Version history: v1, first version.
+    """
+
+    id: ClassVar[str] = "3d-block-v1"
+    name: ClassVar[str] = "3D Block"
+    grid_shape: ClassVar[tuple[int, ...]] = (20, 20, 20)
+    side_dim: ClassVar[int] = 6
+    paper_errors: ClassVar[dict[str, float | None]] = {
+        "activation": 0.044, "mixin": 0.054, "stack": 0.047, "kernel": None, "baseline": 0.252,
+    }
+
+    num_boxes: int = 12
+    """Cuboids per grid (they may overlap)."""
+    box_size: tuple[int, int] = (2, 5)
+    """Inclusive range of each cuboid side, in cells."""
+    endpoints_free: bool = True
+    """Start (goal) only above (below) a free cell of the top (bottom) layer."""
+
+    def __post_init__(self):
+        _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
+
+    def obstacles(self, n, rng):
+        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+    def endpoints(self, occ, rng):
+        n = len(occ)
+        w, h, depth = self.grid_shape
+        face = (w, h)
+        if self.endpoints_free:
+            top = np.ascontiguousarray(occ[:, :, :, depth - 1]).reshape(n, -1) == 0
+            bottom = np.ascontiguousarray(occ[:, :, :, 0]).reshape(n, -1) == 0
+            start_cell = pick_free_cells(top, rng.random(n))
+            goal_cell = pick_free_cells(bottom, rng.random(n))
+        else:
+            start_cell = rng.integers(0, w * h, size=n)
+            goal_cell = rng.integers(0, w * h, size=n)
+        bad = (start_cell < 0) | (goal_cell < 0)
+        start_cell[bad] = goal_cell[bad] = 0
+        start = np.column_stack([_points_in_cells(start_cell, face, rng), np.full(n, float(depth))])
+        goal = np.column_stack([_points_in_cells(goal_cell, face, rng), np.zeros(n)])
+        return start, goal, bad
