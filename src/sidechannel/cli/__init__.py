@@ -27,7 +27,7 @@ def _root() -> None:
 
 
 # Sub-command modules register on `app` when imported.
-from sidechannel.cli import models_cmd  # noqa: E402,F401
+from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
 
 
 def main() -> None:

@@ -37,7 +37,8 @@ def list_models() -> list[str]:
     return list(_REGISTRY)
 
 
-def _get(arch: str) -> type[nn.Module]:
+def model_class(arch: str) -> type[nn.Module]:
+    """The class registered under `arch` (a UserError listing the known names if none)."""
     if arch not in _REGISTRY:
         raise UserError(f"unknown architecture {arch!r}; known: {', '.join(_REGISTRY)}")
     return _REGISTRY[arch]
@@ -45,7 +46,7 @@ def _get(arch: str) -> type[nn.Module]:
 
 def model_options(arch: str) -> dict[str, Any]:
     """The options of an architecture with their defaults."""
-    params = inspect.signature(_get(arch).__init__).parameters
+    params = inspect.signature(model_class(arch).__init__).parameters
     return {k: p.default for k, p in params.items() if k not in _COMMON and p.kind is p.KEYWORD_ONLY}
 
 
@@ -100,4 +101,4 @@ def build_model(
     unknown = sorted(set(options) - set(known))
     if unknown:
         raise UserError(f"{name} has no option {', '.join(unknown)}; its options: {', '.join(known) or '(none)'}")
-    return _get(name)(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, **{**parsed, **options})
+    return model_class(name)(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, **{**parsed, **options})

@@ -1,0 +1,69 @@
+"""Turn a config dataclass into command-line options, so the dataclass stays the one
+place where a training option, its type, its default and its help text are written."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import textwrap
+import typing
+from typing import Annotated, Any, Callable, Optional
+
+import typer
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The string literal under each field of a dataclass (its attribute docstring)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _cli_type(hint: Any) -> Any:
+    """A CLI-friendly annotation for a dataclass field type."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        inner = [a for a in args if a is not type(None)]
+        return Optional[_cli_type(inner[0])]
+    if origin is tuple:
+        return Optional[list[args[0]]]
+    if origin is dict or hint is dict:
+        return Optional[list[str]]
+    return hint
+
+
+def config_parameters(cls: type, *, skip: tuple[str, ...] = (), rename: dict[str, str] | None = None) -> list[inspect.Parameter]:
+    """One keyword parameter with a typer.Option per field of `cls`."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    rename = rename or {}
+    params = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if isinstance(default, tuple) or f.default is dataclasses.MISSING:
+            default = None
+        flag = "--" + rename.get(f.name, f.name).replace("_", "-")
+        annotation = Annotated[_cli_type(hints[f.name]), typer.Option(flag, help=docs.get(f.name, ""))]
+        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation))
+    return params
+
+
+def with_parameters(func: Callable, params: list[inspect.Parameter]) -> Callable:
+    """Give `func(**kwargs)` the signature typer reads its options from."""
+    sig = inspect.signature(func)
+    own = [p for p in sig.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    func.__signature__ = sig.replace(parameters=own + params)
+    func.__annotations__ = {p.name: p.annotation for p in own + params}
+    return func

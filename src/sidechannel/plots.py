@@ -1,0 +1,158 @@
+"""The paper's figures, drawn from run folders.
+
+    learning curves                    Fig. 9   plot_curves
+    learned activation maps            Figs. 11-14  plot_maps (any model with activation_map)
+    prediction vs truth and error CDF  Fig. 10  plot_regression
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display is needed or assumed
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from sidechannel.errors import UserError  # noqa: E402
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        raise UserError(f"{run_dir} is not a run folder (no metrics.jsonl)")
+    return [json.loads(line) for line in path.read_text().splitlines() if line]
+
+
+def run_dirs(folder: Path) -> list[Path]:
+    """The run folders of a comparison folder, or the folder itself if it is a run."""
+    folder = Path(folder)
+    if (folder / "metrics.jsonl").exists():
+        return [folder]
+    runs = sorted(p.parent for p in folder.glob("*/metrics.jsonl"))
+    if not runs:
+        raise UserError(f"{folder} holds no runs (no */metrics.jsonl)")
+    return runs
+
+
+def _arch(run_dir: Path) -> str:
+    return json.loads((run_dir / "config.json").read_text())["arch"]
+
+
+def _error_label(run_dir: Path) -> tuple[str, bool]:
+    cfg = json.loads((run_dir / "config.json").read_text())
+    from sidechannel.problems import get_problem
+
+    problem = get_problem(cfg["problem"])
+    if problem.task == "classification":
+        return "test error rate (smoothed)", True
+    return f"test RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
+
+
+def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
+    """Fig. 9: the smoothed test error of every run, against steps and against time."""
+    runs = run_dirs(folder)
+    ylabel, percent = _error_label(runs[0])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for run in runs:
+        rows = read_metrics(run)
+        err = np.array([r["smoothed_error"] for r in rows]) * (100 if percent else 1)
+        line = axes[0].plot([r["step"] for r in rows], err, label=_arch(run))[0]
+        axes[1].plot([r["time"] for r in rows], err, color=line.get_color())
+    axes[0].set_xlabel("training step")
+    axes[1].set_xlabel("wall time (s)")
+    axes[0].set_ylabel(ylabel.replace("rate", "rate (%)") if percent else ylabel)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title or f"learning curves: {Path(folder).name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _examples(problem, n: int, seed: int):
+    return problem.generate(n, np.random.default_rng(np.random.SeedSequence([seed, 99])))
+
+
+def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
+    """Figs. 11-14: the learned activation map for a few side inputs, beside the example.
+
+    2D: the map as an image. 3D: its maximum along the last axis, and its 500 largest
+    values as points (Fig. 11, right)."""
+    from sidechannel.train import load_run
+
+    model, problem, cfg, norm = load_run(run_dir)
+    if not hasattr(model, "activation_map"):
+        raise UserError(f"{cfg.arch} has no activation map to draw")
+    batch = _examples(problem, n, seed)
+    _, side = norm.inputs(batch)
+    with torch.no_grad():
+        maps = model.activation_map(side)[:, 0].cpu().numpy()  # (n, *grid), channel 0
+    three_d = len(problem.grid_shape) == 3
+    cols = 3 if three_d else 2
+    fig = plt.figure(figsize=(4 * cols, 3.8 * n))
+    for i in range(n):
+        ax = fig.add_subplot(n, cols, cols * i + 1, **problem.axes_kwargs())
+        try:
+            problem.draw(ax, batch, i)
+        except NotImplementedError:
+            ax.imshow(batch.main[i].max(-1) if three_d else batch.main[i].T, origin="lower", cmap="Greys")
+        m = maps[i]
+        ax = fig.add_subplot(n, cols, cols * i + 2)
+        flat = m.max(-1) if three_d else m
+        # Cell (i, j) covers [i, i+1) x [j, j+1), as in the problems' pictures.
+        im = ax.imshow(flat.T, origin="lower", cmap="inferno", extent=(0, flat.shape[0], 0, flat.shape[1]))
+        ax.set_title("activation map" + (" (max over last axis)" if three_d else ""))
+        fig.colorbar(im, ax=ax, fraction=0.046)
+        if three_d:
+            ax = fig.add_subplot(n, cols, cols * i + 3, projection="3d")
+            top = np.argsort(m.ravel())[-500:]
+            xyz = np.array(np.unravel_index(top, m.shape)) + 0.5
+            ax.scatter(*xyz, c=m.ravel()[top], cmap="inferno", s=6)
+            ax.set_xlim(0, m.shape[0]), ax.set_ylim(0, m.shape[1]), ax.set_zlim(0, m.shape[2])
+            ax.set_title("500 largest values")
+    fig.suptitle(f"{problem.name}: {cfg.arch}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_regression(run_dir: Path, path: Path) -> Path:
+    """Fig. 10: prediction against ground truth, and the CDF of the absolute error."""
+    run_dir = Path(run_dir)
+    file = run_dir / "predictions.npz"
+    if not file.exists():
+        raise UserError(f"{run_dir} has no predictions.npz; is the run finished?")
+    cfg = json.loads((run_dir / "config.json").read_text())
+    from sidechannel.problems import get_problem
+
+    if get_problem(cfg["problem"]).task != "regression":
+        raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
+    data = np.load(file)
+    pred, truth = data["prediction"].astype(float), data["target"].astype(float)
+    err = np.sort(np.abs(pred - truth))
+    q95 = float(np.quantile(err, 0.95))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
+    a.scatter(truth, pred, s=3, alpha=0.4)
+    lim = [min(truth.min(), pred.min()), max(truth.max(), pred.max())]
+    a.plot(lim, lim, "k--", lw=1)
+    a.set_xlabel("ground truth")
+    a.set_ylabel("prediction")
+    a.set_title(f"RMSE {np.sqrt(np.mean((pred - truth) ** 2)):.3g}")
+    b.plot(err, np.arange(1, len(err) + 1) / len(err))
+    b.axvline(q95, color="r", ls=":", label=f"95% of errors < {q95:.3g}")
+    b.set_xlabel("absolute error")
+    b.set_ylabel("fraction of test examples")
+    b.legend()
+    b.grid(alpha=0.3)
+    fig.suptitle(f"{cfg['arch']} on {cfg['problem']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
