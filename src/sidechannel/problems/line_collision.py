@@ -143,7 +143,8 @@ class Block2D(_LineCollision2D):
     | Target        | int64: 1 iff the closed segment meets the interior of an         |
     |               | occupied cell (exact traversal); touching only a corner or a     |
     |               | face is free, and so is running exactly along a grid line        |
-    | Balance       | 48% collide (defaults); a grid-only predictor errs >= ~35%       |
+    | Balance       | 51% collide (defaults); the best grid-only predictor errs 42%,   |
+    |               | the best side-only one 26% (benchmarks/problem_stats.py)          |
     | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
 
     Version history: v1, first version.
@@ -186,7 +187,8 @@ class Indep2D(_LineCollision2D):
     | Target        | int64: 1 iff the closed segment meets the interior of an         |
     |               | occupied cell (exact traversal); touching only a corner or a     |
     |               | face is free, and so is running exactly along a grid line        |
-    | Balance       | 49% collide (defaults); a grid-only predictor errs >= ~45%       |
+    | Balance       | 50% collide (defaults); the best grid-only predictor errs 43%,   |
+    |               | the best side-only one 33% (benchmarks/problem_stats.py)          |
     | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
 
     Version history: v1, first version.
@@ -233,7 +235,8 @@ class Block3D(_LineCollision):
     | Target        | int64: 1 iff the closed segment meets the interior of an         |
     |               | occupied cell (exact traversal); touching only an edge, corner   |
     |               | or face is free                                                  |
-    | Balance       | 50% collide (defaults); a grid-only predictor errs >= ~40%       |
+    | Balance       | 50% collide (defaults); the best grid-only predictor errs 43%,   |
+    |               | the best side-only one 41% (benchmarks/problem_stats.py)          |
     | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
 
     Version history: v1, first version.
