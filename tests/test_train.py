@@ -144,3 +144,24 @@ def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     torch.manual_seed(cfg.seed)
     init = build_model(cfg.arch, main_shape=(1, 6, 6), side_dim=2, out_dim=2, spec="C3/4-F16").state_dict()
     assert not torch.allclose(init["head.fc.0.weight"], wa["head.fc.0.weight"])
+
+
+def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sidechannel", "train", "--problem", "2d-block", "--arch", "mixin", "--steps", "100000",
+         "--train-size", "1000", "--test-size", "100", "--checkpoint-every", "20", "--no-progress", "--device", "cpu",
+         "--out", str(run)],
+        stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.time() + 120
+    while not (run / "checkpoint.pt").exists():
+        assert proc.poll() is None and time.time() < deadline, proc.stderr.read() if proc.poll() is not None else "timeout"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in err
+    step = int(err.split("interrupted at step ")[1].split(";")[0])
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == step
+    assert "--resume" in err

@@ -82,6 +82,8 @@ class TrainConfig:
     """`auto` (CUDA, then MPS, then CPU), or a torch device such as `cpu`, `cuda:1`."""
     error_levels: tuple[float, ...] = ()
     """Error levels for time-to-reach; default: the problem's (see `default_levels`)."""
+    tensorboard: bool = False
+    """Also log the metrics for TensorBoard (needs the tensorboard package)."""
 
     def total_steps(self, train_len: int) -> int:
         if self.epochs is not None:
@@ -348,53 +350,69 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     peak_rss = _rss_mb()
+    board = _tensorboard(out) if cfg.tensorboard and rank == 0 else None
     bar = _Progress(total, step, enabled=progress and rank == 0, label=f"{problem.id} {cfg.arch}")
     losses: list[float] = []
     t_start = time.perf_counter() - clock["elapsed"]
     status = "done"
-    while step < total:
-        if _out_of_time(cfg, t_start, world):
-            status = "time limit"
-            break
-        t_step = time.perf_counter()
-        idx = batch_indices(cfg.seed, step, len(train_set), cfg.batch_size)[rank::world]
-        batch = train_set.get(idx)
-        main, side = norm.inputs(batch)
-        loss = criterion(net(main, side), norm.target(batch))
-        if not torch.isfinite(loss):
-            bar.close()
-            last = f"its last good checkpoint (step {_ckpt_step(ckpt_path)}) is kept in {ckpt_path}" if ckpt_path.exists() else "no checkpoint was written yet"
-            raise TrainingDiverged(f"loss became {loss.item()} at step {step} of {cfg.arch} on {problem.id}; {last}. Try a smaller --lr.")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        losses.append(loss.item())
-        clock["train_seconds"] += time.perf_counter() - t_step
-        if rank == 0 and (step % cfg.eval_every == 0 or step == total):
-            sub = _rng(cfg.seed, 4, step).choice(len(test_set), min(cfg.eval_subset, len(test_set)), replace=False)
-            err = evaluate(model, test_set, sub, norm, problem.task)
-            recent = [h["test_error"] for h in history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
-            peak_rss = max(peak_rss, _rss_mb())
-            row = {
-                "step": step,
-                "examples": step * cfg.batch_size,
-                "time": time.perf_counter() - t_start,
-                "loss": float(np.mean(losses)),
-                "test_error": err,
-                "smoothed_error": float(np.mean(recent)),
-            }
-            losses = []
-            history.append(row)
-            with open(out / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(row) + "\n")
-            bar.update(step, row)
-        else:
-            bar.update(step)
-        if rank == 0 and step % cfg.checkpoint_every == 0:
-            clock["elapsed"] = time.perf_counter() - t_start
-            save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
-    bar.close()
+    stop = _StopFlag()
+    try:
+        while step < total:
+            if stop.requested:
+                bar.close()
+                clock["elapsed"] = time.perf_counter() - t_start
+                if rank == 0:
+                    save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
+                raise UserError(f"interrupted at step {step}; checkpoint saved, continue with: sidechannel train ... --out {out} --resume")
+            if _out_of_time(cfg, t_start, world):
+                status = "time limit"
+                break
+            t_step = time.perf_counter()
+            idx = batch_indices(cfg.seed, step, len(train_set), cfg.batch_size)[rank::world]
+            batch = train_set.get(idx)
+            main, side = norm.inputs(batch)
+            loss = criterion(net(main, side), norm.target(batch))
+            if not torch.isfinite(loss):
+                bar.close()
+                last = f"its last good checkpoint (step {_ckpt_step(ckpt_path)}) is kept in {ckpt_path}" if ckpt_path.exists() else "no checkpoint was written yet"
+                raise TrainingDiverged(f"loss became {loss.item()} at step {step} of {cfg.arch} on {problem.id}; {last}. Try a smaller --lr.")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            losses.append(loss.item())
+            clock["train_seconds"] += time.perf_counter() - t_step
+            if rank == 0 and (step % cfg.eval_every == 0 or step == total):
+                sub = _rng(cfg.seed, 4, step).choice(len(test_set), min(cfg.eval_subset, len(test_set)), replace=False)
+                err = evaluate(model, test_set, sub, norm, problem.task)
+                recent = [h["test_error"] for h in history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
+                peak_rss = max(peak_rss, _rss_mb())
+                row = {
+                    "step": step,
+                    "examples": step * cfg.batch_size,
+                    "time": time.perf_counter() - t_start,
+                    "loss": float(np.mean(losses)),
+                    "test_error": err,
+                    "smoothed_error": float(np.mean(recent)),
+                }
+                losses = []
+                history.append(row)
+                with open(out / "metrics.jsonl", "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                if board is not None:
+                    for key in ("loss", "test_error", "smoothed_error"):
+                        board.add_scalar(key, row[key], step)
+                bar.update(step, row)
+            else:
+                bar.update(step)
+            if rank == 0 and step % cfg.checkpoint_every == 0:
+                clock["elapsed"] = time.perf_counter() - t_start
+                save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
+        bar.close()
+    finally:
+        stop.restore()
+    if board is not None:
+        board.close()
     if rank != 0:
         return {}
     clock["elapsed"] = time.perf_counter() - t_start
@@ -474,6 +492,40 @@ def _truncate_log(path: Path, step: int) -> None:
         return
     rows = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
     path.write_text("".join(r + "\n" for r in rows))
+
+
+class _StopFlag:
+    """The first Ctrl-C asks the loop to stop at the next step boundary, where the
+    checkpoint is consistent; a second one interrupts at once."""
+
+    def __init__(self):
+        import signal
+        import threading
+
+        self.requested = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+
+def _tensorboard(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise UserError("tensorboard=True needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(str(out / "tensorboard"))
 
 
 class _Progress:

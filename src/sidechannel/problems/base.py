@@ -55,6 +55,9 @@ class Problem:
     # Table II of the paper: architecture -> error (fraction for classification,
     # RMSE for regression); None where the paper reports "T!" (did not converge).
     paper_errors: ClassVar[dict[str, float | None]] = {}
+    # Pooling layer after which the paper stacked the side channel (its "*" cells of
+    # Table II, where stacking onto the input ran out of GPU memory); 0 = the input.
+    paper_stack_at: ClassVar[int] = 0
 
     @property
     def main_shape(self) -> tuple[int, ...]:

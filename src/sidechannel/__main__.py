@@ -1,0 +1,3 @@
+from sidechannel.cli import main
+
+main()
