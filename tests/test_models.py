@@ -175,7 +175,7 @@ def test_unknown_architecture_and_option():
         parse_arch("activation:width=3")
     with pytest.raises(UserError, match="mixin has no option bogus"):
         make("mixin", "2d", 2, bogus=1)
-    with pytest.raises(UserError, match="expected a value like 1000"):
+    with pytest.raises(UserError, match=r"option hidden of activation takes a value of type int like 1000, got .many."):
         parse_arch("activation:hidden=many")
     assert parse_arch("activation:hidden=10,depth=3") == ("activation", {"hidden": 10, "depth": 3})
 

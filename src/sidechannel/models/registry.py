@@ -14,6 +14,7 @@ from typing import Any
 from torch import nn
 
 from sidechannel.errors import UserError
+from sidechannel.values import parse_value
 
 _REGISTRY: dict[str, type[nn.Module]] = {}
 _COMMON = {"self", "main_shape", "side_dim", "out_dim", "spec"}
@@ -50,22 +51,6 @@ def model_options(arch: str) -> dict[str, Any]:
     return {k: p.default for k, p in params.items() if k not in _COMMON and p.kind is p.KEYWORD_ONLY}
 
 
-def _coerce(value: str, default: Any) -> Any:
-    if isinstance(default, bool):
-        if value.lower() in ("1", "true", "yes"):
-            return True
-        if value.lower() in ("0", "false", "no"):
-            return False
-        raise ValueError(value)
-    if isinstance(default, int):
-        return int(value)
-    if isinstance(default, float):
-        return float(value)
-    if isinstance(default, tuple):
-        return tuple(int(v) for v in value.replace("x", ",").split(",") if v)
-    return value
-
-
 def parse_arch(text: str) -> tuple[str, dict[str, Any]]:
     """`"activation:hidden=1000,depth=2"` -> `("activation", {"hidden": 1000, "depth": 2})`."""
     name, _, rest = text.partition(":")
@@ -77,10 +62,8 @@ def parse_arch(text: str) -> tuple[str, dict[str, Any]]:
             raise UserError(f"architecture option {item!r} in {text!r} is not key=value")
         if key not in defaults:
             raise UserError(f"{name} has no option {key!r}; its options: {', '.join(defaults) or '(none)'}")
-        try:
-            options[key] = _coerce(value, defaults[key])
-        except ValueError:
-            raise UserError(f"option {key}={value!r} of {name}: expected a value like {defaults[key]!r}") from None
+        # Commas separate options here, so tuple values are written 2x2x3.
+        options[key] = parse_value(f"option {key} of {name}", value, defaults[key], tuple_sep="x")
     return name, options
 
 

@@ -18,6 +18,7 @@ from typing import ClassVar, Literal
 import numpy as np
 
 from sidechannel.errors import UserError
+from sidechannel.values import parse_value
 
 Task = Literal["classification", "regression"]
 
@@ -122,6 +123,11 @@ def _resolve(problem_id: str) -> str:
     )
 
 
+def problem_class(problem_id: str) -> type[Problem]:
+    """The registered class of a problem id ("2d-block-v1", or "2d-block" for the latest)."""
+    return _REGISTRY[_resolve(problem_id)]
+
+
 def get_problem(problem_id: str, **params) -> Problem:
     """Build a problem by id ("2d-block-v1", or "2d-block" for the latest version),
     overriding generator parameters by keyword."""
@@ -142,7 +148,7 @@ def parse_params(problem_id: str, items: list[str]) -> dict:
     Each value is read as the type of the parameter's default: int, float, bool
     (true/false, 1/0, yes/no), str, or a tuple of those written as comma-separated
     values ("2,6")."""
-    cls = _REGISTRY[_resolve(problem_id)]
+    cls = problem_class(problem_id)
     defaults = {f.name: f.default for f in dataclasses.fields(cls)}
     params = {}
     for item in items:
@@ -155,26 +161,6 @@ def parse_params(problem_id: str, items: list[str]) -> dict:
                 f"problem {cls.id} has no parameter {key}; "
                 f"its parameters are: {', '.join(sorted(defaults)) or '(none)'}"
             )
-        params[key] = _coerce(key, text.strip(), defaults[key])
+        params[key] = parse_value(f"parameter {key}", text, defaults[key])
     return params
-
-
-def _coerce(key: str, text: str, default):
-    if isinstance(default, tuple):
-        parts = [p for p in text.strip("()[] ").split(",") if p.strip()]
-        if len(parts) != len(default):
-            raise UserError(f"parameter {key} takes {len(default)} comma-separated values, got {text!r}")
-        return tuple(_coerce(key, p.strip(), d) for p, d in zip(parts, default))
-    if isinstance(default, bool):
-        lowered = text.lower()
-        if lowered in ("true", "1", "yes"):
-            return True
-        if lowered in ("false", "0", "no"):
-            return False
-        raise UserError(f"parameter {key} is true or false, got {text!r}")
-    kind = type(default) if default is not None else str
-    try:
-        return kind(text)
-    except ValueError:
-        raise UserError(f"parameter {key} takes a value of type {kind.__name__}, got {text!r}") from None
 
