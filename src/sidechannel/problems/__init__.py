@@ -9,5 +9,6 @@ from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_pr
 from sidechannel.problems import line_collision  # noqa: E402,F401  (2D Block, 2D Indep, 3D Block)
 from sidechannel.problems import col2d  # noqa: E402,F401  (Col 2D F, Col 2D V)
 from sidechannel.problems import simulation  # noqa: E402,F401  (Simulation)
+from sidechannel.problems import col_arm  # noqa: E402,F401  (Col Arm)
 
 __all__ = ["Batch", "Problem", "Task", "get_problem", "list_problems", "register_problem"]
