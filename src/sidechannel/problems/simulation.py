@@ -418,14 +418,14 @@ class Simulation(Problem):
         """Fig. 7: the grid, the triangles and the simulated trajectory when the batch
         has them (a fresh `generate`), start (circle) and goal (square), the label."""
         w, h = self.grid_shape
-        ax.imshow(batch.main[i].T, origin="lower", cmap="gray_r", vmin=0, vmax=2.5, extent=(0, w, 0, h), interpolation="nearest")
+        ax.imshow(batch.main[i].T, origin="lower", cmap="gray_r", vmin=0, vmax=1.6, extent=(0, w, 0, h), interpolation="nearest")
         start, goal = batch.side[i, :2].astype(np.float64), batch.side[i, 2:].astype(np.float64)
         reached = bool(batch.target[i])
         color = "tab:green" if reached else "tab:red"
         tris = getattr(batch, "triangles", None)
         if tris is not None:
             for tri in tris[i]:
-                ax.fill(tri[:, 0], tri[:, 1], facecolor="0.25", edgecolor="black", lw=0.8)
+                ax.fill(tri[:, 0], tri[:, 1], facecolor="none", edgecolor="black", lw=0.7)
             _, path = trajectory(tris[i], start, goal, size=float(w), max_events=self.max_events)
             ax.plot(path[:, 0], path[:, 1], "-", color=color, lw=2)
         else:
