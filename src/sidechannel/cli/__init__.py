@@ -28,6 +28,7 @@ def _root() -> None:
 
 # Sub-command modules register on `app` when imported.
 from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
+from sidechannel.cli import data_cmd  # noqa: E402,F401  (generate, show)
 
 
 def main() -> None:

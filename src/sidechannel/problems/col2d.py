@@ -231,6 +231,7 @@ class Col2DF(_Col2D):
         ax.plot(*path[k], "o", mfc="none", mec="tab:red", mew=2, ms=10)
         ax.plot(*ahead[-1], "x", color="tab:blue", mew=2, ms=9)
         ax.set_title(f"{t} steps to collision")
+        ax.set_xlabel("\u25cb robot   thick: path ahead   \u00d7 first collision", fontsize=8, color="0.4")
 
 
 @numba.njit(cache=True)
@@ -312,6 +313,7 @@ class Col2DV(_Col2D):
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 2.20, "mixin": 2.82, "stack": 2.25, "kernel": None, "baseline": 5.72,
     }
+    paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
     max_time: ClassVar[float] = 100.0  # fixed with the range, not a parameter
 
     num_disks: tuple[int, int] = (4, 12)
@@ -375,3 +377,4 @@ class Col2DV(_Col2D):
         ax.plot(x, y, "o", mfc="none", mec="tab:red", mew=2, ms=10)
         ax.plot(x + t * vx, y + t * vy, "x", color="tab:blue", mew=2, ms=9)
         ax.set_title(f"t = {t:.1f} to collision")
+        ax.set_xlabel("\u25cb start   arrow: 3 time units of motion   \u00d7 first collision", fontsize=8, color="0.4")

@@ -74,26 +74,35 @@ class _LineCollision(Problem):
         side = np.concatenate([start, goal], axis=1).astype(np.float32)  # exact: lattice values
         return Batch(main=occ, side=side, target=label.astype(np.int64))
 
+    def axes_kwargs(self) -> dict:
+        return {"projection": "3d"} if len(self.grid_shape) == 3 else {}
+
     def draw(self, ax, batch: Batch, i: int) -> None:
-        w, h = self.grid_shape[:2]
-        grid = batch.main[i]
-        side = batch.side[i]
         dims = len(self.grid_shape)
-        start, goal = side[:dims], side[dims:]
-        if dims == 2:
-            ax.imshow(grid.T, origin="lower", cmap="gray_r", vmin=0, vmax=1, extent=(0, w, 0, h), interpolation="nearest")
-        else:
-            # Top view: how many of the column's cells are occupied, darker = more.
-            depth = grid.sum(axis=2).T
-            ax.imshow(depth, origin="lower", cmap="gray_r", vmin=0, vmax=self.grid_shape[2], extent=(0, w, 0, h), interpolation="nearest")
+        start, goal = batch.side[i, :dims], batch.side[i, dims:]
         hit = bool(batch.target[i])
         color = "tab:red" if hit else "tab:green"
-        ax.plot([start[0], goal[0]], [start[1], goal[1]], color=color, lw=2)
-        ax.plot(start[0], start[1], "o", color=color, ms=7, label="start")
-        ax.plot(goal[0], goal[1], "s", color=color, ms=7, label="goal")
-        ax.set_xlim(0, w)
-        ax.set_ylim(0, h)
-        ax.set_aspect("equal")
+        if dims == 2:
+            w, h = self.grid_shape
+            ax.imshow(batch.main[i].T, origin="lower", cmap="gray_r", vmin=0, vmax=1, extent=(0, w, 0, h), interpolation="nearest")
+            ax.plot(*zip(start, goal), color=color, lw=2)
+            ax.plot(*start, "o", color=color, ms=7)
+            ax.plot(*goal, "s", color=color, ms=7)
+            ax.set_xlim(0, w)
+            ax.set_ylim(0, h)
+            ax.set_aspect("equal")
+            ax.set_xlabel("\u25cf start   \u25a0 goal", fontsize=8, color="0.4")
+        else:
+            ax.voxels(batch.main[i].astype(bool), facecolors=(0.3, 0.3, 0.3, 0.25), edgecolor=(0, 0, 0, 0.15), linewidth=0.3)
+            ax.plot(*zip(start, goal), color=color, lw=2.5, zorder=10)
+            ax.scatter(*([v] for v in start), color=color, marker="o", s=30)
+            ax.scatter(*([v] for v in goal), color=color, marker="s", s=30)
+            for axis, size in zip("xyz", self.grid_shape):
+                getattr(ax, f"set_{axis}lim")(0, size)
+            ax.set_box_aspect((1, 1, 1))
+            ax.set_zticks([])
+            ax.text2D(0.5, 0.0, "\u25cf start (top)   \u25a0 goal (bottom)", transform=ax.transAxes,
+                      ha="center", fontsize=8, color="0.4")
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title("collides" if hit else "free", color=color)
@@ -249,6 +258,7 @@ class Block3D(_LineCollision):
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 0.044, "mixin": 0.054, "stack": 0.047, "kernel": None, "baseline": 0.252,
     }
+    paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
 
     num_boxes: int = 12
     """Cuboids per grid (they may overlap)."""

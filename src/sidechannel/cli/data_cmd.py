@@ -1,0 +1,88 @@
+"""`sidechannel generate` (dataset files) and `sidechannel show` (pictures of samples)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+
+from sidechannel.cli import app
+from sidechannel.errors import UserError
+
+_PARAM_HELP = "Generator parameter key=value, e.g. num_boxes=4 or box_size=2,5 (repeatable; see the problem's spec)."
+
+
+def _problem(problem: str, params: Optional[list[str]]):
+    from sidechannel.problems import get_problem
+    from sidechannel.problems.base import parse_params
+
+    return get_problem(problem, **parse_params(problem, params or []))
+
+
+@app.command()
+def generate(
+    problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1 (or 2d-block for the latest version).")],
+    n: Annotated[int, typer.Option("--n", help="Number of examples.", min=1)],
+    out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).")],
+    seed: Annotated[int, typer.Option(help="Seed; the file depends only on problem, parameters, seed and chunk.", min=0)] = 0,
+    workers: Annotated[int, typer.Option(help="Generator processes.", min=1)] = 2,
+    chunk: Annotated[int, typer.Option(help="Examples per generator chunk (each chunk has its own derived seed).", min=1)] = 4096,
+    param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Write N labelled examples of PROBLEM to a dataset file."""
+    from sidechannel.data import write_dataset
+
+    p = _problem(problem, param)
+    if out.exists() and out.is_dir():
+        raise UserError(f"--out {out} is a folder; give a file name such as {out / (p.id + '.h5')}")
+    start = time.perf_counter()
+    write_dataset(out, p, n, seed, chunk=chunk, workers=workers, progress=progress)
+    seconds = time.perf_counter() - start
+    size = out.stat().st_size
+    typer.echo(
+        f"wrote {n:,} examples of {p.id} to {out} ({size / 1e6:.1f} MB, {size / n:.0f} bytes/example) "
+        f"in {seconds:.1f} s ({n / seconds:,.0f} examples/s)"
+    )
+
+
+@app.command()
+def show(
+    problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1.")],
+    n: Annotated[int, typer.Option("--n", help="Number of samples.", min=1, max=64)] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of the samples.", min=0)] = 0,
+    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default: PROBLEM_ID.png here).")] = None,
+    data: Annotated[Optional[Path], typer.Option(help="Show the first rows of this dataset file instead of new samples.")] = None,
+    param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
+) -> None:
+    """Save a PNG of a few samples: grid, segment or path, and label (paper Figs. 6, 8)."""
+    from matplotlib.figure import Figure
+
+    if data is not None:
+        from sidechannel.data import open_dataset
+
+        if param:
+            raise UserError("--param does not apply with --data: the file's metadata gives the parameters")
+        with open_dataset(data, problem) as ds:
+            p = ds.problem
+            batch = ds.read(0, n)
+        subtitle = f"first {len(batch)} rows of {data.name}"
+    else:
+        p = _problem(problem, param)
+        batch = p.generate(n, np.random.default_rng(seed))
+        subtitle = f"seed {seed}"
+    out = out or Path(f"{p.id}.png")
+    cols = min(len(batch), 3)
+    rows = math.ceil(len(batch) / cols)
+    fig = Figure(figsize=(3.3 * cols, 3.5 * rows + 0.4), layout="constrained")
+    for i in range(len(batch)):
+        ax = fig.add_subplot(rows, cols, i + 1, **p.axes_kwargs())
+        p.draw(ax, batch, i)
+    fig.suptitle(f"{p.name} ({p.id}), {subtitle}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    typer.echo(f"wrote {out}")

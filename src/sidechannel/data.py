@@ -1,0 +1,451 @@
+"""Dataset files: the labelled examples of one problem in one HDF5 file (paper Section IV:
+"millions of examples are available for training").
+
+Layout (format version 1); a file in this layout, however it was made, can be trained on:
+
+    main     uint8, (n, ceil(cells / 8)) with attribute packbits = 1: each grid flattened
+             in C order and bit-packed by np.packbits (what `write_dataset` writes), or
+             (n, *grid_shape) 0/1 values without that attribute
+    side     float32, (n, side_dim)
+    target   int64 class labels (classification) or float32 values (regression), (n,)
+    attrs    format_version = 1, problem_id (e.g. "2d-block-v1"), complete = True, and
+             optionally params (JSON of the generator parameters; defaults otherwise),
+             seed, n, chunk, package_version, format = "sidechannel-dataset"
+
+`write_dataset` generates in chunks of `chunk` rows; chunk i is drawn from child i of
+`np.random.SeedSequence(seed)`, so a file is a function of (problem, params, seed,
+chunk) whatever the number of workers. It writes to a temporary file in the same
+folder, sets `complete` last, and renames it into place, so an interrupted run never
+leaves a file that looks finished. Datasets are gzip-compressed (level 1) with
+fletcher32 checksums, so corruption is detected on reading instead of being trained on.
+Bit-packing then gzip gives 20 bytes per 2D Block example (400 raw) and writes about
+four times faster than gzip alone.
+
+`open_dataset` reads lazily: rows are decoded only when asked for, so a file larger
+than memory can be trained on. `iter_batches` shuffles in two levels because random
+single rows are slow to read from compressed chunks: it visits the storage blocks
+(HDF5 chunks of contiguous rows) in random order, fills a buffer of about
+`buffer_bytes` of decoded rows from several blocks, and shuffles rows within it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import multiprocessing
+import os
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import fields
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from sidechannel import __version__
+from sidechannel.errors import UserError
+from sidechannel.problems import Batch, Problem, get_problem
+from sidechannel.problems.base import problem_class
+
+FORMAT_VERSION = 1
+DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
+_COMPRESSION = dict(compression="gzip", compression_opts=1, fletcher32=True)
+
+
+def _cells(problem: Problem) -> int:
+    return math.prod(problem.grid_shape)
+
+
+def _block_rows(problem: Problem, chunk: int) -> int:
+    # Rows per HDF5 chunk: about 256 KB of packed grids, a power of two so that it
+    # divides the default generator chunk (partial-chunk writes recompress).
+    packed = math.ceil(_cells(problem) / 8)
+    rows = 1 << max(4, (2**18 // packed).bit_length() - 1)
+    return max(1, min(rows, chunk, DEFAULT_CHUNK))
+
+
+def _target_dtype(problem: Problem) -> np.dtype:
+    return np.dtype(np.int64) if problem.task == "classification" else np.dtype(np.float32)
+
+
+def _pack(main: np.ndarray) -> np.ndarray:
+    return np.packbits(main.reshape(len(main), -1), axis=1)
+
+
+def _generate_chunk(problem: Problem, seed: np.random.SeedSequence, size: int):
+    # Runs in a worker process: generate, then pack there so less crosses the pipe.
+    batch = problem.generate(size, np.random.default_rng(seed))
+    return _pack(batch.main), batch.side, batch.target
+
+
+def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> None:
+    rows = min(_block_rows(problem, chunk), n)
+    packed = math.ceil(_cells(problem) / 8)
+    main = f.create_dataset("main", shape=(n, packed), dtype=np.uint8, chunks=(rows, packed), **_COMPRESSION)
+    main.attrs["packbits"] = 1
+    f.create_dataset("side", shape=(n, problem.side_dim), dtype=np.float32, chunks=(rows, problem.side_dim), **_COMPRESSION)
+    f.create_dataset("target", shape=(n,), dtype=_target_dtype(problem), chunks=(rows,), **_COMPRESSION)
+    f.attrs.update(
+        {
+            "format": "sidechannel-dataset",
+            "format_version": FORMAT_VERSION,
+            "problem_id": problem.id,
+            "params": json.dumps(problem.params(), sort_keys=True),
+            "n": n,
+            "chunk": chunk,
+            "package_version": __version__,
+            **attrs,
+        }
+    )
+
+
+def _atomic_h5(path: Path, fill) -> None:
+    """Write an HDF5 file with `fill(f)` into a temporary file beside `path`, mark it
+    complete, and rename it into place; on any failure leave nothing behind."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+            f.attrs["complete"] = True  # last: a file without it was cut short
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_dataset(
+    path: str | Path,
+    problem: Problem,
+    n: int,
+    seed: int,
+    *,
+    chunk: int = DEFAULT_CHUNK,
+    workers: int = 2,
+    progress: bool = True,
+) -> Path:
+    """Generate `n` examples of `problem` from `seed` into the HDF5 file `path`.
+
+    Memory stays bounded by about 2 * workers chunks whatever `n` is. Returns the path."""
+    path = Path(path)
+    for name, value, low in (("n", n, 1), ("chunk", chunk, 1), ("workers", workers, 1), ("seed", seed, 0)):
+        if not isinstance(value, (int, np.integer)) or value < low:
+            raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
+    sizes = [min(chunk, n - start) for start in range(0, n, chunk)]
+    seeds = np.random.SeedSequence(seed).spawn(len(sizes))
+
+    def fill(f: h5py.File) -> None:
+        _create(f, problem, n, chunk, {"seed": seed})
+        with _progress(progress, f"{problem.id} -> {path.name}", n) as advance:
+            start = 0
+            for main, side, target in _chunks(problem, seeds, sizes, workers):
+                stop = start + len(target)
+                f["main"][start:stop] = main
+                f["side"][start:stop] = side
+                f["target"][start:stop] = target
+                start = stop
+                advance(len(target))
+
+    _atomic_h5(path, fill)
+    return path
+
+
+def _chunks(problem, seeds, sizes, workers) -> Iterator[tuple]:
+    """Generated chunks in order, at most 2 * workers of them in flight."""
+    if workers == 1:
+        for seq, size in zip(seeds, sizes):
+            yield _generate_chunk(problem, seq, size)
+        return
+    # spawn, not fork: the parent may hold torch or numba thread pools.
+    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        jobs = iter(zip(seeds, sizes))
+        pending: deque[cf.Future] = deque()
+
+        def submit() -> None:
+            job = next(jobs, None)
+            if job is not None:
+                pending.append(pool.submit(_generate_chunk, problem, *job))
+
+        for _ in range(2 * workers):
+            submit()
+        try:
+            while pending:
+                result = pending.popleft().result()
+                submit()
+                yield result
+        finally:
+            for future in pending:  # stopped early (an error, Ctrl-C): drop queued work
+                future.cancel()
+
+
+class _progress:
+    """A rich progress bar (or nothing) as a context giving an `advance(k)` function."""
+
+    def __init__(self, enabled: bool, label: str, total: int):
+        self.enabled, self.label, self.total = enabled, label, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda k: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        from rich.console import Console
+
+        self.bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+        )
+        self.bar.start()
+        task = self.bar.add_task(self.label, total=self.total)
+        return lambda k: self.bar.advance(task, k)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.stop()
+
+
+def save_batch(path: str | Path, problem: Problem, batch: Batch, **attrs) -> Path:
+    """Write examples already in memory (your own, or a generator's) in the dataset
+    layout, atomically; `attrs` are extra metadata (e.g. seed=3)."""
+    path = Path(path)
+    _check_batch(problem, batch)
+
+    def fill(f: h5py.File) -> None:
+        _create(f, problem, len(batch), DEFAULT_CHUNK, attrs)
+        f["main"][:] = _pack(batch.main)
+        f["side"][:] = batch.side
+        f["target"][:] = batch.target
+
+    _atomic_h5(path, fill)
+    return path
+
+
+def _check_batch(problem: Problem, batch: Batch) -> None:
+    n = len(batch)
+    expect = {
+        "main": ((n, *problem.grid_shape), np.dtype(np.uint8)),
+        "side": ((n, problem.side_dim), np.dtype(np.float32)),
+        "target": ((n,), _target_dtype(problem)),
+    }
+    for name, (shape, dtype) in expect.items():
+        array = getattr(batch, name)
+        if array.shape != shape or array.dtype != dtype:
+            raise UserError(f"{name} is {array.dtype} {array.shape}, expected {dtype} {shape} for {problem.id}")
+
+
+# --- reading --------------------------------------------------------------------------
+
+
+class DatasetFile:
+    """A dataset file opened for lazy reading (see the module docstring).
+
+    len(ds) rows; ds.problem is the problem rebuilt from the file's metadata; ds.attrs
+    the metadata. Use as a context manager, or call close()."""
+
+    def __init__(self, path: Path, f: h5py.File, problem: Problem):
+        self.path = path
+        self.problem = problem
+        self.attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+        self._f = f
+        self._main, self._side, self._target = f["main"], f["side"], f["target"]
+        self._packed = bool(self._main.attrs.get("packbits", 0))
+        self._n = self._target.shape[0]
+        # Storage blocks of about 256 KB, whole HDF5 chunks where the file is chunked.
+        base = self._main.chunks[0] if self._main.chunks else 1
+        want = max(1, 2**18 // max(1, self._main.dtype.itemsize * math.prod(self._main.shape[1:])))
+        self.block_rows = base * max(1, want // base)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __enter__(self) -> DatasetFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __getstate__(self):  # reopen by path in another process (e.g. a DataLoader worker)
+        return {"path": self.path, "problem_id": self.problem.id}
+
+    def __setstate__(self, state):
+        other = open_dataset(state["path"], state["problem_id"])
+        self.__dict__.update(other.__dict__)
+
+    def _decode(self, main: np.ndarray) -> np.ndarray:
+        if self._packed:
+            main = np.unpackbits(main, axis=1, count=_cells(self.problem))
+        return main.reshape(len(main), *self.problem.grid_shape)
+
+    def _rows(self, index) -> Batch:
+        try:
+            main, side, target = self._main[index], self._side[index], self._target[index]
+        except OSError as err:
+            raise UserError(f"{self.path}: cannot read rows ({_reason(err)}); the file is corrupted") from None
+        return Batch(main=self._decode(main), side=side, target=target)
+
+    def read(self, start: int, stop: int) -> Batch:
+        """Rows start <= i < stop (clipped to the file)."""
+        start, stop, _ = slice(start, stop).indices(self._n)
+        return self._rows(slice(start, max(start, stop)))
+
+    def read_indices(self, idx) -> Batch:
+        """Rows at the given indices, in that order (repeats allowed). Random rows cost
+        a chunk decompression each unless the chunk is cached (64 MB of chunks per
+        dataset are); for passes over a large file prefer `iter_batches`."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= self._n):
+            raise IndexError(f"row indices must be in [0, {self._n}), got {idx.min()}..{idx.max()}")
+        rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
+        return _take(self._rows(rows), inverse)
+
+    def load(self) -> Batch:
+        """All rows in memory (for small files)."""
+        return self.read(0, self._n)
+
+    def iter_batches(
+        self,
+        batch_size: int,
+        rng: np.random.Generator | None = None,
+        *,
+        shuffle: bool = True,
+        drop_last: bool = False,
+        buffer_bytes: int = 2**28,
+        block_rows: int | None = None,
+    ) -> Iterator[Batch]:
+        """One pass over the file in batches of `batch_size` rows (the last one shorter
+        unless `drop_last`). With `shuffle`, blocks of `block_rows` contiguous rows
+        (default `self.block_rows`, whole storage chunks of about 256 KB) come in random
+        order and rows are shuffled within a buffer of about `buffer_bytes` of decoded
+        rows; every row is visited exactly once. `rng` drives the shuffle."""
+        if batch_size < 1:
+            raise UserError(f"batch_size must be >= 1, got {batch_size}")
+        if shuffle and rng is None:
+            raise ValueError("iter_batches(shuffle=True) needs an rng")
+        block = block_rows or self.block_rows
+        starts = np.arange(0, self._n, block)
+        order = rng.permutation(len(starts)) if shuffle else np.arange(len(starts))
+        row_bytes = _cells(self.problem) + 4 * self.problem.side_dim + 8
+        per_buffer = max(1, buffer_bytes // (block * row_bytes))
+        carry: Batch | None = None
+        for g in range(0, len(order), per_buffer):
+            # Read the buffer's blocks in file order (faster); their rows get shuffled.
+            parts = [self.read(s, s + block) for s in np.sort(starts[order[g : g + per_buffer]])]
+            if carry is not None:
+                parts.append(carry)
+            buffer = _concat(parts, self.problem)
+            if shuffle:
+                buffer = _take(buffer, rng.permutation(len(buffer)))
+            full = len(buffer) // batch_size * batch_size
+            for s in range(0, full, batch_size):
+                yield _take(buffer, slice(s, s + batch_size))
+            carry = _take(buffer, slice(full, None)) if full < len(buffer) else None
+        if carry is not None and not drop_last:
+            yield carry
+
+
+def _take(batch: Batch, index) -> Batch:
+    return Batch(batch.main[index], batch.side[index], batch.target[index])
+
+
+def _concat(parts: list[Batch], problem: Problem) -> Batch:
+    if not parts:
+        return Batch(
+            np.zeros((0, *problem.grid_shape), np.uint8),
+            np.zeros((0, problem.side_dim), np.float32),
+            np.zeros(0, _target_dtype(problem)),
+        )
+    if len(parts) == 1:
+        return parts[0]
+    return Batch(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("main", "side", "target")))
+
+
+def _reason(err: Exception) -> str:
+    return str(err).split("\n")[0].strip() or type(err).__name__
+
+
+def open_dataset(path: str | Path, problem_id: str | None = None) -> DatasetFile:
+    """Open a dataset file for lazy reading, checking its layout and metadata.
+
+    With `problem_id`, the file must hold that problem (a version-less id such as
+    "2d-block" matches any version). Every mistake is a one-line `UserError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    try:
+        # A 64 MB chunk cache per dataset: a 2D problem's million packed grids fit.
+        f = h5py.File(path, "r", rdcc_nbytes=2**26, rdcc_nslots=100_003)
+    except OSError as err:
+        raise UserError(f"{path}: not a readable HDF5 file ({_reason(err)}); is it truncated or corrupted?") from None
+    try:
+        problem = _problem_of(path, f, problem_id)
+        _check_layout(path, f, problem)
+    except BaseException:
+        f.close()
+        raise
+    return DatasetFile(path, f, problem)
+
+
+def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
+    attrs = f.attrs
+    if "format_version" not in attrs:
+        raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.data)")
+    if int(attrs["format_version"]) > FORMAT_VERSION:
+        raise UserError(
+            f"{path}: format version {int(attrs['format_version'])} is newer than this sidechannel reads "
+            f"({FORMAT_VERSION}); upgrade sidechannel"
+        )
+    if not bool(attrs.get("complete", False)):
+        raise UserError(f"{path}: incomplete file (its writer did not finish, no complete=True attribute); write it again")
+    if "problem_id" not in attrs:
+        raise UserError(f"{path}: no problem_id attribute; it says which problem the rows belong to")
+    try:
+        cls = problem_class(str(attrs["problem_id"]))
+    except UserError as err:
+        raise UserError(f"{path}: {err}") from None
+    if problem_id is not None and problem_class(problem_id) is not cls:
+        raise UserError(f"{path} holds problem {cls.id}, not {problem_id}")
+    try:
+        params = json.loads(attrs.get("params", "{}"))
+    except json.JSONDecodeError as err:
+        raise UserError(f"{path}: params attribute is not valid JSON ({err})") from None
+    if not isinstance(params, dict):
+        raise UserError(f"{path}: params attribute must be a JSON object, got {type(params).__name__}")
+    tuples = {fd.name for fd in fields(cls) if isinstance(fd.default, tuple)}
+    params = {k: tuple(v) if k in tuples and isinstance(v, list) else v for k, v in params.items()}
+    try:
+        return get_problem(cls.id, **params)
+    except UserError as err:
+        raise UserError(f"{path}: {err}") from None
+
+
+def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
+    target_dtype = _target_dtype(problem)
+    grid = ", ".join(str(s) for s in problem.grid_shape)
+    layout = f"main (n, {grid}) uint8, side (n, {problem.side_dim}) float32, target (n,) {target_dtype}"
+    for name in ("main", "side", "target"):
+        if name not in f or not isinstance(f[name], h5py.Dataset):
+            raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
+    main, side, target = f["main"], f["side"], f["target"]
+    n = target.shape[0] if target.ndim else -1
+    packed = bool(main.attrs.get("packbits", 0))
+    expect = {
+        "main": ((n, math.ceil(_cells(problem) / 8)) if packed else (n, *problem.grid_shape), np.dtype(np.uint8)),
+        "side": ((n, problem.side_dim), np.dtype(np.float32)),
+        "target": ((n,), target_dtype),
+    }
+    for name, (shape, dtype) in expect.items():
+        ds = f[name]
+        if ds.shape != shape:
+            what = "bit-packed " if name == "main" and packed else ""
+            raise UserError(f"{path}: {name} has shape {ds.shape}, expected {what}{shape} for {problem.id}")
+        if ds.dtype != dtype:
+            raise UserError(f"{path}: {name} has dtype {ds.dtype}, expected {dtype} for {problem.id}")
+    if "n" in f.attrs and int(f.attrs["n"]) != n:
+        raise UserError(f"{path}: metadata says n = {int(f.attrs['n'])} but the datasets hold {n} rows")
