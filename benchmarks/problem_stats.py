@@ -6,7 +6,7 @@ channel. Estimated by drawing many queries per scene (grid-only) or many scenes 
 query (side-only), so these are properties of the generators, not of a trained net.
 Prints a table and writes benchmarks/results/problem_stats.json.
 
-    .venv/bin/python benchmarks/problem_stats.py [--scenes 400] [--draws 200]
+    .venv/bin/python benchmarks/problem_stats.py [--scenes 2000] [--draws 200]   (about 30 s)
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def col2d_v_stats(problem, scenes: int, draws: int, rng) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", type=int, default=400)
+    parser.add_argument("--scenes", type=int, default=2000)
     parser.add_argument("--draws", type=int, default=200)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "problem_stats.json")
     args = parser.parse_args()

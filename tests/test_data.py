@@ -109,6 +109,11 @@ def test_bad_arguments_are_user_errors(tmp_path):
     for kwargs in (dict(n=0, seed=0), dict(n=10, seed=-1), dict(n=10, seed=0, workers=0)):
         with pytest.raises(UserError):
             write_dataset(tmp_path / "x.h5", BLOCK, progress=False, **kwargs)
+    with pytest.raises(UserError, match="is a folder"):
+        write_dataset(tmp_path, BLOCK, 10, 0, progress=False)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(UserError, match="cannot write"):
+        write_dataset(tmp_path / "file" / "x.h5", BLOCK, 10, 0, progress=False)
 
 
 # --- reading ---------------------------------------------------------------------------
@@ -151,6 +156,16 @@ def test_iter_batches_in_order_and_drop_last(block_file):
         batches = list(ds.iter_batches(1200, shuffle=False, drop_last=True))
         assert [len(b) for b in batches] == [1200] * 4
         np.testing.assert_array_equal(np.concatenate([b.side for b in batches]), everything.side[:4800])
+
+
+def test_an_open_file_pickles_by_path(block_file):
+    # What a multi-process data loader does: each worker reopens the file.
+    import pickle
+
+    with open_dataset(block_file) as ds:
+        copy = pickle.loads(pickle.dumps(ds))
+        assert_same(copy.read(10, 20), ds.read(10, 20))
+        copy.close()
 
 
 def test_save_batch_round_trip(tmp_path):

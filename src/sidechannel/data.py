@@ -103,10 +103,16 @@ def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> 
 def _atomic_h5(path: Path, fill) -> None:
     """Write an HDF5 file with `fill(f)` into a temporary file beside `path`, mark it
     complete, and rename it into place; on any failure leave nothing behind."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise UserError(f"{path} is a folder; give a file name such as {path / 'data.h5'}")
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with h5py.File(tmp, "w") as f:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = h5py.File(tmp, "w")
+    except OSError as err:
+        raise UserError(f"cannot write {path} ({_reason(err)})") from None
+    try:
+        with f:
             fill(f)
             f.attrs["complete"] = True  # last: a file without it was cut short
         os.replace(tmp, path)

@@ -38,8 +38,6 @@ def generate(
     from sidechannel.data import write_dataset
 
     p = _problem(problem, param)
-    if out.exists() and out.is_dir():
-        raise UserError(f"--out {out} is a folder; give a file name such as {out / (p.id + '.h5')}")
     start = time.perf_counter()
     write_dataset(out, p, n, seed, chunk=chunk, workers=workers, progress=progress)
     seconds = time.perf_counter() - start

@@ -124,27 +124,27 @@ class _Col2D(Problem):
 class Col2DF(_Col2D):
     """Col 2D F: steps until a robot on a fixed closed path first hits a disk (Fig. 8a).
 
-    | Item          | Value                                                            |
-    |---------------|------------------------------------------------------------------|
-    | Main channel  | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied  |
-    |               | iff a disk meets its interior                                    |
-    | Side channel  | (x, y) float32: the robot's current position on the path         |
-    | Path          | fixed, closed: r(theta) = 30 + 8 sin(3 theta) around (50, 50),   |
-    |               | 332 positions equally spaced in arc length (about 0.66 cells     |
-    |               | apart; one step per time unit = uniform speed); the robot goes   |
-    |               | round and round, counter-clockwise                               |
-    | Obstacles     | `num_disks` ([1, 6]) disks, centres uniform in [0, 100]^2,       |
-    |               | radii uniform in `radius` ([3, 12]); only obstacle sets where    |
-    |               | at least one path position is inside a disk are kept             |
-    | Start         | a path position drawn uniformly among those outside every disk   |
-    |               | (`start_free`), else among all 332                               |
-    | Target        | float32: steps j >= 0 until position (k + j) mod 332 is strictly |
-    |               | inside a disk, k the current position. Always defined (kept sets |
-    |               | collide somewhere on the loop), 0 only when starting in a disk;  |
-    |               | range [0, 331] as in the paper                                   |
-    | Distribution  | mean 128, std 87 (defaults); the best grid-only predictor has    |
-    |               | RMSE 79, the best side-only one 87 (benchmarks/problem_stats.py) |
-    | Network       | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied  |
+    |              | iff a disk meets its interior                                    |
+    | Side channel | (x, y) float32: the robot's current position on the path         |
+    | Path         | fixed, closed: r(theta) = 30 + 8 sin(3 theta) around (50, 50),   |
+    |              | 332 positions equally spaced in arc length (about 0.66 cells     |
+    |              | apart; one step per time unit = uniform speed); the robot goes   |
+    |              | round and round, counter-clockwise                               |
+    | Obstacles    | `num_disks` ([1, 6]) disks, centres uniform in [0, 100]^2,       |
+    |              | radii uniform in `radius` ([3, 12]); only obstacle sets where    |
+    |              | at least one path position is inside a disk are kept             |
+    | Start        | a path position drawn uniformly among those outside every disk   |
+    |              | (`start_free`), else among all 332                               |
+    | Target       | float32: steps j >= 0 until position (k + j) mod 332 is strictly |
+    |              | inside a disk, k the current position. Always defined (kept sets |
+    |              | collide somewhere on the loop), 0 only when starting in a disk;  |
+    |              | range [0, 331] as in the paper                                   |
+    | Distribution | mean 128, std 87 (defaults); the best grid-only predictor has    |
+    |              | RMSE 79, the best side-only one 87 (benchmarks/problem_stats.py) |
+    | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
 
     The path is closed so that "the first collision ahead" always exists; that is why
     the paper keeps only obstacle sets touching the path, and why its range ends at
@@ -281,27 +281,27 @@ class Col2DV(_Col2D):
     """Col 2D V: time until a robot moving in a straight line first hits a disk or the
     workspace edge.
 
-    | Item          | Value                                                            |
-    |---------------|------------------------------------------------------------------|
-    | Main channel  | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied  |
-    |               | iff a disk meets its interior                                    |
-    | Side channel  | (x, y, vx, vy) float32: position in cells, velocity in cells per |
-    |               | time unit                                                        |
-    | Obstacles     | `num_disks` ([4, 12]) disks, centres uniform in [0, 100]^2,      |
-    |               | radii uniform in `radius` ([3, 10]); with `walls` (on) the       |
-    |               | workspace edge is an obstacle too                                |
-    | Start         | (x, y) uniform in the workspace outside every disk               |
-    |               | (`start_free`; else anywhere, and a start inside a disk has      |
-    |               | target 0); vx, vy independent, each a uniform magnitude in       |
-    |               | `speed` ([1, 5]) with a random sign                              |
-    | Target        | float32: the first t >= 0 at which (x, y) + t (vx, vy) enters an |
-    |               | open disk (analytic ray-circle root; a tangent ray only grazes)  |
-    |               | or reaches the edge, capped at 100. With walls and speeds >= 1   |
-    |               | per axis the edge is always reached by t = 100, which is the     |
-    |               | paper's range [0, 100]; without walls, 100 means "no collision"  |
-    | Distribution  | mean 8.4, std 7.7 (defaults); the best grid-only predictor has   |
-    |               | RMSE 7.6, the best side-only one 5.4 (benchmarks/problem_stats.py) |
-    | Network       | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
+    | Item         | Value                                                              |
+    |--------------|--------------------------------------------------------------------|
+    | Main channel | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied    |
+    |              | iff a disk meets its interior                                      |
+    | Side channel | (x, y, vx, vy) float32: position in cells, velocity in cells per   |
+    |              | time unit                                                          |
+    | Obstacles    | `num_disks` ([4, 12]) disks, centres uniform in [0, 100]^2,        |
+    |              | radii uniform in `radius` ([3, 10]); with `walls` (on) the         |
+    |              | workspace edge is an obstacle too                                  |
+    | Start        | (x, y) uniform in the workspace outside every disk                 |
+    |              | (`start_free`; else anywhere, and a start inside a disk has        |
+    |              | target 0); vx, vy independent, each a uniform magnitude in         |
+    |              | `speed` ([1, 5]) with a random sign                                |
+    | Target       | float32: the first t >= 0 at which (x, y) + t (vx, vy) enters an   |
+    |              | open disk (analytic ray-circle root; a tangent ray only grazes)    |
+    |              | or reaches the edge, capped at 100. With walls and speeds >= 1     |
+    |              | per axis the edge is always reached by t = 100, which is the       |
+    |              | paper's range [0, 100]; without walls, 100 means "no collision"    |
+    | Distribution | mean 8.4, std 7.7 (defaults); the best grid-only predictor has     |
+    |              | RMSE 7.6, the best side-only one 5.4 (benchmarks/problem_stats.py) |
+    | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
 
     Version history: v1, first version.
     """

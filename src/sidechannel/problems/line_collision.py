@@ -140,21 +140,21 @@ def _check_boxes(count: int, size: tuple[int, int], shape: tuple[int, ...]) -> N
 class Block2D(_LineCollision2D):
     """2D Block: is the segment start -> goal free among random rectangles? (Fig. 6 left)
 
-    | Item          | Value                                                            |
-    |---------------|------------------------------------------------------------------|
-    | Main channel  | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1)  |
-    | Side channel  | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
-    | Obstacles     | union of `num_boxes` (6) grid-aligned rectangles; each side      |
-    |               | length uniform in `box_size` ([2, 6]) cells, position uniform    |
-    |               | among those inside the grid; rectangles may overlap              |
-    | Start, goal   | independent, uniform over the free area (`endpoints_free`) or    |
-    |               | the whole workspace; multiples of 2**-16 cell, never on a face   |
-    | Target        | int64: 1 iff the closed segment meets the interior of an         |
-    |               | occupied cell (exact traversal); touching only a corner or a     |
-    |               | face is free, and so is running exactly along a grid line        |
-    | Balance       | 51% collide (defaults); the best grid-only predictor errs 42%,   |
-    |               | the best side-only one 26% (benchmarks/problem_stats.py)          |
-    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1) |
+    | Side channel | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
+    | Obstacles    | union of `num_boxes` (6) grid-aligned rectangles; each side      |
+    |              | length uniform in `box_size` ([2, 6]) cells, position uniform    |
+    |              | among those inside the grid; rectangles may overlap              |
+    | Start, goal  | independent, uniform over the free area (`endpoints_free`) or    |
+    |              | the whole workspace; multiples of 2**-16 cell, never on a face   |
+    | Target       | int64: 1 iff the closed segment meets the interior of an         |
+    |              | occupied cell (exact traversal); touching only a corner or a     |
+    |              | face is free, and so is running exactly along a grid line        |
+    | Balance      | 51% collide (defaults); the best grid-only predictor errs 42%,   |
+    |              | the best side-only one 26% (benchmarks/problem_stats.py)         |
+    | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
     """
@@ -185,20 +185,20 @@ class Indep2D(_LineCollision2D):
     """2D Indep: is the segment start -> goal free among independently occupied cells?
     (Fig. 6 right)
 
-    | Item          | Value                                                            |
-    |---------------|------------------------------------------------------------------|
-    | Main channel  | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1)  |
-    | Side channel  | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
-    | Obstacles     | each cell occupied independently with probability `density`     |
-    |               | (0.06)                                                           |
-    | Start, goal   | independent, uniform over the free area (`endpoints_free`) or    |
-    |               | the whole workspace; multiples of 2**-16 cell, never on a face   |
-    | Target        | int64: 1 iff the closed segment meets the interior of an         |
-    |               | occupied cell (exact traversal); touching only a corner or a     |
-    |               | face is free, and so is running exactly along a grid line        |
-    | Balance       | 50% collide (defaults); the best grid-only predictor errs 43%,   |
-    |               | the best side-only one 33% (benchmarks/problem_stats.py)          |
-    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I)                             |
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | (20, 20) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1) |
+    | Side channel | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 20]   |
+    | Obstacles    | each cell occupied independently with probability `density`      |
+    |              | (0.06)                                                           |
+    | Start, goal  | independent, uniform over the free area (`endpoints_free`) or    |
+    |              | the whole workspace; multiples of 2**-16 cell, never on a face   |
+    | Target       | int64: 1 iff the closed segment meets the interior of an         |
+    |              | occupied cell (exact traversal); touching only a corner or a     |
+    |              | face is free, and so is running exactly along a grid line        |
+    | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
+    |              | the best side-only one 33% (benchmarks/problem_stats.py)         |
+    | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
     """
@@ -229,24 +229,24 @@ class Block3D(_LineCollision):
     """3D Block: is the segment from the top face to the bottom face free among random
     cuboids?
 
-    | Item          | Value                                                            |
-    |---------------|------------------------------------------------------------------|
-    | Main channel  | (20, 20, 20) uint8, 1 = occupied; cell (i, j, k) is             |
-    |               | [i, i+1) x [j, j+1) x [k, k+1); axis 2 is height z               |
-    | Side channel  | (x0, y0, z0, x1, y1, z1) float32 in cells, start then goal;      |
-    |               | z0 = 20 (top face), z1 = 0 (bottom face)                         |
-    | Obstacles     | union of `num_boxes` (12) grid-aligned cuboids; each side length |
-    |               | uniform in `box_size` ([2, 5]) cells, position uniform among     |
-    |               | those inside the grid; cuboids may overlap                       |
-    | Start, goal   | (x, y) independent, uniform over the face; with `endpoints_free` |
-    |               | only above (below) a free cell of the top (bottom) layer;        |
-    |               | multiples of 2**-16 cell, never on a cell edge                   |
-    | Target        | int64: 1 iff the closed segment meets the interior of an         |
-    |               | occupied cell (exact traversal); touching only an edge, corner   |
-    |               | or face is free                                                  |
-    | Balance       | 50% collide (defaults); the best grid-only predictor errs 43%,   |
-    |               | the best side-only one 41% (benchmarks/problem_stats.py)          |
-    | Network       | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | (20, 20, 20) uint8, 1 = occupied; cell (i, j, k) is              |
+    |              | [i, i+1) x [j, j+1) x [k, k+1); axis 2 is height z               |
+    | Side channel | (x0, y0, z0, x1, y1, z1) float32 in cells, start then goal;      |
+    |              | z0 = 20 (top face), z1 = 0 (bottom face)                         |
+    | Obstacles    | union of `num_boxes` (12) grid-aligned cuboids; each side length |
+    |              | uniform in `box_size` ([2, 5]) cells, position uniform among     |
+    |              | those inside the grid; cuboids may overlap                       |
+    | Start, goal  | (x, y) independent, uniform over the face; with `endpoints_free` |
+    |              | only above (below) a free cell of the top (bottom) layer;        |
+    |              | multiples of 2**-16 cell, never on a cell edge                   |
+    | Target       | int64: 1 iff the closed segment meets the interior of an         |
+    |              | occupied cell (exact traversal); touching only an edge, corner   |
+    |              | or face is free                                                  |
+    | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
+    |              | the best side-only one 41% (benchmarks/problem_stats.py)         |
+    | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
 
     Version history: v1, first version.
     """
