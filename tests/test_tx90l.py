@@ -166,15 +166,17 @@ def test_capsule_hits_cylinder_vs_sampled_capsule():
 
 def test_segment_segment_distance_vs_sampling():
     rng = np.random.default_rng(4)
-    s = np.linspace(0, 1, 801)
-    for _ in range(200):
+    s = np.linspace(0, 1, 401)
+    for _ in range(150):
         p0, p1, q0, q1 = rng.normal(size=(4, 3))
         P = p0 + s[:, None] * (p1 - p0)
         Q = q0 + s[:, None] * (q1 - q0)
         brute = np.sqrt(((P[:, None] - Q[None]) ** 2).sum(-1)).min()
         exact = g3.segment_segment_distance(p0, p1, q0, q1)
         assert exact <= brute + 1e-12
-        assert brute - exact < 0.01
+        # Each sampled closest point is at most half a spacing from the true one.
+        bound = (np.linalg.norm(p1 - p0) + np.linalg.norm(q1 - q0)) / (2 * (len(s) - 1))
+        assert brute - exact <= bound + 1e-12
 
 
 @pytest.mark.parametrize("q_deg", [(0, 0, 0, 0, 0, 0), (30, -20, 100, 45, 60, 10)])

@@ -520,7 +520,7 @@ class ColArm(Problem):
                 colors = np.clip(np.asarray(rgb)[None] * shade[:, None], 0, 1)
                 ax.add_collection3d(Poly3DCollection(quads, facecolors=colors, edgecolors="none"))
         flange = tx90l.flange(g.q)
-        ax.plot(flange[:, 0], flange[:, 1], flange[:, 2], color="red", lw=0.6)
+        ax.plot(flange[:, 0], flange[:, 1], flange[:, 2], color="red", lw=0.5, alpha=0.6)
         hit = j < self.no_collision
         if hit and j > 0:  # the robot where it first collides, as a translucent ghost
             ghost = np.zeros(occ.size, dtype=bool)
