@@ -261,3 +261,27 @@ def test_pictures(tmp_path, geom):
     result = CliRunner().invoke(app, ["show", "col-arm", "--n", "2", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"num_cylinders": (0, 0)},
+        {"num_cylinders": (3, 2)},
+        {"radius": (0.2, 1.0), "clearance": 0.5},
+        {"height": (0.0, 1.0)},
+        {"clearance": -0.1},
+    ],
+)
+def test_bad_parameters_are_user_errors(params):
+    from sidechannel.errors import UserError
+
+    with pytest.raises(UserError):
+        get_problem("col-arm", **params)
+
+
+def test_impossible_collision_requirement_is_a_user_error(geom):
+    from sidechannel.errors import UserError
+
+    with pytest.raises(UserError, match="too rare"):
+        ColArm(clearance=1.2).generate(5, np.random.default_rng(0))  # people out of reach

@@ -238,3 +238,13 @@ def test_pictures(tmp_path):
     result = CliRunner().invoke(app, ["show", "simulation", "--n", "3", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "params", [{"num_triangles": -1}, {"radius": (5.0, 2.0)}, {"jitter": 60.0}, {"max_events": 0}]
+)
+def test_bad_parameters_are_user_errors(params):
+    from sidechannel.errors import UserError
+
+    with pytest.raises(UserError):
+        get_problem("simulation", **params)

@@ -54,6 +54,7 @@ PATH_HARMONICS = (
 )
 _OVERSAMPLE = 16  # curve samples per step when measuring its length
 _GEOMETRY_VERSION = 1  # bump when the cached arrays' meaning changes
+_REDRAWS = 200  # rounds of redrawing never-hit people sets before giving up
 
 
 def _curve(u: np.ndarray) -> np.ndarray:
@@ -366,41 +367,46 @@ class ColArmBatch(Batch):
 class ColArm(Problem):
     """Col Arm: steps until a TX90L on a fixed path hits a person (Fig. 8b).
 
-    | Item          | Value                                                              |
-    |---------------|--------------------------------------------------------------------|
-    | Main channel  | (52, 52, 34) uint8 voxels of 0.06 m over x, y in [-1.56, 1.56] m,  |
-    |               | z in [0, 2.04] m (J1 axis at the centre, floor z = 0); voxel       |
-    |               | (i, j, k) is occupied iff its centre lies in a cylinder or in a    |
-    |               | robot capsule at the current step                                  |
-    | Side channel  | (k,) float32: the current step index, in [0, 4725]                 |
-    | Robot         | TX90L, ROS joint table, one capsule per link (shared/robots/       |
-    |               | tx90l.md 1.1, 2.2), base included                                  |
-    | Path          | 4726 steps of a closed joint-space curve: joint i = c + A sin(2 pi f |
-    |               | u + phase), integer f (`PATH_HARMONICS`), stepped so the robot's   |
-    |               | surface sweeps the same volume per step (`arm_path`). J1 sweeps    |
-    |               | +-160 deg four times; the flange reaches 0.02..1.13 m from the J1  |
-    |               | axis and 0.09..1.62 m high. <= 3.6 deg per joint per step; each    |
-    |               | step changes 2..33 robot voxels (median 12) of ~470, so            |
-    |               | consecutive grids always differ; free of self-collision (every     |
-    |               | capsule pair except adjacent links and link_4/link_6, >= 3 cm      |
-    |               | apart) and every moving capsule >= 6 cm above the floor            |
-    | Obstacles     | `num_cylinders` ([1, 4], uniform) vertical cylinders standing on   |
-    |               | the floor; radius uniform in `radius` ([0.2, 0.3]) m, height       |
-    |               | uniform in `height` ([1.5, 1.9]) m; axis uniform over the box      |
-    |               | footprint such that the whole cylinder is in the box and at least  |
-    |               | `clearance` (0.25 m) from the J1 axis (never touching the base or  |
-    |               | link_1, whatever J1 is); cylinders may overlap                     |
-    | Collision     | exact capsule-cylinder distance <= capsule radius (touching counts) |
-    | Kept sets     | only cylinder sets that the robot hits somewhere on the path       |
-    |               | (`require_collision`, as the paper does for Col 2D F)              |
-    | Target        | float32: least j >= 0 such that the robot at step (k + j) mod 4726  |
-    |               | collides; the path repeats, so j <= 4725. With require_collision  |
-    |               | off, a set never hit gets 4725 (the cap: "at least a whole cycle   |
-    |               | minus one")                                                       |
-    | Network       | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)       |
+    | Item         | Value                                                                  |
+    |--------------|------------------------------------------------------------------------|
+    | Main channel | (52, 52, 34) uint8 voxels of 0.06 m over x, y in [-1.56, 1.56] m and z |
+    |              | in [0, 2.04] m (the J1 axis at the centre, the floor at z = 0); voxel  |
+    |              | (i, j, k) is occupied iff its centre lies in a cylinder or in a robot  |
+    |              | capsule at the current step                                            |
+    | Side channel | (k,) float32: the current step index, in [0, 4725]                     |
+    | Robot        | TX90L: ROS joint table, one capsule per link, base included            |
+    |              | (shared/robots/tx90l.md 1.1, 2.2)                                      |
+    | Path         | 4726 steps of a closed joint-space curve, joint i = c + A sin(2 pi f u |
+    |              | + phase) with integer f (`PATH_HARMONICS`), stepped so that the        |
+    |              | robot's surface sweeps the same volume at every step (`arm_path`). J1  |
+    |              | sweeps +-160 deg four times; the flange reaches 0.02..1.13 m from the  |
+    |              | J1 axis and 0.09..1.62 m high. At most 3.6 deg per joint per step;     |
+    |              | each step changes 2..33 robot voxels (median 12) of ~470, so           |
+    |              | consecutive grids always differ. Free of self-collision (every capsule |
+    |              | pair except adjacent links and link_4/link_6 stays >= 3 cm apart);     |
+    |              | every moving capsule stays >= 6 cm above the floor                     |
+    | Obstacles    | people: `num_cylinders` ([1, 4], uniform) vertical cylinders standing  |
+    |              | on the floor, radius uniform in `radius` ([0.2, 0.3]) m, height        |
+    |              | uniform in `height` ([1.5, 1.9]) m; axis uniform over the positions    |
+    |              | where the whole cylinder is inside the box and at least `clearance`    |
+    |              | (0.25 m) from the J1 axis, so it never touches the base or link_1      |
+    |              | whatever J1 is; cylinders may overlap                                  |
+    | Collision    | exact capsule-cylinder distance <= the capsule radius (touching        |
+    |              | counts)                                                                |
+    | Kept sets    | only people sets that the robot hits somewhere on the path             |
+    |              | (`require_collision`, as the paper does for Col 2D F); 7.6% of sets    |
+    |              | are redrawn                                                            |
+    | Target       | float32: the least j >= 0 such that the robot at step (k + j) mod 4726 |
+    |              | collides; the path repeats, so j <= 4725. With `require_collision`     |
+    |              | off, a set never hit gets 4725 (the cap: at least a whole cycle minus  |
+    |              | one)                                                                   |
+    | Distribution | 17% zero (colliding now), median 272, mean 558, std 791, 90% below     |
+    |              | 1510 (defaults; benchmarks/generators_ii.py)                           |
+    | Network      | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)         |
 
-    The path geometry is cached in the user's cache folder (`cache_file()`), built on
-    first use (a few seconds).
+    The path geometry is cached in the user's cache folder (`cache_file()`; override
+    with $SIDECHANNEL_CACHE_DIR), built on first use in about a second (plus numba's
+    one-time compilation) and about 11 MB.
 
     Version history: v1, first version.
     """
@@ -433,9 +439,16 @@ class ColArm(Problem):
         lo, hi = self.num_cylinders
         if not 0 <= lo <= hi:
             raise UserError(f"num_cylinders must be (min, max) with 0 <= min <= max, got {self.num_cylinders}")
+        if self.require_collision and hi == 0:
+            raise UserError("require_collision needs at least one cylinder (num_cylinders max >= 1)")
         half = -ORIGIN[0]
-        if not 0 < self.radius[0] <= self.radius[1] or self.radius[1] + self.clearance >= half or 2 * self.radius[1] >= half:
-            raise UserError(f"radius must be (min, max) with 0 < min <= max and room in the {2 * half} m box, got {self.radius}")
+        r = self.radius[1]
+        if not 0 < self.radius[0] <= r or math.sqrt(2) * (half - r) <= self.clearance + r:
+            # The box corners must leave room for the widest cylinder beyond the clearance.
+            raise UserError(
+                f"radius must be (min, max) with 0 < min <= max, and the widest cylinder must fit in "
+                f"the {2 * half} m box at least clearance ({self.clearance} m) from the J1 axis; got {self.radius}"
+            )
         if not 0 < self.height[0] <= self.height[1]:
             raise UserError(f"height must be (min, max) with 0 < min <= max, got {self.height}")
         if self.clearance < 0:
@@ -490,10 +503,17 @@ class ColArm(Problem):
         cyl, count = self.cylinders(n, rng)
         ks = rng.integers(0, STEPS, size=n)
         j = self.steps_to_collision(ks, cyl, count)
-        while self.require_collision and (j < 0).any():  # never hit: draw those people again
-            rows = np.flatnonzero(j < 0)
+        for _ in range(_REDRAWS):
+            if not (self.require_collision and (j < 0).any()):
+                break
+            rows = np.flatnonzero(j < 0)  # never hit: draw those people again
             cyl[rows], count[rows] = self.cylinders(len(rows), rng)
             j[rows] = self.steps_to_collision(ks[rows], cyl[rows], count[rows])
+        else:
+            raise UserError(
+                f"{self.id}: after {_REDRAWS} redraws some people sets still never meet the robot; "
+                "with these parameters collisions are too rare for require_collision=true"
+            )
         target = np.where(j < 0, self.no_collision, j).astype(np.float32)
         main = self.grids(ks, cyl, count)
         side = ks.astype(np.float32)[:, None]

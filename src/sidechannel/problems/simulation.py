@@ -312,32 +312,37 @@ def _triangles(n: int, k: int, rng: np.random.Generator, size: float, radius: tu
 class Simulation(Problem):
     """Simulation: does a point mass sliding along obstacles reach the goal? (Fig. 7)
 
-    | Item          | Value                                                              |
-    |---------------|--------------------------------------------------------------------|
-    | Main channel  | (100, 100) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1); |
-    |               | a cell is occupied iff its interior meets a triangle's interior    |
-    | Side channel  | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 100]    |
-    | Workspace     | the square [0, 100]^2, bounded by frictionless walls               |
-    | Obstacles     | `num_triangles` (22) triangles, may overlap and cross the walls;   |
-    |               | each inscribed in a circle: centre uniform in the square, radius   |
-    |               | uniform in `radius` ([6, 16]) cells, vertices 120 deg apart, each  |
-    |               | jittered uniformly by +-`jitter` (30 deg), so every angle >= 30 deg |
-    | Start, goal   | independent, uniform over the free cells (so outside every          |
-    |               | triangle); float32 values                                          |
-    | Dynamics      | overdamped compliant motion at unit speed: velocity = the unit pull |
-    |               | toward the goal projected onto the admissible directions (those    |
-    |               | entering no obstacle); frictionless sliding along edges            |
-    | Integration   | exact, event-driven (no time step): straight moves from one contact |
-    |               | event (hit an edge, end of an edge, crossing edge, nearest point)   |
-    |               | to the next; contact tolerance 1e-9 cell                            |
-    | Settled       | no admissible direction has a positive pull (a point of an edge    |
-    |               | nearest the goal, or a concave corner)                             |
-    | Step budget   | `max_events` (1000) events; exhausting it counts as not reached    |
-    |               | (never happened in 10^5 default examples)                          |
-    | Target        | int64: 1 iff the point reaches the goal, 0 iff it settles           |
-    | Guarantee     | a start-goal segment that crosses no triangle is always 1           |
-    | Balance       | ~50% reached (defaults); see the tests and the benchmark            |
-    | Network       | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                     |
+    | Item         | Value                                                                  |
+    |--------------|------------------------------------------------------------------------|
+    | Main channel | (100, 100) uint8, 1 = occupied; cell (i, j) is [i, i+1) x [j, j+1); a  |
+    |              | cell is occupied iff its interior meets a triangle's interior          |
+    |              | (conservative)                                                         |
+    | Side channel | (x0, y0, x1, y1) float32 in cells, start then goal, in [0, 100]        |
+    | Workspace    | the square [0, 100]^2, bounded by frictionless walls                   |
+    | Obstacles    | `num_triangles` (22) triangles; they may overlap and cross the walls.  |
+    |              | Each is inscribed in a circle: centre uniform in the square, radius    |
+    |              | uniform in `radius` ([6, 16]) cells, vertices 120 deg apart from a     |
+    |              | uniform angle, each jittered uniformly by +-`jitter` (30 deg), so      |
+    |              | every angle is 30..90 deg                                              |
+    | Start, goal  | independent, uniform over the free cells (hence outside every          |
+    |              | triangle), rounded to float32 before simulating                        |
+    | Dynamics     | overdamped compliant motion at unit speed: the velocity is the unit    |
+    |              | pull toward the goal projected onto the admissible directions (those   |
+    |              | entering no obstacle), i.e. frictionless sliding along edges; no       |
+    |              | inertia                                                                |
+    | Integration  | exact and event-driven, no time step: straight moves from one event    |
+    |              | (hit an edge, reach an edge's end, meet a crossing edge, reach the     |
+    |              | edge point nearest the goal) to the next; contact tolerance 1e-9 cell  |
+    | Settled      | no admissible direction has a positive pull: on an edge at the point   |
+    |              | nearest the goal, or in a concave corner (overlapping triangles, a     |
+    |              | triangle and a wall, two walls)                                        |
+    | Step budget  | `max_events` (1000) events, exhausting it counts as not reached; never |
+    |              | exhausted in 10^5 default examples (at most 14 events seen)            |
+    | Target       | int64: 1 iff the point reaches the goal, 0 iff it settles              |
+    | Guarantee    | a start-goal segment that meets no triangle is always 1                |
+    | Balance      | 50% reached (defaults); the best grid-only predictor errs 42%          |
+    |              | (benchmarks/generators_ii.py; the paper's baseline CNN 47%)            |
+    | Network      | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                       |
 
     Version history: v1, first version.
     """
@@ -401,10 +406,14 @@ class Simulation(Problem):
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
         tris, occ = self.obstacles(n, rng)
         start, goal, bad = self.endpoints(occ, rng)
-        while bad.any():  # no free cell at all: draw that example's obstacles again
-            rows = np.flatnonzero(bad)
+        for _ in range(100):
+            if not bad.any():
+                break
+            rows = np.flatnonzero(bad)  # no free cell at all: draw those obstacles again
             tris[rows], occ[rows] = self.obstacles(len(rows), rng)
             start[rows], goal[rows], bad[rows] = self.endpoints(occ[rows], rng)
+        else:
+            raise UserError(f"{self.id}: the triangles keep filling the whole grid; use fewer or smaller ones")
         outcome = self.simulate(tris, start, goal)
         side = np.concatenate([start, goal], axis=1).astype(np.float32)
         return SimulationBatch(main=occ, side=side, target=(outcome == REACHED).astype(np.int64), triangles=tris)
