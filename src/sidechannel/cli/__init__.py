@@ -21,6 +21,13 @@ app = typer.Typer(
 
 
 
+def console():
+    """A rich console; when output is not a terminal, wide enough that tables are not cut."""
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=200)
+
+
 @app.callback()
 def _root() -> None:
     """CNNs with side-channel inputs (Zhou & Hauser, ICRA 2017)."""

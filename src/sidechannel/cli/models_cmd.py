@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from sidechannel.cli import app
+from sidechannel.cli import app, console
 from sidechannel.errors import UserError
 
 
@@ -71,6 +71,39 @@ def models(
         table.add_column(col, justify="left" if col == "architecture" else "right")
     for r in rows:
         table.add_row(r["arch"], f"{r['params']:,}", _human(r["flops_per_example"]), _human(r["activation_bytes_per_example"], "B"))
-    Console().print(table)
+    console().print(table)
     if json_out is not None:
         json_out.write_text(json.dumps({"title": title, "rows": rows}, indent=2) + "\n")
+
+
+@app.command()
+def problems() -> None:
+    """List the registered problems: shapes, task, target range and the paper's network."""
+    from sidechannel.problems import get_problem, list_problems
+
+    table = Table(title="problems (paper Table I)")
+    for col in ("id", "name", "main channel", "side", "task", "target range", "network (Table I)"):
+        table.add_column(col)
+    for pid in list_problems():
+        p = get_problem(pid)
+        lo, hi = p.target_range
+        table.add_row(pid, p.name, "x".join(map(str, p.grid_shape)), str(p.side_dim), p.task,
+                      f"[{lo:g}, {hi:g}]" if p.task == "regression" else f"{p.num_classes} classes", p.spec)
+    console().print(table)
+
+
+@app.command()
+def architectures() -> None:
+    """List the registered architectures and their options with defaults."""
+    from sidechannel.models import list_models, model_options
+    from sidechannel.models.registry import model_class
+
+    table = Table(title="architectures")
+    for col in ("name", "options (defaults)", "summary"):
+        table.add_column(col)
+    for name in list_models():
+        doc = sys.modules[model_class(name).__module__].__doc__ or ""
+        summary = " ".join(doc.split("\n\n")[0].split())
+        opts = ", ".join(f"{k}={v!r}" for k, v in model_options(name).items()) or "-"
+        table.add_row(name, opts, summary)
+    console().print(table)
