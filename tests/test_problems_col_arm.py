@@ -285,3 +285,12 @@ def test_impossible_collision_requirement_is_a_user_error(geom):
 
     with pytest.raises(UserError, match="too rare"):
         ColArm(clearance=1.2).generate(5, np.random.default_rng(0))  # people out of reach
+
+
+def test_unwritable_cache_folder_still_works(tmp_path, geom, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SIDECHANNEL_CACHE_DIR", str(blocker / "cache"))
+    with pytest.warns(UserWarning, match="cannot cache"):
+        again = col_arm.path_geometry()
+    np.testing.assert_array_equal(again.vox_index, geom.vox_index)

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import tempfile
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -204,6 +205,18 @@ def build_path_geometry(steps: int = STEPS) -> PathGeometry:
     return PathGeometry(q, p0, p1, radii, lo, hi, offsets, vox)
 
 
+def _save(path: Path, geom: PathGeometry) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **{k: getattr(geom, k) for k in _FIELDS})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 _MEMO: dict[Path, PathGeometry] = {}
 _FIELDS = ("q", "p0", "p1", "radii", "box_lo", "box_hi", "vox_offsets", "vox_index")
 
@@ -231,15 +244,10 @@ def path_geometry(steps: int = STEPS) -> PathGeometry:
             geom = None  # unreadable: rebuild and replace it
     if geom is None:
         geom = build_path_geometry(steps)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
         try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **{k: getattr(geom, k) for k in _FIELDS})
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+            _save(path, geom)
+        except OSError as err:  # e.g. a read-only home: work from memory, rebuild next time
+            warnings.warn(f"cannot cache the Col Arm path geometry in {path.parent} ({err})", stacklevel=2)
     _MEMO[path] = geom
     return geom
 

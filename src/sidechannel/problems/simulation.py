@@ -29,6 +29,7 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.geometry import pick_free_cells
 
 REACHED, SETTLED, BUDGET = 1, 0, 2  # outcomes of one simulation; only REACHED is label 1
 
@@ -267,28 +268,6 @@ def rasterize_triangles(occ, tris, count):
                         occ[i, cx, cy] = 1
 
 
-@numba.njit(cache=True)
-def _pick_free(occ, u):
-    """Per example, the flat index of the floor(u * free_count)-th free cell (-1 if none)."""
-    n = occ.shape[0]
-    flat = occ.reshape(n, -1)
-    out = np.full(n, -1, dtype=np.int64)
-    for i in range(n):
-        count = 0
-        for c in range(flat.shape[1]):
-            count += flat[i, c] == 0
-        if count == 0:
-            continue
-        k = min(int(u[i] * count), count - 1)
-        for c in range(flat.shape[1]):
-            if flat[i, c] == 0:
-                if k == 0:
-                    out[i] = c
-                    break
-                k -= 1
-    return out
-
-
 @dataclass(frozen=True)
 class SimulationBatch(Batch):
     """A `Batch` that also keeps the exact triangles (n, K, 3, 2), for pictures and
@@ -393,9 +372,10 @@ class Simulation(Problem):
         """Start, goal (n, 2) uniform in free cells, as float32 values held in float64,
         and a mask of grids without a free cell (to be redrawn)."""
         n = len(occ)
+        free = occ.reshape(n, -1) == 0
         pts, bad = [], np.zeros(n, dtype=bool)
         for _ in range(2):
-            cell = _pick_free(occ, rng.random(n))
+            cell = pick_free_cells(free, rng.random(n))
             bad |= cell < 0
             ij = np.stack(np.unravel_index(np.maximum(cell, 0), self.grid_shape), axis=-1)
             # float32 side channel: round first so the simulated point is the stored one;
