@@ -35,6 +35,7 @@ import json
 import math
 import multiprocessing
 import os
+import sys
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import fields
@@ -143,9 +144,12 @@ def write_dataset(
 
     def fill(f: h5py.File) -> None:
         _create(f, problem, n, chunk, {"seed": seed})
-        with _progress(progress, f"{problem.id} -> {path.name}", n) as advance:
+        with (
+            _Chunks(problem, seeds, sizes, workers) as chunks,
+            _progress(progress, f"{problem.id} -> {path.name}", n) as advance,
+        ):
             start = 0
-            for main, side, target in _chunks(problem, seeds, sizes, workers):
+            for main, side, target in chunks:
                 stop = start + len(target)
                 f["main"][start:stop] = main
                 f["side"][start:stop] = side
@@ -157,32 +161,49 @@ def write_dataset(
     return path
 
 
-def _chunks(problem, seeds, sizes, workers) -> Iterator[tuple]:
-    """Generated chunks in order, at most 2 * workers of them in flight."""
-    if workers == 1:
-        for seq, size in zip(seeds, sizes):
-            yield _generate_chunk(problem, seq, size)
-        return
-    # spawn, not fork: the parent may hold torch or numba thread pools.
-    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        jobs = iter(zip(seeds, sizes))
-        pending: deque[cf.Future] = deque()
+class _Chunks:
+    """Generated chunks in order, at most 2 * workers of them in flight.
 
-        def submit() -> None:
-            job = next(jobs, None)
-            if job is not None:
-                pending.append(pool.submit(_generate_chunk, problem, *job))
+    Entering starts the worker processes and queues the first chunks. They are forked
+    where the platform allows it: a spawned worker would re-import the caller's main
+    module (for the command line, torch and every sub-command); forking before any
+    other thread starts (the progress bar's) keeps that safe. Workers only run numpy
+    and numba code."""
 
-        for _ in range(2 * workers):
-            submit()
-        try:
-            while pending:
-                result = pending.popleft().result()
-                submit()
-                yield result
-        finally:
-            for future in pending:  # stopped early (an error, Ctrl-C): drop queued work
+    def __init__(self, problem: Problem, seeds: list, sizes: list[int], workers: int):
+        self.problem, self.workers = problem, workers
+        self.jobs = iter(zip(seeds, sizes))
+        self.pending: deque[cf.Future] = deque()
+        self.pool: cf.ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> _Chunks:
+        if self.workers > 1:
+            method = "fork" if sys.platform == "linux" else "spawn"
+            self.pool = cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method))
+            for _ in range(2 * self.workers):
+                self._submit()
+        return self
+
+    def _submit(self) -> None:
+        job = next(self.jobs, None)
+        if job is not None:
+            self.pending.append(self.pool.submit(_generate_chunk, self.problem, *job))
+
+    def __iter__(self) -> Iterator[tuple]:
+        if self.pool is None:
+            for seq, size in self.jobs:
+                yield _generate_chunk(self.problem, seq, size)
+            return
+        while self.pending:
+            result = self.pending.popleft().result()
+            self._submit()
+            yield result
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            for future in self.pending:  # stopped early (an error, Ctrl-C): drop queued work
                 future.cancel()
+            self.pool.shutdown()
 
 
 class _progress:
