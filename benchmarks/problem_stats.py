@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from sidechannel.problems import get_problem
-from sidechannel.problems.col2d import _path_collisions, _steps_ahead, rasterize
+from sidechannel.problems.col2d import _first_hit_times, _path_collisions, _steps_ahead, sample_disks
 from sidechannel.problems.geometry import segments_hit
 
 
@@ -79,8 +79,6 @@ def col2d_v_stats(problem, scenes: int, draws: int, rng) -> dict:
     t = t.reshape(scenes, draws).astype(float)
     # Side only: fix (x, y, v), draw disk sets that leave the start free.
     side_t = []
-    from sidechannel.problems.col2d import _first_hit_times, sample_disks
-
     for row in batch.side[: scenes // 4].astype(float):
         c, r = sample_disks(2 * draws, rng, problem.num_disks, problem.radius)
         free = ~(((row[None, None, :2] - c) ** 2).sum(-1) < r**2).any(1)
