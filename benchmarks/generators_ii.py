@@ -82,7 +82,8 @@ def col_arm_stats(n: int, ks: int, sets: int, rng) -> dict:
 
 
 def cache_stats() -> dict:
-    """Build the path cache in an empty folder twice: with and without JIT compilation."""
+    """Build the path cache in an empty folder twice (the first build in a process also
+    loads or compiles the numba kernels), then load it."""
     out = {}
     with tempfile.TemporaryDirectory() as folder:
         old = os.environ.get("SIDECHANNEL_CACHE_DIR")
@@ -128,7 +129,7 @@ def main() -> None:
     print(f"{'simulation-v1':<14}{sim_rate:>12,.0f}{2000:>10,}   {sim_n:,} examples in chunks of 2000")
     print(f"{'col-arm-v1':<14}{arm_rate:>12,.0f}{1000:>10,}   {arm_n:,} examples in chunks of 1000")
     print(
-        f"\nCol Arm path cache: first build {cache['first_build_s']:.1f} s (with JIT compile), rebuild "
+        f"\nCol Arm path cache: first build {cache['first_build_s']:.2f} s (incl. numba kernel load/compile), rebuild "
         f"{cache['rebuild_s']:.2f} s, load {cache['load_s']:.2f} s, {cache['file_mb']:.1f} MB "
         f"({cache['robot_voxels_per_step']:.0f} robot voxels per step)"
     )
