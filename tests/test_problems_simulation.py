@@ -248,3 +248,14 @@ def test_bad_parameters_are_user_errors(params):
 
     with pytest.raises(UserError):
         get_problem("simulation", **params)
+
+
+def test_triangle_angles_follow_the_jitter(batch):
+    v = batch.triangles.reshape(-1, 3, 2)
+    for k in range(3):
+        a, b = v[:, (k + 1) % 3] - v[:, k], v[:, (k + 2) % 3] - v[:, k]
+        cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+        angle = np.degrees(np.arccos(cos))
+        assert angle.min() >= 30 - 1e-9 and angle.max() <= 90 + 1e-9  # jitter 30 deg
+    side = np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2)
+    assert side.max() <= 2 * 16 + 1e-9  # a chord of the circumcircle
