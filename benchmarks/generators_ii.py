@@ -1,8 +1,9 @@
 """Speed and label statistics of the Simulation and Col Arm generators (paper Section IV-b,
 IV-d; issue "Test problems II").
 
-Measures labelled examples per second of `generate` in this process (numba uses every
-core), the time and size of the one-time Col Arm path cache, the Simulation class
+Measures labelled examples per second of `generate` in this process (one core: the
+kernels are serial) and of writing a dataset file with two worker processes (both
+cores, what `sidechannel generate` does), the time and size of the one-time Col Arm path cache, the Simulation class
 balance and how well the grid alone can predict it (Bayes error, estimated by drawing
 many start/goal pairs per obstacle set), and the Col Arm target distribution. Prints a
 table and writes benchmarks/results/generators_ii.json.
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sidechannel.data import write_dataset
 from sidechannel.problems import col_arm
 from sidechannel.problems.col_arm import ColArm
 from sidechannel.problems.simulation import BUDGET, REACHED, Simulation
@@ -34,6 +36,14 @@ def rate(problem, chunk: int, seconds: float, rng) -> tuple[float, int]:
     while time.perf_counter() - start < seconds:
         n += len(problem.generate(chunk, rng))
     return n / (time.perf_counter() - start), n
+
+
+def file_rate(problem, n: int) -> float:
+    """Examples per second of write_dataset(workers=2), start-up included."""
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        write_dataset(Path(folder) / "bench.h5", problem, n, seed=0, workers=2, progress=False)
+        return n / (time.perf_counter() - start)
 
 
 def simulation_stats(scenes: int, draws: int, rng) -> dict:
@@ -121,13 +131,16 @@ def main() -> None:
     cache = cache_stats()
     sim_rate, sim_n = rate(Simulation(), 2000, args.seconds, rng)
     arm_rate, arm_n = rate(ColArm(), 1000, args.seconds, rng)
+    sim_file = file_rate(Simulation(), 100_000)
+    arm_file = file_rate(ColArm(), 50_000)
     sim = simulation_stats(400, 100, rng)
     arm = col_arm_stats(20000, 40, 400, rng)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores\n")
-    print(f"{'problem':<14}{'examples/s':>12}{'target':>10}   timed")
-    print(f"{'simulation-v1':<14}{sim_rate:>12,.0f}{2000:>10,}   {sim_n:,} examples in chunks of 2000")
-    print(f"{'col-arm-v1':<14}{arm_rate:>12,.0f}{1000:>10,}   {arm_n:,} examples in chunks of 1000")
+    print(f"{'problem':<14}{'generate/s':>12}{'file/s':>10}{'target':>8}   timed")
+    print(f"{'simulation-v1':<14}{sim_rate:>12,.0f}{sim_file:>10,.0f}{2000:>8,}   {sim_n:,} in chunks of 2000; file 100,000")
+    print(f"{'col-arm-v1':<14}{arm_rate:>12,.0f}{arm_file:>10,.0f}{1000:>8,}   {arm_n:,} in chunks of 1000; file 50,000")
+    print("(generate/s: one process, one core; file/s: write_dataset with 2 worker processes, start-up included)")
     print(
         f"\nCol Arm path cache: first build {cache['first_build_s']:.2f} s (incl. numba kernel load/compile), rebuild "
         f"{cache['rebuild_s']:.2f} s, load {cache['load_s']:.2f} s, {cache['file_mb']:.1f} MB "
@@ -155,6 +168,7 @@ def main() -> None:
             {
                 "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
                 "examples_per_s": {"simulation-v1": sim_rate, "col-arm-v1": arm_rate},
+                "file_examples_per_s_2_workers": {"simulation-v1": sim_file, "col-arm-v1": arm_file},
                 "targets_per_s": {"simulation-v1": 2000, "col-arm-v1": 1000},
                 "col_arm_cache": cache,
                 "simulation": sim,

@@ -109,11 +109,11 @@ def fine_step(tris, start, goal, h, max_steps):
     return 0
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def fine_step_batch(tris, walls, start, goal, h, max_steps):
     n, k = tris.shape[0], tris.shape[1]
     out = np.empty(n, dtype=np.int64)
-    for i in numba.prange(n):
+    for i in range(n):
         obst = np.empty((k + walls.shape[0], 3, 2))
         obst[:k] = tris[i]
         obst[k:] = walls

@@ -229,6 +229,21 @@ def test_dataset_file_round_trip(tmp_path):
     np.testing.assert_array_equal(got.target, np.concatenate([d.target for d in direct]))
 
 
+def test_two_worker_file_after_use_in_this_process(tmp_path):
+    # The writer forks its workers; kernels used here first must survive that (a numba
+    # OpenMP pool would not), and the file must not depend on the number of workers.
+    from sidechannel.data import open_dataset, write_dataset
+
+    p = Simulation()
+    p.generate(8, np.random.default_rng(0))
+    one = write_dataset(tmp_path / "one.h5", p, 48, seed=5, chunk=16, workers=1, progress=False)
+    two = write_dataset(tmp_path / "two.h5", p, 48, seed=5, chunk=16, workers=2, progress=False)
+    with open_dataset(one) as a, open_dataset(two) as b:
+        x, y = a.load(), b.load()
+    for name in ("main", "side", "target"):
+        np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+
+
 def test_pictures(tmp_path):
     from typer.testing import CliRunner
 

@@ -10,6 +10,9 @@ Everything that is the same for every example (the robot's capsules at each step
 bounding boxes over blocks of steps, the robot's voxels at each step) is computed once
 and cached on disk in the user's cache folder, under a name that hashes the problem
 version and every input of that computation, written atomically.
+
+The kernels are serial numba loops over examples: the dataset writer runs generators
+in forked worker processes, and numba's OpenMP thread pool does not survive a fork.
 """
 
 from __future__ import annotations
@@ -161,14 +164,14 @@ def _capsule_voxels(p0, p1, r, origin, voxel, shape, mark, out, count):
     return count
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _voxelize_steps(p0, p1, radii, origin, voxel, shape, cap):
     """Robot voxels of every step: (S, cap) indices, padded, and (S,) counts."""
     steps = p0.shape[0]
     cells = shape[0] * shape[1] * shape[2]
     idx = np.empty((steps, cap), dtype=np.int32)
     counts = np.zeros(steps, dtype=np.int64)
-    for s in numba.prange(steps):
+    for s in range(steps):
         mark = np.zeros(cells, dtype=np.uint8)
         out = np.empty(cells, dtype=np.int64)
         c = 0
@@ -304,21 +307,21 @@ def steps_to_collision(k, cyl, ncyl, p0, p1, radii, box_lo, box_hi, block):
     return -1
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _label_batch(ks, cyl, ncyl, p0, p1, radii, box_lo, box_hi, block):
     n = ks.shape[0]
     out = np.empty(n, dtype=np.int64)
-    for i in numba.prange(n):
+    for i in range(n):
         out[i] = steps_to_collision(ks[i], cyl[i], ncyl[i], p0, p1, radii, box_lo, box_hi, block)
     return out
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _paint(occ, ks, vox_offsets, vox_index, cyl, ncyl, origin, voxel):
     """occ (n, W0, W1, W2) uint8 zeros -> robot voxels at step ks[i] plus every voxel
     whose centre lies in a cylinder (closed: on the surface counts)."""
     n, w0, w1, w2 = occ.shape
-    for i in numba.prange(n):
+    for i in range(n):
         flat = occ[i].reshape(-1)
         for v in range(vox_offsets[ks[i]], vox_offsets[ks[i] + 1]):
             flat[vox_index[v]] = 1

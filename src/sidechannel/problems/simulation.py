@@ -16,6 +16,9 @@ the next edge), another obstacle's edge cuts across its way (a concave corner wh
 triangles overlap, or a wall), or it reaches the point of the edge nearest to the goal,
 where the projected pull vanishes: it has settled. The same projection decides every
 corner, so overlapping triangles and the workspace walls need no special case.
+
+The kernels are serial numba loops over examples: the dataset writer runs generators
+in forked worker processes, and numba's OpenMP thread pool does not survive a fork.
 """
 
 from __future__ import annotations
@@ -190,11 +193,11 @@ def simulate_one(tris, start, goal, max_events, path):
     return BUDGET, npts
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _simulate_batch(tris, count, walls, start, goal, max_events):
     n = tris.shape[0]
     out = np.empty(n, dtype=np.int64)
-    for i in numba.prange(n):
+    for i in range(n):
         k = count[i]
         obst = np.empty((k + walls.shape[0], 3, 2))
         obst[:k] = tris[i, :k]
@@ -225,7 +228,7 @@ def trajectory(tris: np.ndarray, start: np.ndarray, goal: np.ndarray, *, size: f
     return int(outcome), path[:npts].copy()
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def rasterize_triangles(occ, tris, count):
     """Mark every cell whose interior meets the interior of a triangle (conservative).
 
@@ -234,7 +237,7 @@ def rasterize_triangles(occ, tris, count):
     projections on one of these axes are (touching counts as disjoint)."""
     n = occ.shape[0]
     w0, w1 = occ.shape[1], occ.shape[2]
-    for i in numba.prange(n):
+    for i in range(n):
         for k in range(count[i]):
             tri = tris[i, k]
             xmin = min(tri[0, 0], tri[1, 0], tri[2, 0])
