@@ -3,6 +3,8 @@ batched kernel against its per-example loop, and sizes against hand counts."""
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch
 
@@ -17,7 +19,7 @@ SHAPES = {
 }
 TASKS = {"classification": 2, "regression": 1}
 # Small options so every model builds fast; every option is still exercised somewhere.
-SMALL = {"activation": {"hidden": 16}, "kernel": {"hidden": 8}}
+SMALL = {"activation": {"hidden": 16}, "hybrid": {"hidden": 16}, "kernel": {"hidden": 8}}
 
 
 def make(arch: str, grid: str, out_dim: int, **options) -> torch.nn.Module:
@@ -65,19 +67,60 @@ def test_example_does_not_depend_on_its_batch(arch, grid):
     torch.testing.assert_close(full, shuffled, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("impl", ["bmm", "grouped", "auto"])
 @pytest.mark.parametrize("hidden", [0, 8])
 @pytest.mark.parametrize("grid", SHAPES)
-def test_batched_kernel_equals_per_example_loop(grid, hidden):
-    batched = make("kernel", grid, 2, hidden=hidden, impl="batched")
+def test_batched_kernel_equals_per_example_loop(grid, hidden, impl):
+    batched = make("kernel", grid, 2, hidden=hidden, impl=impl)
     loop = make("kernel", grid, 2, hidden=hidden, impl="loop")
     loop.load_state_dict(batched.state_dict())
     main, side = inputs(batched, batch=7, seed=3)
     torch.testing.assert_close(batched(main, side), loop(main, side), atol=1e-5, rtol=1e-5)
-    # Gradients agree too: the batched form is the same function, not an approximation.
-    batched(main, side).sum().backward()
-    loop(main, side).sum().backward()
-    for (name, a), b in zip(batched.named_parameters(), loop.parameters()):
-        torch.testing.assert_close(a.grad, b.grad, atol=1e-5, rtol=1e-4, msg=name)
+    # Gradients agree too, down to both inputs: the batched form is the same function.
+    grads = []
+    for model in (batched, loop):
+        m, s = main.clone().requires_grad_(True), side.clone().requires_grad_(True)
+        model(m, s).square().sum().backward()
+        grads.append({"main": m.grad, "side": s.grad, **{n: p.grad for n, p in model.named_parameters()}})
+    for name in grads[1]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], atol=1e-5, rtol=1e-4, msg=name)
+
+
+@pytest.mark.parametrize("grid", SHAPES)
+def test_kernel_layers_can_mix_implementations(grid):
+    """`auto` may pick a different implementation per layer; the memory layouts they
+    hand each other (bmm returns channels-last) must not change the result."""
+    loop = make("kernel", grid, 2, hidden=8, impl="loop")
+    main, side = inputs(loop, batch=4, seed=5)
+    want = loop(main, side)
+    layers = [b for b in loop.conv.blocks if hasattr(b, "impl")]
+    for combo in itertools.product(["bmm", "grouped", "loop"], repeat=len(layers)):
+        for layer, impl in zip(layers, combo):
+            layer.impl = impl
+        torch.testing.assert_close(loop(main, side), want, atol=1e-5, rtol=1e-5, msg=str(combo))
+
+
+def test_kernel_flops_do_not_depend_on_the_implementation():
+    """The counter's grouped-convolution weight gradient is corrected (summary.py): all
+    implementations do the same arithmetic, and the count equals one by hand."""
+    flops = {impl: model_size(make("kernel", "2d", 2, impl=impl, hidden=0)).flops_per_example for impl in ("bmm", "grouped", "loop")}
+    assert flops["bmm"] == flops["grouped"] == flops["loop"]
+    # 2d net, hidden=0: conv 1 -> 6 (3x3, 10x8 out), pool, conv 6 -> 5 ((2,3), 4x2 out), F16, F8, 2.
+    conv1, conv2 = 2 * 80 * 6 * 9, 2 * 8 * 5 * 36  # forward, per example
+    nets1, nets2 = 2 * 4 * 6 * 10, 2 * 4 * 5 * 37  # kernel nets d=4 -> weights + bias
+    fc = 2 * (40 * 16 + 16 * 8 + 8 * 2)
+    # Backward: twice forward, less the input gradient of the first conv (main needs none).
+    assert flops["loop"] == 3 * (conv1 + conv2 + nets1 + nets2 + fc) - conv1
+
+
+def test_kernel_auto_loops_only_over_big_convolutions_on_cpu():
+    from sidechannel.models.kernel import AUTO_LOOP_FLOPS, ModulatedConv
+
+    layer = ModulatedConv(1, 50, (7, 7), side_dim=4, hidden=0)
+    # One example's forward FLOPs: 2 x 50 kernels x 49 weights x output positions.
+    assert 2 * 50 * 49 * 94 * 94 >= AUTO_LOOP_FLOPS > 2 * 50 * 49 * 14 * 14
+    assert layer.resolve_impl(torch.zeros(1, 1, 100, 100)) == "loop"
+    assert layer.resolve_impl(torch.zeros(1, 1, 20, 20)) == "bmm"
 
 
 def test_kernel_matches_an_explicit_convolution_per_example():

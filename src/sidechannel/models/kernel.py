@@ -3,18 +3,44 @@ conv stage, fully connected nets map the side channel to the kernel weights, so 
 example is convolved with its own kernels.
 
 The paper convolved example by example and could not train this architecture on most
-problems ("T!" in Table II). Here the batch is folded into the channel axis and run as
-one grouped convolution (groups = batch), which computes exactly the per-example
-convolutions in one call; `impl="loop"` keeps the per-example way as the reference.
+problems ("T!" in Table II, Section V-C(d)). Here each layer picks one of three ways
+to run its per-example convolutions (`impl`):
 
-Hypernetwork initialization: the last layer of each kernel net is scaled so that at
-initialization the generated kernels have the variance of He initialization,
+    bmm      the patches of each example (im2col, channels-last so that each copy moves
+             whole channel vectors) times that example's kernel matrix, one batched
+             matrix product for the whole batch. Fastest on a CPU for small layers.
+    grouped  the batch folded into the channel axis, one grouped convolution with
+             groups = batch (cuDNN/oneDNN do the rest).
+    loop     one convolution call per example: the paper's way, and the reference the
+             tests compare the others with.
+    auto     (default) per layer: on a CPU, `bmm` while an example's convolution is
+             small (< AUTO_LOOP_FLOPS forward FLOPs), else `loop`, since a convolution
+             that big already runs at the CPU's convolution rate one example at a time
+             and the batched forms only add copies; on a GPU, `grouped`.
+
+All four compute the same function (values and gradients agree to float rounding).
+benchmarks/kernel_speed.py measures them against mix-in.
+
+Kernel nets. Each of a layer's out_ch kernels (with its bias) comes from its own net
+side -> hidden (ReLU) -> in_ch * prod(kernel) + 1, as the paper has it ("each kernel is
+computed from an independent fully-connected network"). The out_ch nets are stored as
+stacked weight tensors and evaluated as a few large matrix products; no weights are
+shared between them. A net's outputs are laid out (kernel offset..., in_ch), then the
+bias: the order the `bmm` patches use, so no kernel is ever transposed. hidden=0 makes
+the kernels linear in the side input.
+
+Hypernetwork initialization: the last layer of each kernel net is drawn so that, at
+initialization, the generated kernels have the variance of He initialization,
 2 / fan_in, for side inputs uniform in [-1, 1] (the range the trainer normalizes to).
-The scale uses E[h^2] of the hidden layer, estimated on a fixed sample of such inputs.
+With last-layer weights iid N(0, s^2) and zero bias, a generated weight has variance
+width * E[h^2] * s^2, h the hidden activations, so s^2 = (2 / fan_in) / (width * E[h^2]),
+with E[h^2] estimated on a fixed sample of 4096 such inputs. The hidden layer is He
+initialized. The generated biases get the same variance.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -27,17 +53,50 @@ from sidechannel.models.blocks import ConvStage, Head
 from sidechannel.models.registry import register_model
 
 _CONV = {2: F.conv2d, 3: F.conv3d}
-_IMPLS = ("batched", "loop")
+_IMPLS = ("auto", "bmm", "grouped", "loop")
+
+# Forward FLOPs of one example's convolution above which `auto` loops on a CPU, from the
+# per-layer table of benchmarks/kernel_speed.py (2-core x86 CPU, batch 100): `bmm` wins
+# at 2D Block's layers (0.3 and 1.7 MFLOP), the loop at Col 2D V's (43, 320, 26 MFLOP)
+# and at 3D Block's (16, 41); in between the two are within a few tens of percent.
+AUTO_LOOP_FLOPS = 10e6
+
+
+@functools.lru_cache(maxsize=64)
+def _window_index(spatial: tuple[int, ...], kernel: tuple[int, ...], device: str) -> torch.Tensor:
+    """(L * K,) flat input positions of the windows of a valid convolution: entry
+    p * K + q is the input position under kernel offset q at output position p."""
+    grid = torch.arange(math.prod(spatial)).view(spatial)
+    out = tuple(s - k + 1 for s, k in zip(spatial, kernel))
+    windows = grid.as_strided((*out, *kernel), (*grid.stride(), *grid.stride()))  # (*out, *kernel)
+    return windows.reshape(-1).to(device)
+
+
+def conv_bmm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, kernel: tuple[int, ...]) -> torch.Tensor:
+    """Per-example valid convolution as one batched matrix product.
+
+    x (B, C, *s); weight (B, O, K*C) ordered (kernel offset..., channel); bias (B, O).
+    Returns (B, O, *out), stored channels-last, which the next layer's patches want.
+
+    The patches are gathered with index_select, whose backward (index_add) is the col2im
+    the gradient needs; channels-last makes every gathered row a whole channel vector."""
+    b, c, *spatial = x.shape
+    o = weight.shape[1]
+    out = [s - k + 1 for s, k in zip(spatial, kernel)]
+    xl = x.movedim(1, -1).reshape(b, -1, c)  # (B, S, C); free when x is already channels-last
+    index = _window_index(tuple(spatial), kernel, str(x.device))
+    patches = xl.index_select(1, index).view(b, math.prod(out), -1)  # (B, L, K*C)
+    y = torch.baddbmm(bias.unsqueeze(1), patches, weight.transpose(1, 2))  # (B, L, O)
+    return y.view(b, *out, o).movedim(-1, 1)
 
 
 class ModulatedConv(nn.Module):
     """Valid convolution + ReLU whose out_ch kernels (and biases) come from out_ch
-    independent nets side -> hidden -> in_ch * prod(kernel) + 1 (hidden=0: linear).
+    independent nets side -> hidden -> in_ch * prod(kernel) + 1 (see the module docstring).
 
-    The out_ch nets are stored as stacked weight tensors and evaluated with einsum, which
-    keeps them independent (no shared weights) while running as a few large products."""
+    Parameters: w1 (O, d, H), b1 (O, H), w2 (O, H, K*C + 1), b2 (O, K*C + 1)."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int, hidden: int = 32, impl: str = "batched"):
+    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int, hidden: int = 32, impl: str = "auto"):
         super().__init__()
         if impl not in _IMPLS:
             raise UserError(f"kernel: impl must be one of {', '.join(_IMPLS)}, got {impl!r}")
@@ -59,34 +118,58 @@ class ModulatedConv(nn.Module):
     @torch.no_grad()
     def _hyper_init(self, side_dim: int, width: int, target_var: float) -> None:
         probe = torch.rand(4096, side_dim, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        h = self._hidden(probe)  # (N, out_ch, width)
+        h = self._hidden(probe)  # (O, N, width)
         second_moment = h.pow(2).mean().clamp_min(1e-8)
         self.w2.normal_(0.0, 1.0).mul_(math.sqrt(target_var / (width * second_moment)))
 
     def _hidden(self, side: torch.Tensor) -> torch.Tensor:
+        """(B, d) -> (O, B, H): every net's hidden layer, in one matrix product."""
+        b, d = side.shape
         if self.w1 is None:
-            return side.unsqueeze(1).expand(-1, self.out_ch, -1)
-        return torch.relu(torch.einsum("bd,odh->boh", side, self.w1) + self.b1)  # (B, O, H)
+            return side.unsqueeze(0).expand(self.out_ch, b, d)
+        w1 = self.w1.transpose(0, 1).reshape(d, -1)  # (d, O*H)
+        h = torch.relu(torch.addmm(self.b1.view(-1), side, w1))  # (B, O*H)
+        return h.view(b, self.out_ch, -1).transpose(0, 1)
+
+    def _flat_kernels(self, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, d) -> weights (B, O, K*C) ordered (kernel offset..., channel), biases (B, O)."""
+        out = torch.baddbmm(self.b2.unsqueeze(1), self._hidden(side), self.w2)  # (O, B, K*C + 1)
+        weight, bias = out.transpose(0, 1).split([out.shape[-1] - 1, 1], dim=-1)
+        return weight, bias.squeeze(-1)
 
     def kernels(self, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, d) -> weights (B, out_ch, in_ch, *kernel) and biases (B, out_ch)."""
-        out = torch.einsum("boh,ohw->bow", self._hidden(side), self.w2) + self.b2  # (B, O, fan_in + 1)
-        weight = out[..., :-1].reshape(side.shape[0], self.out_ch, self.in_ch, *self.kernel)
-        return weight, out[..., -1]
+        weight, bias = self._flat_kernels(side)
+        weight = weight.reshape(side.shape[0], self.out_ch, *self.kernel, self.in_ch)
+        return weight.movedim(-1, 2), bias
+
+    def resolve_impl(self, x: torch.Tensor) -> str:
+        """The implementation `auto` stands for at this input (B, C, *s)."""
+        if self.impl != "auto":
+            return self.impl
+        if x.device.type != "cpu":
+            return "grouped"
+        positions = math.prod(s - k + 1 for s, k in zip(x.shape[2:], self.kernel))
+        flops = 2 * self.out_ch * self.in_ch * math.prod(self.kernel) * positions
+        return "loop" if flops >= AUTO_LOOP_FLOPS else "bmm"
 
     def forward(self, x: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        impl = self.resolve_impl(x)
+        if impl == "bmm":
+            weight, bias = self._flat_kernels(side)
+            return torch.relu(conv_bmm(x, weight, bias, self.kernel))
         weight, bias = self.kernels(side)
         conv = _CONV[len(self.kernel)]
-        if self.impl == "loop":
-            y = torch.cat([conv(x[i : i + 1], weight[i], bias[i]) for i in range(x.shape[0])])
+        b = x.shape[0]
+        if impl == "loop":
+            y = torch.cat([conv(xi, wi, bi) for xi, wi, bi in zip(x.split(1), weight.unbind(), bias.unbind())])
         else:
-            b = x.shape[0]
             y = conv(
                 x.reshape(1, b * self.in_ch, *x.shape[2:]),  # (1, B*C, *s)
                 weight.reshape(b * self.out_ch, self.in_ch, *self.kernel),  # (B*O, C, *k)
                 bias.reshape(b * self.out_ch),
                 groups=b,
-            ).view(b, self.out_ch, *(s - k + 1 for s, k in zip(x.shape[2:], self.kernel)))
+            ).reshape(b, self.out_ch, *(s - k + 1 for s, k in zip(x.shape[2:], self.kernel)))
         return torch.relu(y)
 
 
@@ -94,10 +177,10 @@ class ModulatedConv(nn.Module):
 class InputModulatedKernel(SideChannelNet):
     """Options:
     hidden: width of the hidden layer of each kernel net (0: kernels linear in the side input).
-    impl:   "batched" (one grouped convolution per layer) or "loop" (one call per example).
+    impl:   "auto" (default), "bmm", "grouped" or "loop"; see the module docstring.
     """
 
-    def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 32, impl: str = "batched"):
+    def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 32, impl: str = "auto"):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         r = self.resolved
         self.conv = ConvStage(r.conv, self.main_shape[0], side_dim=side_dim, conv_layer=ModulatedConv, hidden=hidden, impl=impl)

@@ -2,7 +2,10 @@
 example, and activation memory per example.
 
 FLOPs come from `torch.utils.flop_counter.FlopCounterMode` over one forward and backward
-pass. Activation memory is the bytes of the tensors autograd saves for the backward
+pass, with one correction: its formula for a convolution's weight gradient ignores
+`groups` and so counts a grouped convolution (the input-modulated kernel's `grouped`
+form, groups = batch) `groups` times over; `_conv_backward_flop` divides that term back.
+Activation memory is the bytes of the tensors autograd saves for the backward
 pass (`torch.autograd.graph.saved_tensors_hooks`), taken at two batch sizes so that the
 parameters, which autograd also saves, cancel out.
 """
@@ -13,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, conv_backward_flop
 
 
 @dataclass(frozen=True)
@@ -24,6 +27,19 @@ class ModelSize:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+_torch_conv_backward_flop = conv_backward_flop.__wrapped__  # the formula on shapes
+
+
+def _conv_backward_flop(grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups, output_mask, out_shape, **kwargs) -> int:
+    args = (grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups)
+    total = _torch_conv_backward_flop(*args, output_mask, out_shape=out_shape)
+    weight_term = _torch_conv_backward_flop(*args, [False, output_mask[1], False], out_shape=out_shape)
+    return total - weight_term + weight_term // groups
+
+
+_FLOP_FORMULAS = {torch.ops.aten.convolution_backward: _conv_backward_flop}
 
 
 def _saved_bytes(model: nn.Module, main: torch.Tensor, side: torch.Tensor) -> int:
@@ -52,7 +68,7 @@ def model_size(model: nn.Module, batch: int = 2) -> ModelSize:
     """Measure `model` (a SideChannelNet) on random inputs of `batch` examples."""
     params = sum(p.numel() for p in model.parameters())
     main, side = _inputs(model, batch)
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping=_FLOP_FORMULAS) as counter:
         model(main, side).sum().backward()
     model.zero_grad(set_to_none=True)
     flops = counter.get_total_flops() / batch
