@@ -405,8 +405,8 @@ class ColArm(Problem):
     | Collision    | exact capsule-cylinder distance <= the capsule radius (touching        |
     |              | counts)                                                                |
     | Kept sets    | only people sets that the robot hits somewhere on the path             |
-    |              | (`require_collision`, as the paper does for Col 2D F); 7.6% of sets    |
-    |              | are redrawn                                                            |
+    |              | (`require_collision`, as the paper does for Col 2D F); about 7.5% of   |
+    |              | sets are redrawn                                                       |
     | Target       | float32: the least j >= 0 such that the robot at step (k + j) mod 4726 |
     |              | collides; the path repeats, so j <= 4725. With `require_collision`     |
     |              | off, a set never hit gets 4725 (the cap: at least a whole cycle minus  |
