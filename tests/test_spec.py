@@ -43,7 +43,7 @@ def test_shapes_by_hand():
 @pytest.mark.parametrize("spec,shape,d", TABLE_I)
 def test_every_table_i_network_builds(spec, shape, d):
     for arch in list_models():
-        options = {"activation": {"hidden": 8}, "kernel": {"hidden": 4}}.get(arch, {})
+        options = {"activation": {"hidden": 8}, "hybrid": {"hidden": 8}, "kernel": {"hidden": 4}}.get(arch, {})
         model = build_model(arch, main_shape=shape, side_dim=d, out_dim=1, spec=spec, **options)
         assert model(torch.zeros(2, *shape), torch.zeros(2, d)).shape == (2, 1)
 

@@ -1,0 +1,114 @@
+"""Behaviour of the architectures beyond the paper (issue 6): the extensions its
+Section VI proposes (activation-deconv, hybrid, compact-stack). Shapes, gradients and batch independence are in test_models.py,
+which runs over the whole registry."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sidechannel.models import build_model
+from sidechannel.models.activation_deconv import deconv_plan
+from sidechannel.models.summary import model_size
+
+BLOCK_2D = dict(main_shape=(1, 20, 20), side_dim=4, out_dim=2, spec="C3/50-M2-C4/30-M2-F100-F100")
+
+
+def n_params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def side_batch(batch: int, d: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(batch, d, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+
+
+# --- activation-deconv -------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "spatial,code,doublings",
+    [
+        ((20, 20), (3, 3), 3),  # 3x3 -> 24x24, cropped to 20x20
+        ((100, 100), (4, 4), 5),  # -> 128x128
+        ((52, 52, 34), (4, 4, 3), 4),  # Col Arm: -> 64x64x48
+        ((20, 20, 20), (3, 3, 3), 3),
+        ((12, 10), (3, 3), 2),  # non-square: -> 12x12, cropped to 12x10
+        ((3, 2), (3, 2), 0),  # already no bigger than the code
+    ],
+)
+def test_deconv_plan_by_hand(spatial, code, doublings):
+    assert deconv_plan(spatial, base=4) == (code, doublings)
+
+
+@pytest.mark.parametrize(
+    "main_shape,spec",
+    [((1, 52, 52, 34), "C3/2-M4-F4"), ((1, 100, 100), "C3/2-M4-F4"), ((1, 20, 20, 20), "C3/2-F4"), ((2, 12, 10), "C3/2-F4"), ((1, 3, 2), "C2/2-F4")],
+)
+def test_deconv_map_has_the_main_channel_shape(main_shape, spec):
+    torch.manual_seed(0)
+    model = build_model("activation-deconv", main_shape=main_shape, side_dim=3, out_dim=1, spec=spec)
+    side = side_batch(2, 3)
+    amap = model.activation_map(side)
+    assert amap.shape == (2, *main_shape)
+    assert ((amap > 0) & (amap < 1)).all()  # sigmoid
+    assert not torch.allclose(amap[0], amap[1])  # it depends on the side input
+
+
+def test_deconv_map_parameters_by_hand_and_against_the_fc_map():
+    torch.manual_seed(0)
+    deconv = build_model("activation-deconv", **BLOCK_2D)
+    # Code net 4 -> 64 -> 64 -> 32 x 3x3; transposed convs (kernel 4x4) 32 -> 16 -> 8 -> 1.
+    code_net = (4 * 64 + 64) + (64 * 64 + 64) + (64 * 288 + 288)
+    grow = (32 * 16 * 16 + 16) + (16 * 8 * 16 + 8) + (8 * 1 * 16 + 1)
+    assert n_params(deconv.map_net) == code_net + grow == 33_593
+    fc_map = build_model("activation", **BLOCK_2D).map_net  # the paper's Activation 1000
+    assert n_params(fc_map) > 40 * n_params(deconv.map_net)
+    # The FC map's last layer grows with h * w; the deconv map's size barely moves.
+    big = build_model("activation-deconv", main_shape=(1, 100, 100), side_dim=4, out_dim=1, spec="C7/4-M8-F8")
+    assert n_params(big.map_net) < 1.5 * n_params(deconv.map_net)
+
+
+# --- hybrid ------------------------------------------------------------------------
+
+
+def test_hybrid_also_mixes_the_side_channel_in():
+    """On an empty main channel the activation map has nothing to modulate, so the
+    activation architecture's output cannot depend on x_s; the hybrid's still does,
+    through its mix-in path."""
+    torch.manual_seed(0)
+    opts = dict(BLOCK_2D, hidden=16)
+    act, hyb = build_model("activation", **opts), build_model("hybrid", **opts)
+    assert hyb.head.fc[0].in_features == act.head.fc[0].in_features + 4
+    empty, side = torch.zeros(3, 1, 20, 20), side_batch(3, 4)
+    out_act, out_hyb = act(empty, side), hyb(empty, side)
+    torch.testing.assert_close(out_act, out_act[:1].expand(3, -1))
+    assert (out_hyb - out_hyb[:1]).abs().max() > 1e-4
+    torch.testing.assert_close(hyb.activation_map(side), torch.sigmoid(hyb.map_net(side)).view(3, 1, 20, 20))
+
+
+# --- compact-stack -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_compact_stack_stacks_k_constant_channels(k):
+    torch.manual_seed(0)
+    model = build_model("compact-stack", **BLOCK_2D, channels=k)
+    first = model.conv.blocks[0].conv
+    assert first.in_channels == 1 + k
+    seen = {}
+    first.register_forward_hook(lambda mod, args, out: seen.update(x=args[0]))
+    main, side = torch.rand(2, 1, 20, 20), side_batch(2, 4)
+    model(main, side)
+    x = seen["x"]
+    assert x.shape == (2, 1 + k, 20, 20)
+    torch.testing.assert_close(x[:, :1], main)
+    code = model.side_net(side)  # (2, k)
+    torch.testing.assert_close(x[:, 1:], code[:, :, None, None].expand(2, k, 20, 20))
+
+
+def test_compact_stack_memory_grows_with_k_not_with_d():
+    """Stacking's O((c + d) h w) becomes O((c + k) h w)."""
+    kw = dict(main_shape=(1, 20, 20), out_dim=2, spec="C3/8-M2-F16")
+    mem = lambda d, k: model_size(build_model("compact-stack", side_dim=d, channels=k, **kw)).activation_bytes_per_example  # noqa: E731
+    assert abs(mem(6, 2) - mem(2, 2)) < 100  # d changes only the tiny side net
+    assert mem(2, 6) - mem(2, 2) == pytest.approx(4 * 20 * 20 * 4, rel=0.02)  # 4 more saved h x w float maps
