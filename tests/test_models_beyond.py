@@ -1,5 +1,6 @@
 """Behaviour of the architectures beyond the paper (issue 6): the extensions its
-Section VI proposes (activation-deconv, hybrid, compact-stack). Shapes, gradients and batch independence are in test_models.py,
+Section VI proposes (activation-deconv, hybrid, compact-stack) and the modern peers
+(film, coordconv). Shapes, gradients and batch independence are in test_models.py,
 which runs over the whole registry."""
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ import torch
 
 from sidechannel.models import build_model
 from sidechannel.models.activation_deconv import deconv_plan
+from sidechannel.models.coordconv import coordinates
 from sidechannel.models.summary import model_size
 
 BLOCK_2D = dict(main_shape=(1, 20, 20), side_dim=4, out_dim=2, spec="C3/50-M2-C4/30-M2-F100-F100")
@@ -112,3 +114,80 @@ def test_compact_stack_memory_grows_with_k_not_with_d():
     mem = lambda d, k: model_size(build_model("compact-stack", side_dim=d, channels=k, **kw)).activation_bytes_per_example  # noqa: E731
     assert abs(mem(6, 2) - mem(2, 2)) < 100  # d changes only the tiny side net
     assert mem(2, 6) - mem(2, 2) == pytest.approx(4 * 20 * 20 * 4, rel=0.02)  # 4 more saved h x w float maps
+
+
+# --- film --------------------------------------------------------------------------
+
+
+def _plain_twin(film: torch.nn.Module) -> torch.nn.Module:
+    """The baseline CNN with the FiLM net's conv and FC weights."""
+    base = build_model("baseline", main_shape=film.main_shape, side_dim=film.side_dim, out_dim=film.out_dim, spec=film.spec)
+    missing, unexpected = base.load_state_dict(film.state_dict(), strict=False)
+    assert not missing and all(".generator." in k for k in unexpected)
+    return base
+
+
+@pytest.mark.parametrize("main_shape,spec", [((1, 20, 20), BLOCK_2D["spec"]), ((1, 12, 10, 9), "C3/6-M2-C(2,2,1)/5-F12")])
+def test_film_starts_as_the_plain_cnn(main_shape, spec):
+    torch.manual_seed(0)
+    film = build_model("film", main_shape=main_shape, side_dim=4, out_dim=2, spec=spec)
+    base = _plain_twin(film)
+    main, side = (torch.rand(6, *main_shape) < 0.3).float(), side_batch(6, 4)
+    # Near zero at initialization (gamma and beta of std ~0.003 here; a default-initialized
+    # generator misses by ~0.014 on outputs of size ~0.1).
+    torch.testing.assert_close(film(main, side), base(main, side), atol=2e-3, rtol=0)
+    for block in film.conv.blocks:
+        if hasattr(block, "generator"):
+            torch.nn.init.zeros_(block.generator[-1].weight)
+    # With the generators' last layers at zero, it is exactly the plain CNN.
+    torch.testing.assert_close(film(main, side), base(main, side), atol=1e-6, rtol=1e-6)
+
+
+def test_film_scales_and_shifts_each_channel():
+    torch.manual_seed(0)
+    film = build_model("film", **BLOCK_2D, hidden=0)
+    layer = film.conv.blocks[0]  # 1 -> 50 channels, generator linear: side -> 100
+    gamma, beta = torch.linspace(-0.5, 0.5, 50), torch.linspace(-1.0, 1.0, 50)
+    with torch.no_grad():
+        layer.generator[-1].weight.zero_()
+        layer.generator[-1].bias.copy_(torch.cat([gamma, beta]))
+    x, side = torch.rand(2, 1, 20, 20), side_batch(2, 4)
+    want = torch.relu((1 + gamma.view(1, 50, 1, 1)) * layer.conv(x) + beta.view(1, 50, 1, 1))
+    torch.testing.assert_close(layer(x, side), want)
+
+
+# --- coordconv ---------------------------------------------------------------------
+
+
+def test_coordinate_channels_on_the_col_arm_grid_by_hand():
+    c = coordinates((52, 52, 34))
+    assert c.shape == (3, 52, 52, 34)
+    torch.testing.assert_close(c[:, 0, 0, 0], torch.tensor([-1.0, -1.0, -1.0]))
+    torch.testing.assert_close(c[:, 51, 51, 33], torch.tensor([1.0, 1.0, 1.0]))
+    for i, j, k in [(10, 40, 7), (25, 3, 33), (51, 0, 17)]:
+        want = torch.tensor([-1 + 2 * i / 51, -1 + 2 * j / 51, -1 + 2 * k / 33])
+        torch.testing.assert_close(c[:, i, j, k], want)
+    # Channel a varies along axis a only.
+    for a in range(3):
+        others = tuple(ax for ax in range(3) if ax != a)
+        assert torch.equal(c[a], c[a].amax(dim=others, keepdim=True).expand_as(c[a]))
+    # Non-square 2D, and an axis of size 1.
+    c2 = coordinates((12, 10))
+    torch.testing.assert_close(c2[0, :, 0], torch.linspace(-1, 1, 12))
+    torch.testing.assert_close(c2[1, 0, :], torch.linspace(-1, 1, 10))
+    assert torch.equal(coordinates((1, 5))[0], torch.zeros(1, 5))
+
+
+def test_coordconv_feeds_coordinates_and_mixes_the_side_in():
+    torch.manual_seed(0)
+    model = build_model("coordconv", main_shape=(1, 52, 52, 34), side_dim=1, out_dim=1, spec="C3/4-M4-F8")
+    first = model.conv.blocks[0].conv
+    assert first.in_channels == 1 + 3
+    assert model.head.fc[0].in_features == 4 * 12 * 12 * 8 + 1
+    seen = {}
+    first.register_forward_hook(lambda mod, args, out: seen.update(x=args[0]))
+    main = torch.rand(2, 1, 52, 52, 34)
+    model(main, side_batch(2, 1))
+    torch.testing.assert_close(seen["x"][:, :1], main)
+    torch.testing.assert_close(seen["x"][:, 1:], coordinates((52, 52, 34)).expand(2, -1, -1, -1, -1))
+    assert "coords" not in model.state_dict()  # derived from the shape, not a weight
