@@ -73,15 +73,22 @@ def test_batches_are_epoch_permutations():
     assert not np.array_equal(batch_indices(7, 0, 100, 10), batch_indices(7, 10, 100, 10))
 
 
-def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
-    cfg = replace(BASE, steps=3000, checkpoint_every=100, eval_every=200)
-    run = tmp_path / "killed"
+def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> subprocess.Popen:
+    # Every run of this test is a fresh process, as a user's runs are: the comparison is
+    # then between runs that differ only in being interrupted.
     code = (
         "import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, %r); import toy_problem; "
         "from sidechannel.train import train, config_from_dict; "
-        "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], progress=False)" % str(TESTS)
+        "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], resume=sys.argv[3] == '1', progress=False)" % str(TESTS)
     )
-    proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run)])
+    return subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run), "1" if resume else "0"])
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
+    cfg = replace(BASE, steps=3000, checkpoint_every=100, eval_every=200)
+    run = tmp_path / "killed"
+    straight = _train_in_subprocess(cfg, tmp_path / "straight")
+    proc = _train_in_subprocess(cfg, run)
     deadline = time.time() + 120
     while not (run / "checkpoint.pt").exists():
         assert proc.poll() is None and time.time() < deadline, "training ended before its first checkpoint"
@@ -90,8 +97,8 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
     proc.wait()
     killed_at = load_checkpoint(run / "checkpoint.pt")["step"]
     assert 0 < killed_at < cfg.steps, "the kill must land mid-training"
-    train(cfg, run, resume=True, progress=False)
-    train(cfg, tmp_path / "straight", progress=False)
+    assert _train_in_subprocess(cfg, run, resume=True).wait() == 0
+    assert straight.wait() == 0
     assert_same_weights(run, tmp_path / "straight")
     steps = [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == list(range(200, 3001, 200))  # no duplicate or missing log lines
