@@ -15,11 +15,20 @@ $(BIN)/sidechannel: pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $@
 
+# The main job: every architecture on 2D Block under the quick budget, then the report
+# in runs/compare__2d-block-v1__quick__0/report.md. Running it again resumes or reuses it.
 demo: $(BIN)/sidechannel
-	$(BIN)/sidechannel models --problem 2d-block-v1
+	$(BIN)/sidechannel compare 2d-block --preset quick
 
 test: $(BIN)/sidechannel
 	$(BIN)/pytest -q
+
+# Speed and memory measurements (minutes; not part of the tests).
+bench: $(BIN)/sidechannel
+	$(BIN)/python benchmarks/generators.py
+	$(BIN)/python benchmarks/generators_ii.py
+	$(BIN)/python benchmarks/model_sizes.py
+	$(BIN)/python benchmarks/kernel_speed.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
