@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from sidechannel.errors import UserError
-from sidechannel.models import parse_arch
+from sidechannel.models import list_models, parse_arch
 from sidechannel.problems import Problem, get_problem
 from sidechannel.train import TrainConfig, train
 
@@ -60,7 +60,9 @@ PRESETS = {
 PAPER_ARCHS = ("baseline", "activation", "mixin", "stack", "kernel")
 
 
-def default_archs(problem: Problem, preset: Preset) -> list[str]:
+def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
+    """The paper's set for `problem` (activation at the preset's widths, stacking where the
+    paper stacked); with `everything`, followed by every other registered architecture."""
     archs = []
     for name in PAPER_ARCHS:
         if name == "activation":
@@ -69,6 +71,8 @@ def default_archs(problem: Problem, preset: Preset) -> list[str]:
             archs.append(f"stack:at={problem.paper_stack_at}")  # the paper's "*" rows
         else:
             archs.append(name)
+    if everything:
+        archs += [name for name in list_models() if name not in PAPER_ARCHS]
     return archs
 
 
@@ -109,7 +113,10 @@ def compare(
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     p = PRESETS[preset]
     problem = get_problem(problem_id)
-    archs = archs or default_archs(problem, p)
+    if not archs or archs == ["paper"]:
+        archs = default_archs(problem, p)
+    elif archs == ["all"]:
+        archs = default_archs(problem, p, everything=True)
     for arch in archs:
         parse_arch(arch)  # every name and option is checked before the first run starts
     out = Path(out)

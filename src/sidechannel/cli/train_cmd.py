@@ -54,7 +54,7 @@ app.command("train")(with_parameters(train_command, config_parameters(TrainConfi
 def compare(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block.")],
     preset: Annotated[str, typer.Option(help="Budget: quick (minutes on a CPU) or paper (long, for a GPU).")] = "quick",
-    arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=1000 (repeatable; default: the paper's set).")] = None,
+    arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=1000 (repeatable); 'paper' (default) is the paper's set, 'all' adds every other registered one.")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset}__{seed}. Running again resumes it.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of data, order and initialization.")] = 0,
     data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating.")] = None,
