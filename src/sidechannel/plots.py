@@ -54,14 +54,22 @@ def _error_label(run_dir: Path) -> tuple[str, bool]:
 
 def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     """Fig. 9: the smoothed test error of every run, against steps and against time."""
+    from sidechannel.compare import PAPER_ARCHS
+
     runs = run_dirs(folder)
+    meta = Path(folder) / "compare.json"
+    order = json.loads(meta.read_text()).get("archs", []) if meta.exists() else []
+    runs.sort(key=lambda r: order.index(_arch(r)) if _arch(r) in order else len(order))
     ylabel, percent = _error_label(runs[0])
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
-    for run in runs:
+    colors = plt.get_cmap("tab20").colors
+    for i, run in enumerate(runs):
         rows = read_metrics(run)
         err = np.array([r["smoothed_error"] for r in rows]) * (100 if percent else 1)
-        line = axes[0].plot([r["step"] for r in rows], err, label=_arch(run))[0]
-        axes[1].plot([r["time"] for r in rows], err, color=line.get_color())
+        # Solid: the paper's architectures; dashed: the ones beyond it.
+        style = dict(color=colors[(2 * i) % 20 + (2 * i) // 20], ls="-" if _arch(run).partition(":")[0] in PAPER_ARCHS else "--")
+        axes[0].plot([r["step"] for r in rows], err, label=_arch(run), **style)
+        axes[1].plot([r["time"] for r in rows], err, **style)
     axes[0].set_xlabel("training step")
     axes[1].set_xlabel("wall time (s)")
     axes[0].set_ylabel(ylabel.replace("rate", "rate (%)") if percent else ylabel)
