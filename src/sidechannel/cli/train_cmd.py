@@ -47,7 +47,7 @@ def train_command(
     typer.echo(f"run folder: {out}")
 
 
-app.command("train")(with_parameters(train_command, config_parameters(TrainConfig, rename={"problem_params": "problem-param"})))
+app.command("train")(with_parameters(train_command, config_parameters(TrainConfig, rename={"problem_params": "param"})))
 
 
 @app.command()
