@@ -60,6 +60,8 @@ def compare(
     data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating.")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Override the preset's step budget.")] = None,
     time_limit: Annotated[Optional[float], typer.Option(help="Override the preset's seconds per run.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="Override the preset's batch size.")] = None,
+    spec: Annotated[Optional[str], typer.Option(help="Network for every architecture instead of the problem's Table I one.")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: torch's choice).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
@@ -70,7 +72,7 @@ def compare(
 
     pid = get_problem(problem).id
     out = out or Path("runs") / f"compare__{pid}__{preset}__{seed}"
-    overrides = {k: v for k, v in {"steps": steps, "time_limit": time_limit}.items() if v is not None}
+    overrides = {k: v for k, v in {"steps": steps, "time_limit": time_limit, "batch_size": batch_size, "spec": spec}.items() if v is not None}
     run_compare(pid, out, preset=preset, archs=arch, seed=seed, data=data, overrides=overrides, device=device, progress=progress, threads=threads)
     typer.echo(f"report: {out / 'report.md'}")
 
