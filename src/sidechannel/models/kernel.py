@@ -18,7 +18,8 @@ to run its per-example convolutions (`impl`):
              that big already runs at the CPU's convolution rate one example at a time
              and the batched forms only add copies; on a GPU, `grouped`.
 
-All four compute the same function (values and gradients agree to float rounding).
+All four compute the same function (values and gradients agree to float rounding;
+on CUDA, `bmm`'s backward adds with atomics, so it is not bitwise reproducible there).
 benchmarks/kernel_speed.py measures them against mix-in.
 
 Kernel nets. Each of a layer's out_ch kernels (with its bias) comes from its own net
@@ -28,6 +29,13 @@ stacked weight tensors and evaluated as a few large matrix products; no weights 
 shared between them. A net's outputs are laid out (kernel offset..., in_ch), then the
 bias: the order the `bmm` patches use, so no kernel is ever transposed. hidden=0 makes
 the kernels linear in the side input.
+
+Hidden width (default 32). A kernel net's last layer costs O * H * (K*C + 1) per example
+against the convolution's O * K*C * L (L output positions): on 2D Block, whose second
+layer has L = 36, H = 32 takes a step of 100 from 0.66 (H = 0) to 1.08 GFLOP; on Col 2D
+V (L >= 324) it is noise. Trained on 2D Block for 3000 steps (50K examples, one seed),
+H = 0, 8, 32, 64 reached test errors of 9.9, 9.3, 10.1, 9.6% (mix-in: 14.8%), the same
+within one seed's noise, so 32 stays; H = 8 is as good there with 3.3x fewer parameters.
 
 Hypernetwork initialization: the last layer of each kernel net is drawn so that, at
 initialization, the generated kernels have the variance of He initialization,
@@ -57,9 +65,10 @@ _IMPLS = ("auto", "bmm", "grouped", "loop")
 
 # Forward FLOPs of one example's convolution above which `auto` loops on a CPU, from the
 # per-layer table of benchmarks/kernel_speed.py (2-core x86 CPU, batch 100): `bmm` wins
-# at 2D Block's layers (0.3 and 1.7 MFLOP), the loop at Col 2D V's (43, 320, 26 MFLOP)
-# and at 3D Block's (16, 41); in between the two are within a few tens of percent.
-AUTO_LOOP_FLOPS = 10e6
+# at 2D Block's layers (0.3 and 1.7 MFLOP) and at 3D Block's first (16), the loop at Col
+# 2D V's (43, 320, 26) and at 3D Block's second (41); near the threshold the
+# implementations are within a few tens of percent of each other.
+AUTO_LOOP_FLOPS = 20e6
 
 
 @functools.lru_cache(maxsize=64)
