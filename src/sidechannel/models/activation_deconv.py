@@ -1,7 +1,6 @@
-"""Deconvolutional activation map (the extension the paper proposes in Section VI): the
-activation map of Section III-B, built by transposed convolutions from a small code
-instead of by a fully connected net, "to gradually build larger and larger maps until
-the map has the same size as the main-channel input".
+"""Deconvolutional activation map (proposed in the paper's Section VI): the activation
+map of Section III-B built by transposed convolutions from a small code, "to gradually
+build larger and larger maps until the map has the same size as the main-channel input".
 
 A fully connected net maps the side channel to a code of `width` channels on a coarse
 grid; each of n transposed convolutions (kernel 4, stride 2, padding 1) doubles every

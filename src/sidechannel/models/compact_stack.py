@@ -1,8 +1,9 @@
-"""Compact stacking, the paper's proposed fix for stacking's memory (Section VI): "a more
-compact stacking layer could be learned from a fully connected network ... and stacked
-to augment the main-channel input". A small FC net maps the d side inputs to k numbers,
-tiled as k constant channels onto the main channel (Section III-D stacks all d), so the
-input grows by k instead of d channels: O((c + k) h w)."""
+"""Compact stacking (proposed in the paper's Section VI): a small FC net maps the d side
+inputs to k numbers, tiled as k constant channels onto the main channel, so the input
+grows by k channels instead of stacking's d (Section III-D).
+
+The paper: "a more compact stacking layer could be learned from a fully connected
+network ... and stacked to augment the main-channel input". Memory: O((c + k) h w)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,11 @@
-"""CoordConv (Liu et al., 2018, "An intriguing failing of convolutional neural networks
-and the CoordConv solution") plus mix-in, as a peer of the paper's architectures: one
-channel per spatial axis holding that axis's coordinate, normalized to [-1, 1], is
-stacked onto the main channel, so the convolutions can tell where they are; the side
-channel joins the flattened conv features as in mix-in (Section III-C). The side inputs
-of the paper's problems are positions in the grid, which the coordinate channels let the
-CNN relate to what it sees."""
+"""CoordConv (Liu et al., 2018) plus mix-in, as a peer of the paper's architectures: one
+coordinate channel per spatial axis, normalized to [-1, 1], stacked onto the main
+channel; the side channel joins the flattened conv features as in mix-in (Section III-C).
+
+From "An intriguing failing of convolutional neural networks and the CoordConv
+solution": the coordinates let the convolutions tell where they are. The side inputs of
+the paper's problems are positions in the grid, which the CNN can then relate to what it
+sees at those positions."""
 
 from __future__ import annotations
 

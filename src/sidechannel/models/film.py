@@ -1,7 +1,8 @@
-"""FiLM (Perez et al., 2018, "FiLM: Visual Reasoning with a General Conditioning Layer"),
-the usual modern way to condition a CNN on a vector, as a peer of the paper's
-architectures: after every convolution, a per-channel scale and shift predicted from the
-side channel,
+"""FiLM (Perez et al., 2018), the usual modern way to condition a CNN on a vector, as a
+peer of the paper's architectures: after every convolution, a per-channel scale and
+shift predicted from the side channel.
+
+From "FiLM: Visual Reasoning with a General Conditioning Layer", without its batch norm:
 
     y = ReLU((1 + gamma(x_s)) * conv(x) + beta(x_s)),    gamma, beta in R^{out_ch},
 
