@@ -65,9 +65,9 @@ _IMPLS = ("auto", "bmm", "grouped", "loop")
 
 # Forward FLOPs of one example's convolution above which `auto` loops on a CPU, from the
 # per-layer table of benchmarks/kernel_speed.py (2-core x86 CPU, batch 100): `bmm` wins
-# at 2D Block's layers (0.3 and 1.7 MFLOP) and at 3D Block's first (16), the loop at Col
-# 2D V's (43, 320, 26) and at 3D Block's second (41); near the threshold the
-# implementations are within a few tens of percent of each other.
+# at 2D Block's layers (0.3 and 1.7 MFLOP), the loop at Col 2D V's (43, 320, 26) and at
+# 3D Block's second (41); 3D Block's first (16) is about even, and near the threshold
+# the implementations are within a few tens of percent of each other.
 AUTO_LOOP_FLOPS = 20e6
 
 
