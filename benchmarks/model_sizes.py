@@ -52,7 +52,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(0)
     rows = []
-    print(f"{'problem':9} {'arch':11} {'params':>12} {'GFLOP/ex':>9} {'act MB/ex':>9} {'step s':>8}  (batch {args.batch})")
+    print(f"{'problem':9} {'arch':17} {'params':>12} {'GFLOP/ex':>9} {'act MB/ex':>9} {'step s':>8}  (batch {args.batch})")
     for problem, shape, d, spec, out_dim in CONFIGS:
         for arch in list_models():
             model = build_model(arch, main_shape=shape, side_dim=d, out_dim=out_dim, spec=spec)
@@ -61,7 +61,7 @@ def main() -> None:
             row = {"problem": problem, "arch": arch, **size.as_dict(), "train_step_s": step}
             rows.append(row)
             print(
-                f"{problem:9} {arch:11} {size.params:12,} {size.flops_per_example / 1e9:9.3f} "
+                f"{problem:9} {arch:17} {size.params:12,} {size.flops_per_example / 1e9:9.3f} "
                 f"{size.activation_bytes_per_example / 1e6:9.2f} {step:8.3f}",
                 flush=True,
             )
