@@ -12,6 +12,7 @@ from sidechannel.problems import col_arm, get_problem, list_problems
 from sidechannel.problems import geometry3d as g3
 from sidechannel.problems.col_arm import GRID, ORIGIN, STEPS, VOXEL, ColArm
 from sidechannel.robots import tx90l
+from file_checks import assert_two_worker_file_equals_one_worker
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -253,18 +254,7 @@ def test_dataset_file_round_trip(tmp_path, geom):
 
 
 def test_two_worker_file_after_use_in_this_process(tmp_path, geom):
-    # The writer forks its workers; kernels used here first must survive that (a numba
-    # OpenMP pool would not), and the file must not depend on the number of workers.
-    from sidechannel.data import open_dataset, write_dataset
-
-    p = ColArm()
-    p.generate(8, np.random.default_rng(0))
-    one = write_dataset(tmp_path / "one.h5", p, 48, seed=5, chunk=16, workers=1, progress=False)
-    two = write_dataset(tmp_path / "two.h5", p, 48, seed=5, chunk=16, workers=2, progress=False)
-    with open_dataset(one) as a, open_dataset(two) as b:
-        x, y = a.load(), b.load()
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+    assert_two_worker_file_equals_one_worker(ColArm(), tmp_path)
 
 
 def test_pictures(tmp_path, geom):

@@ -8,6 +8,7 @@ import pytest
 import shapely
 
 import sim_reference
+from file_checks import assert_two_worker_file_equals_one_worker
 from sidechannel.problems import get_problem, list_problems
 from sidechannel.problems.simulation import (
     BUDGET,
@@ -230,18 +231,7 @@ def test_dataset_file_round_trip(tmp_path):
 
 
 def test_two_worker_file_after_use_in_this_process(tmp_path):
-    # The writer forks its workers; kernels used here first must survive that (a numba
-    # OpenMP pool would not), and the file must not depend on the number of workers.
-    from sidechannel.data import open_dataset, write_dataset
-
-    p = Simulation()
-    p.generate(8, np.random.default_rng(0))
-    one = write_dataset(tmp_path / "one.h5", p, 48, seed=5, chunk=16, workers=1, progress=False)
-    two = write_dataset(tmp_path / "two.h5", p, 48, seed=5, chunk=16, workers=2, progress=False)
-    with open_dataset(one) as a, open_dataset(two) as b:
-        x, y = a.load(), b.load()
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+    assert_two_worker_file_equals_one_worker(Simulation(), tmp_path)
 
 
 def test_pictures(tmp_path):
