@@ -19,12 +19,14 @@ import torch
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel.errors import UserError
 from sidechannel.models import build_model
-from sidechannel.train import TrainConfig, batch_indices, error, load_checkpoint, train
+from sidechannel.data import batch_indices
+from sidechannel.tasks import CLASSIFICATION
+from sidechannel.train import TrainConfig, load_checkpoint, train
 
 TESTS = Path(__file__).parent
 BASE = TrainConfig(
     problem="toy-lookup-v1", arch="mixin", train_size=5000, test_size=400, batch_size=32,
-    steps=300, eval_every=25, eval_subset=200, smooth=4, checkpoint_every=100, device="cpu",
+    steps=300, eval_every=25, eval_subset=200, smooth=4, checkpoint_every=100, device="cpu", precision="fp32",
 )
 
 
@@ -48,7 +50,7 @@ def test_a_run_learns_and_reports(tmp_path):
     # The smoothed error is the moving average of the last `smooth` raw errors.
     assert rows[-1]["smoothed_error"] == pytest.approx(np.mean([r["test_error"] for r in rows[-4:]]))
     preds = np.load(tmp_path / "run" / "predictions.npz")
-    assert error("classification", preds["prediction"], preds["target"]) == pytest.approx(summary["test_error"])
+    assert CLASSIFICATION.error(preds["prediction"], preds["target"]) == pytest.approx(summary["test_error"])
     assert json.loads((tmp_path / "run" / "config.json").read_text())["spec"] == "C3/4-F16"
 
 
@@ -84,8 +86,13 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
     return subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run), "1" if resume else "0"])
 
 
-def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
-    cfg = replace(BASE, steps=3000, checkpoint_every=100, eval_every=200)
+@pytest.mark.parametrize(
+    "variant",
+    [{}, {"precision": "bf16"}, {"online": True, "augment": False, "schedule": "cosine", "warmup": 100, "weight_decay": 0.01}],
+    ids=["fp32", "bf16", "online-cosine-adamw"],
+)
+def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
+    cfg = replace(BASE, steps=1600, checkpoint_every=100, eval_every=200, **variant)
     run = tmp_path / "killed"
     straight = _train_in_subprocess(cfg, tmp_path / "straight")
     proc = _train_in_subprocess(cfg, run)
@@ -101,7 +108,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path):
     assert straight.wait() == 0
     assert_same_weights(run, tmp_path / "straight")
     steps = [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(200, 3001, 200))  # no duplicate or missing log lines
+    assert steps == list(range(200, 1601, 200))  # no duplicate or missing log lines
 
 
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):

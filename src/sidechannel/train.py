@@ -1,13 +1,17 @@
-"""Training and evaluation as in the paper (Sections III-F and V-A).
+"""Training and evaluation as in the paper (Sections III-F and V-A), and beyond it.
 
 Mini-batch Adam on a problem's examples; every `eval_every` steps the error on a random
 subset of a held-out test pool, smoothed by a moving average whose window is much
 shorter than the run; at the end the error on the whole test set and on an equal-size
-subset of the training set (the overfitting gap).
+subset of the training set (the overfitting gap). Beyond the paper, all off by default
+so that the reproduction is the paper's recipe: bf16 autocast where the hardware has it
+(`precision`, default `auto`), fresh examples every step (`online`), random symmetries
+of the problem (`augment`), a warm-up + cosine learning-rate schedule and AdamW.
 
-Everything random is a pure function of (seed, step): the data order of step t, the
-eval subset of step t, the model initialization. A run can therefore stop at any
-checkpoint and resume to exactly the weights of an uninterrupted run (on the CPU).
+Everything random is a pure function of (seed, step): the data order of step t (or its
+fresh examples), its augmentation, the eval subset of step t, the model initialization.
+A run can therefore stop at any checkpoint and resume to exactly the weights of an
+uninterrupted run (on the CPU).
 
 A run folder holds:
     config.json     the TrainConfig
@@ -34,8 +38,24 @@ import torch
 import torch.distributed as dist
 
 from sidechannel import __version__
+from sidechannel.data import (
+    STREAM_AUGMENT,
+    STREAM_EVAL,
+    STREAM_TEST_SET,
+    STREAM_TRAIN_SET,
+    EpochBatches,
+    Examples,
+    OnlineBatches,
+    open_dataset,
+    seeded,
+)
 from sidechannel.errors import UserError
+from sidechannel.models import arch_family, build_model
+from sidechannel.precision import MEMORY_FORMATS, PRECISIONS, autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
 from sidechannel.problems import Batch, Problem, get_problem
+from sidechannel.tasks import Task, get_task
+
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -53,7 +73,7 @@ class TrainConfig:
     test_data: str | None = None
     """Test dataset file; default: the last `test_size` rows of `data`, or generated."""
     train_size: int = 100_000
-    """Examples in the training set when generating."""
+    """Examples in the training set when generating (unused with `online`)."""
     test_size: int = 5_000
     """Examples in the held-out test pool."""
     problem_params: dict[str, Any] = field(default_factory=dict)
@@ -61,7 +81,7 @@ class TrainConfig:
     batch_size: int = 100
     """Mini-batch size (the paper: 5 to 200)."""
     lr: float = 1e-3
-    """Adam learning rate."""
+    """Adam learning rate (the peak rate under a schedule)."""
     steps: int = 2_000
     """Budget in optimizer steps."""
     epochs: float | None = None
@@ -80,137 +100,134 @@ class TrainConfig:
     """Seeds data generation, data order, evaluation subsets and initialization."""
     device: str = "auto"
     """`auto` (CUDA, then MPS, then CPU), or a torch device such as `cpu`, `cuda:1`."""
+    precision: str = "auto"
+    """`auto` (bf16 where the device computes it natively, else fp32), `fp32`, `bf16`, or `fp16` (CUDA only)."""
+    memory_format: str = "auto"
+    """Layout of the conv stages: `auto` (the measured faster one), `channels_last` or `contiguous`."""
+    online: bool = False
+    """Draw fresh training examples from the generator every step instead of a fixed training set."""
+    augment: bool = False
+    """Apply a random symmetry of the problem (rotation, mirror) to each training example."""
+    schedule: str = "constant"
+    """Learning-rate schedule: `constant` (the paper's) or `cosine` (decay to 0 over the step budget)."""
+    warmup: int = 0
+    """Steps of linear learning-rate warm-up from 0 (any schedule)."""
+    weight_decay: float = 0.0
+    """Decoupled weight decay (AdamW); 0 keeps the paper's Adam."""
     error_levels: tuple[float, ...] = ()
-    """Error levels for time-to-reach; default: the problem's (see `default_levels`)."""
+    """Error levels for time-to-reach; default: the problem's task's (see `Task.default_levels`)."""
     tensorboard: bool = False
     """Also log the metrics for TensorBoard (needs the tensorboard package)."""
 
-    def total_steps(self, train_len: int) -> int:
-        if self.epochs is not None:
-            return max(1, math.ceil(self.epochs * train_len / self.batch_size))
+    def total_steps(self, epoch_size: int | None) -> int:
+        if self.epochs is not None and epoch_size is not None:
+            return max(1, math.ceil(self.epochs * epoch_size / self.batch_size))
         return self.steps
+
+    def validate(self) -> None:
+        """Check every value on its own (before any work): one UserError naming the first bad one."""
+        positive_ints = ("train_size", "test_size", "batch_size", "steps", "eval_every", "eval_subset", "smooth", "checkpoint_every")
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise UserError(f"{name} must be a whole number >= 1, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise UserError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if not isinstance(self.warmup, int) or isinstance(self.warmup, bool) or self.warmup < 0:
+            raise UserError(f"warmup must be a whole number of steps >= 0, got {self.warmup!r}")
+        for name, value, low in (("lr", self.lr, 0.0), ("epochs", self.epochs, 0.0), ("time_limit", self.time_limit, 0.0)):
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > low):
+                raise UserError(f"{name} must be a finite number > 0, got {value!r}")
+        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise UserError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
+        if any(not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) for v in self.error_levels):
+            raise UserError(f"error_levels must be finite numbers >= 0, got {list(self.error_levels)}")
+        for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES)):
+            if getattr(self, name) not in allowed:
+                raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.online and (self.data is not None or self.test_data is not None):
+            raise UserError("online draws fresh examples from the problem's generator; it cannot be combined with a dataset file (--data/--test-data)")
+        if self.online and self.epochs is not None:
+            raise UserError("epochs counts passes over a fixed training set; an online run has none: give steps instead")
+        if self.test_data is not None and self.data is None:
+            raise UserError("test_data given without data; give both files or neither")
 
 
 def pick_device(name: str) -> torch.device:
-    if name != "auto":
-        try:
-            return torch.device(name)
-        except RuntimeError as err:
-            raise UserError(f"unknown device {name!r}: {err}") from None
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-        return torch.device("mps")
-    return torch.device("cpu")
-
-
-def default_levels(problem: Problem) -> tuple[float, ...]:
-    """Error levels for time-to-reach: error rates, or fractions of the target range."""
-    if problem.task == "classification":
-        return (0.3, 0.2, 0.1, 0.05)
-    lo, hi = problem.target_range
-    return tuple((hi - lo) * f for f in (0.2, 0.1, 0.05))
-
-
-# --------------------------------------------------------------------------- data
-
-
-class Examples:
-    """A set of examples readable by index: an in-memory Batch or a dataset file."""
-
-    def __init__(self, source: Any, rows: np.ndarray | None = None):
-        self.source = source
-        self.rows = np.arange(len(source)) if rows is None else rows
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def get(self, idx: np.ndarray) -> Batch:
-        rows = self.rows[idx]
-        if isinstance(self.source, Batch):
-            return Batch(self.source.main[rows], self.source.side[rows], self.source.target[rows])
-        order = np.argsort(rows)  # h5py reads increasing indices
-        batch = self.source.read_indices(rows[order])
-        back = np.argsort(order)
-        return Batch(batch.main[back], batch.side[back], batch.target[back])
-
-
-def _rng(seed: int, *key: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, *key]))
-
-
-def load_examples(cfg: TrainConfig, problem: Problem) -> tuple[Examples, Examples]:
-    """The training set and the test pool named by the config."""
-    if cfg.data is None:
-        if cfg.test_data is not None:
-            raise UserError("test_data given without data; give both files or neither")
-        # Separate streams so the test pool does not depend on the train size.
-        train = problem.generate(cfg.train_size, _rng(cfg.seed, 1))
-        test = problem.generate(cfg.test_size, _rng(cfg.seed, 2))
-        return Examples(train), Examples(test)
-    from sidechannel.data import open_dataset
-
-    train_file = open_dataset(cfg.data, problem.id)
-    if cfg.test_data is not None:
-        return Examples(train_file), Examples(open_dataset(cfg.test_data, problem.id))
-    n = len(train_file)
-    if n <= cfg.test_size:
-        raise UserError(f"{cfg.data} holds {n} examples, not more than test_size={cfg.test_size}")
-    return Examples(train_file, np.arange(n - cfg.test_size)), Examples(train_file, np.arange(n - cfg.test_size, n))
+    """The torch device of `name` (`auto`: CUDA, then MPS, then CPU); one that is not there is a UserError."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise UserError(f"unknown device {name!r}: {err}") from None
+    there = {
+        "cpu": True,
+        "cuda": torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count(),
+        "mps": getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available(),
+    }.get(device.type, False)
+    if not there:
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        raise UserError(f"device {name!r} is not available here (CUDA devices: {count}); use auto or cpu")
+    return device
 
 
 class Normalizer:
     """Problem units <-> network units: occupancy as 0/1 floats, side channel to
-    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range."""
+    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range.
 
-    def __init__(self, problem: Problem, device: torch.device):
+    On CUDA the host arrays go through pinned memory with non-blocking copies, so the
+    copy of step t+1 overlaps the compute of step t."""
+
+    def __init__(self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format):
         low, high = (np.asarray(v, dtype=np.float32) for v in problem.side_range())
         self.side_low = torch.as_tensor(low, device=device)
         self.side_scale = torch.as_tensor(2.0 / np.maximum(high - low, 1e-12), device=device)
-        self.regression = problem.task == "regression"
+        self.regression = not get_task(problem.task).classification
         self.t_low, t_high = problem.target_range
         self.t_scale = t_high - self.t_low
         self.device = device
+        self.layout = layout
+        self._pin = device.type == "cuda"
+
+    def _move(self, array: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if self._pin:
+            return t.pin_memory().to(self.device, non_blocking=True)
+        return t.to(self.device)
 
     def inputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        main = torch.as_tensor(batch.main, device=self.device).unsqueeze(1).float()  # (B, 1, *grid)
-        side = torch.as_tensor(batch.side, device=self.device)
+        main = self._move(batch.main).unsqueeze(1).float()  # (B, 1, *grid)
+        if self.layout is not torch.contiguous_format:
+            main = main.contiguous(memory_format=self.layout)
+        side = self._move(batch.side)
         return main, (side - self.side_low) * self.side_scale - 1
 
     def target(self, batch: Batch) -> torch.Tensor:
-        t = torch.as_tensor(batch.target, device=self.device)
+        t = self._move(batch.target)
         return ((t.float() - self.t_low) / self.t_scale).unsqueeze(1) if self.regression else t.long()
 
     def prediction(self, out: torch.Tensor) -> torch.Tensor:
         """Network output -> prediction in problem units (class index or value)."""
+        out = out.float()
         return out[:, 0] * self.t_scale + self.t_low if self.regression else out.argmax(1)
 
 
-def loss_fn(task: str):
-    """The paper's losses: softmax cross-entropy, or mean squared error."""
-    return torch.nn.CrossEntropyLoss() if task == "classification" else torch.nn.MSELoss()
-
-
-def error(task: str, pred: np.ndarray, target: np.ndarray) -> float:
-    """Error rate (classification) or RMSE in problem units (regression)."""
-    if task == "classification":
-        return float(np.mean(pred != target))
-    return float(np.sqrt(np.mean((pred.astype(np.float64) - target) ** 2)))
-
-
-@torch.no_grad()
-def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, batch_size: int = 500) -> np.ndarray:
+def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int = 500) -> np.ndarray:
+    """Predictions in problem units for examples[idx], in inference mode under `precision`."""
+    was_training = model.training
     model.eval()
     preds = []
-    for start in range(0, len(idx), batch_size):
-        main, side = norm.inputs(examples.get(idx[start : start + batch_size]))
-        preds.append(norm.prediction(model(main, side)).cpu().numpy())
-    model.train()
+    with torch.inference_mode(), autocast(precision, norm.device):
+        for start in range(0, len(idx), batch_size):
+            main, side = norm.inputs(examples.get(idx[start : start + batch_size]))
+            preds.append(norm.prediction(model(main, side)).cpu().numpy())
+    model.train(was_training)
     return np.concatenate(preds) if preds else np.zeros(0)
-
-
-def evaluate(model, examples: Examples, idx: np.ndarray, norm: Normalizer, task: str) -> float:
-    return error(task, predict(model, examples, idx, norm), examples.get(idx).target)
 
 
 # --------------------------------------------------------------------------- files
@@ -278,13 +295,172 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def batch_indices(seed: int, step: int, n: int, batch_size: int) -> np.ndarray:
-    """Indices of step `step`'s mini-batch: epoch-wise permutations, a pure function of
-    (seed, step), so a resumed run sees the same batches."""
-    per_epoch = max(1, n // batch_size)
-    epoch, pos = divmod(step, per_epoch)
-    perm = _rng(seed, 3, epoch).permutation(n)
-    return perm[pos * batch_size : (pos + 1) * batch_size]
+def lr_at(cfg: TrainConfig, step: int, total: int) -> float:
+    """The learning rate of step `step`: linear warm-up, then constant or cosine to 0."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    if cfg.schedule == "constant":
+        return cfg.lr
+    progress = (step - cfg.warmup) / max(1, total - cfg.warmup)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+@dataclass
+class RunState:
+    """What a checkpoint carries besides the weights: the step, the evaluation history
+    and the clocks (wall time of the run, time spent in training steps)."""
+
+    step: int = 0
+    history: list[dict] = field(default_factory=list)
+    elapsed: float = 0.0
+    train_seconds: float = 0.0
+
+    def save(self, path: Path, cfg: TrainConfig, model, opt, scaler) -> None:
+        extra = {"history": self.history, "clock": {"elapsed": self.elapsed, "train_seconds": self.train_seconds}}
+        if scaler.is_enabled():
+            extra["scaler"] = scaler.state_dict()
+        save_checkpoint(path, cfg, self.step, model, opt, extra)
+
+    @classmethod
+    def load(cls, ckpt: dict, model, opt, scaler) -> RunState:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optim"])
+        extra = ckpt["extra"]
+        if "scaler" in extra:
+            scaler.load_state_dict(extra["scaler"])
+        return cls(ckpt["step"], extra["history"], extra["clock"]["elapsed"], extra["clock"]["train_seconds"])
+
+
+class Run:
+    """Everything one training run holds, prepared and checked before any file is written."""
+
+    def __init__(self, cfg: TrainConfig, out: Path, *, resume: bool):
+        cfg.validate()
+        self.rank, self.world = _dist_info()
+        problem = get_problem(cfg.problem, **cfg.problem_params)
+        self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
+        self.problem, self.task, self.out = problem, get_task(problem.task), out
+        if cfg.batch_size % self.world:
+            raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")
+        if cfg.augment and not problem.symmetries:
+            raise UserError(f"{problem.id} declares no symmetry (its label is not invariant under any rotation or mirror); drop --augment")
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out} exists and is not a folder; give a run folder")
+        self.device = pick_device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        self.layout = memory_format(cfg.memory_format, len(problem.grid_shape), self.precision)
+        self.ckpt_path = out / "checkpoint.pt"
+        ckpt = self._checkpoint(resume)
+
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
+        to_memory_format(self.model.to(self.device), self.layout)
+        opt_class = torch.optim.AdamW if cfg.weight_decay > 0 else torch.optim.Adam
+        self.opt = opt_class(self.model.parameters(), lr=cfg.lr, **({"weight_decay": cfg.weight_decay} if cfg.weight_decay > 0 else {}))
+        self.scaler = grad_scaler(self.precision, self.device)
+        self.state = RunState.load(ckpt, self.model, self.opt, self.scaler) if ckpt is not None else RunState()
+        self.net = self.model
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+
+        self.train_source, self.test_set = self._data()
+        self.norm = Normalizer(problem, self.device, self.layout)
+        self.criterion = self.task.loss()
+        self.total = cfg.total_steps(self.train_source.epoch_size)
+        self.levels = cfg.error_levels or self.task.default_levels(problem.target_range)
+        self.params = sum(p.numel() for p in self.model.parameters())
+        self.label = f"{problem.id} {cfg.arch} [{self.precision}]"
+
+    def _checkpoint(self, resume: bool) -> dict | None:
+        if not resume:
+            if self.rank == 0 and self.ckpt_path.exists():
+                raise UserError(f"{self.out} already holds a run; pass --resume to continue it or choose another folder")
+            return None
+        ckpt = load_checkpoint(self.ckpt_path)
+        saved, cfg = asdict(config_from_dict(ckpt["config"])), asdict(self.cfg)
+        if saved != cfg:
+            diff = [k for k in cfg if cfg[k] != saved[k]]
+            raise UserError(f"cannot resume {self.out}: its checkpoint is of another config (differs in {', '.join(diff)})")
+        return ckpt
+
+    def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples]:
+        """The training batches and the test pool named by the config."""
+        cfg, problem = self.cfg, self.problem
+        if cfg.data is None:
+            # Separate streams so the test pool does not depend on the train size.
+            test = Examples(problem.generate(cfg.test_size, seeded(cfg.seed, STREAM_TEST_SET)))
+            if cfg.online:
+                return OnlineBatches(problem, cfg.seed, cfg.batch_size), test
+            return EpochBatches(Examples(problem.generate(cfg.train_size, seeded(cfg.seed, STREAM_TRAIN_SET))), cfg.seed, cfg.batch_size), test
+        train_file = open_dataset(cfg.data, problem.id)
+        if cfg.test_data is not None:
+            return EpochBatches(Examples(train_file), cfg.seed, cfg.batch_size), Examples(open_dataset(cfg.test_data, problem.id))
+        n = len(train_file)
+        if n <= cfg.test_size:
+            raise UserError(f"{cfg.data} holds {n} examples, not more than test_size={cfg.test_size}")
+        cut = n - cfg.test_size
+        return EpochBatches(Examples(train_file, np.arange(cut)), cfg.seed, cfg.batch_size), Examples(train_file, np.arange(cut, n))
+
+    def train_step(self, step: int) -> torch.Tensor:
+        """One optimizer step on step `step`'s mini-batch (this rank's share); the loss, detached."""
+        batch = self.train_source.batch(step)
+        if self.cfg.augment:
+            batch = self.problem.augment(batch, seeded(self.cfg.seed, STREAM_AUGMENT, step))
+        rows = slice(self.rank, None, self.world)
+        batch = Batch(batch.main[rows], batch.side[rows], batch.target[rows])
+        for group in self.opt.param_groups:
+            group["lr"] = lr_at(self.cfg, step, self.total)
+        main, side = self.norm.inputs(batch)
+        with autocast(self.precision, self.device):
+            out = self.net(main, side)
+        loss = self.criterion(out.float(), self.norm.target(batch))  # the loss in fp32
+        if self.device.type == "cpu" and not torch.isfinite(loss):  # free on a CPU; a GPU checks at evaluations
+            self.diverged(loss.item(), step)
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        return loss.detach()
+
+    def diverged(self, value: float, step: int):
+        last = f"its last good checkpoint (step {_ckpt_step(self.ckpt_path)}) is kept in {self.ckpt_path}" if self.ckpt_path.exists() else "no checkpoint was written yet"
+        raise TrainingDiverged(f"loss became {value} at step {step} of {self.cfg.arch} on {self.problem.id}; {last}. Try a smaller --lr.")
+
+    def predict(self, examples: Examples, idx: np.ndarray) -> np.ndarray:
+        return predict(self.model, examples, idx, self.norm, self.precision)
+
+    def evaluate(self, state: RunState, loss: float) -> dict:
+        """The error on this step's random test subset, and the metrics row of the log."""
+        cfg = self.cfg
+        sub = seeded(cfg.seed, STREAM_EVAL, state.step).choice(len(self.test_set), min(cfg.eval_subset, len(self.test_set)), replace=False)
+        err = self.task.error(self.predict(self.test_set, sub), self.test_set.get(sub).target)
+        recent = [h["test_error"] for h in state.history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
+        return {
+            "step": state.step,
+            "examples": state.step * cfg.batch_size,
+            "time": state.elapsed,
+            "loss": loss,
+            "test_error": err,
+            "smoothed_error": float(np.mean(recent)),
+        }
+
+
+class _LossMeter:
+    """Sums the step losses on the device, so a step never waits for the GPU; read at evaluations."""
+
+    def __init__(self, device: torch.device):
+        self.total, self.count = torch.zeros((), device=device), 0
+
+    def add(self, loss: torch.Tensor) -> None:
+        self.total += loss
+        self.count += 1
+
+    def mean(self) -> float:
+        value = self.total.item() / max(self.count, 1)
+        self.total.zero_()
+        self.count = 0
+        return value
 
 
 def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True) -> dict:
@@ -305,120 +481,84 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
 
 
 def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict:
-    from sidechannel.models import build_model
-
-    rank, world = _dist_info()
-    problem = get_problem(cfg.problem, **cfg.problem_params)
-    cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
-    if cfg.batch_size % world:
-        raise UserError(f"batch_size={cfg.batch_size} does not split over {world} processes")
-    device = pick_device(cfg.device)
-    ckpt_path = out / "checkpoint.pt"
-    state = None
-    if resume:
-        state = load_checkpoint(ckpt_path)
-        saved = config_from_dict(state["config"])
-        if asdict(saved) != asdict(cfg):
-            diff = [k for k in asdict(cfg) if asdict(cfg)[k] != asdict(saved)[k]]
-            raise UserError(f"cannot resume {out}: its checkpoint is of another config (differs in {', '.join(diff)})")
-    elif rank == 0 and ckpt_path.exists():
-        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another folder")
-
-    torch.manual_seed(cfg.seed)
-    model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
-    model.to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step, history, clock = 0, [], {"elapsed": 0.0, "train_seconds": 0.0}
-    if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optim"])
-        step, history, clock = state["step"], state["extra"]["history"], state["extra"]["clock"]
-    net = model
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-
-    train_set, test_set = load_examples(cfg, problem)
-    norm = Normalizer(problem, device)
-    criterion = loss_fn(problem.task)
-    total = cfg.total_steps(len(train_set))
-    levels = cfg.error_levels or default_levels(problem)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-        _truncate_log(out / "metrics.jsonl", step)
-    params = sum(p.numel() for p in model.parameters())
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    peak_rss = _rss_mb()
-    board = _tensorboard(out) if cfg.tensorboard and rank == 0 else None
-    bar = _Progress(total, step, enabled=progress and rank == 0, label=f"{problem.id} {cfg.arch}")
-    losses: list[float] = []
-    t_start = time.perf_counter() - clock["elapsed"]
-    status = "done"
-    stop = _StopFlag()
+    run = Run(cfg, out, resume=resume)
+    cfg, state, writer = run.cfg, run.state, run.rank == 0
+    log = _Log(run, enabled=writer, progress=progress)
+    losses, stop, status = _LossMeter(run.device), _StopFlag(), "done"
+    t_start = time.perf_counter() - state.elapsed
     try:
-        while step < total:
-            if stop.requested:
-                bar.close()
-                clock["elapsed"] = time.perf_counter() - t_start
-                if rank == 0:
-                    save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
-                raise UserError(f"interrupted at step {step}; checkpoint saved, continue with: sidechannel train ... --out {out} --resume")
-            if _out_of_time(cfg, t_start, world):
-                status = "time limit"
+        while state.step < run.total:
+            if stop.requested or _out_of_time(cfg, t_start, run.world):
+                status = "interrupted" if stop.requested else "time limit"
                 break
             t_step = time.perf_counter()
-            idx = batch_indices(cfg.seed, step, len(train_set), cfg.batch_size)[rank::world]
-            batch = train_set.get(idx)
-            main, side = norm.inputs(batch)
-            loss = criterion(net(main, side), norm.target(batch))
-            if not torch.isfinite(loss):
-                bar.close()
-                last = f"its last good checkpoint (step {_ckpt_step(ckpt_path)}) is kept in {ckpt_path}" if ckpt_path.exists() else "no checkpoint was written yet"
-                raise TrainingDiverged(f"loss became {loss.item()} at step {step} of {cfg.arch} on {problem.id}; {last}. Try a smaller --lr.")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            losses.append(loss.item())
-            clock["train_seconds"] += time.perf_counter() - t_step
-            if rank == 0 and (step % cfg.eval_every == 0 or step == total):
-                sub = _rng(cfg.seed, 4, step).choice(len(test_set), min(cfg.eval_subset, len(test_set)), replace=False)
-                err = evaluate(model, test_set, sub, norm, problem.task)
-                recent = [h["test_error"] for h in history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
-                peak_rss = max(peak_rss, _rss_mb())
-                row = {
-                    "step": step,
-                    "examples": step * cfg.batch_size,
-                    "time": time.perf_counter() - t_start,
-                    "loss": float(np.mean(losses)),
-                    "test_error": err,
-                    "smoothed_error": float(np.mean(recent)),
-                }
-                losses = []
-                history.append(row)
-                with open(out / "metrics.jsonl", "a") as f:
-                    f.write(json.dumps(row) + "\n")
-                if board is not None:
-                    for key in ("loss", "test_error", "smoothed_error"):
-                        board.add_scalar(key, row[key], step)
-                bar.update(step, row)
-            else:
-                bar.update(step)
-            if rank == 0 and step % cfg.checkpoint_every == 0:
-                clock["elapsed"] = time.perf_counter() - t_start
-                save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
-        bar.close()
+            losses.add(run.train_step(state.step))
+            state.step += 1
+            state.train_seconds += time.perf_counter() - t_step
+            state.elapsed = time.perf_counter() - t_start
+            if writer and (state.step % cfg.eval_every == 0 or state.step == run.total):
+                log.evaluation(state, losses.mean())
+            log.progress(state.step)
+            if writer and state.step % cfg.checkpoint_every == 0:
+                log.checkpoint(state)
     finally:
         stop.restore()
-    if board is not None:
-        board.close()
-    if rank != 0:
-        return {}
-    clock["elapsed"] = time.perf_counter() - t_start
-    save_checkpoint(ckpt_path, cfg, step, model, opt, {"history": history, "clock": clock})
-    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else max(peak_rss, _rss_mb())
-    return _finish(cfg, out, model, problem, train_set, test_set, norm, history, step, clock, params, levels, device, peak, status)
+        log.close()
+        run.train_source.close()
+    state.elapsed = time.perf_counter() - t_start
+    if writer:
+        log.checkpoint(state)
+    if status == "interrupted":
+        raise UserError(f"interrupted at step {state.step}; checkpoint saved, continue with: sidechannel train ... --out {out} --resume")
+    return _finish(run, state, status, log.peak_memory()) if writer else {}
+
+
+class _Log:
+    """Where a run writes as it goes (rank 0): the folder, metrics.jsonl, TensorBoard,
+    the progress bar and checkpoints. Creating it creates the run folder."""
+
+    def __init__(self, run: Run, *, enabled: bool, progress: bool):
+        self.run, self.enabled = run, enabled
+        if enabled:
+            run.out.mkdir(parents=True, exist_ok=True)
+            (run.out / "config.json").write_text(json.dumps(asdict(run.cfg), indent=2) + "\n")
+            _truncate_log(run.out / "metrics.jsonl", run.state.step)
+        if run.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(run.device)
+        self.peak_rss = _rss_mb()
+        self.board = _tensorboard(run.out) if run.cfg.tensorboard and enabled else None
+        self.bar = _Progress(run.total, run.state.step, enabled=progress and enabled, label=run.label)
+
+    def evaluation(self, state: RunState, loss: float) -> None:
+        if not math.isfinite(loss):  # a GPU run's NaN shows here, before it reaches a checkpoint
+            self.bar.close()
+            self.run.diverged(loss, state.step)
+        row = self.run.evaluate(state, loss)
+        self.peak_rss = max(self.peak_rss, _rss_mb())
+        state.history.append(row)
+        with open(self.run.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.board is not None:
+            for key in ("loss", "test_error", "smoothed_error"):
+                self.board.add_scalar(key, row[key], state.step)
+        self.bar.update(state.step, row)
+
+    def progress(self, step: int) -> None:
+        self.bar.update(step)
+
+    def checkpoint(self, state: RunState) -> None:
+        state.save(self.run.ckpt_path, self.run.cfg, self.run.model, self.run.opt, self.run.scaler)
+
+    def peak_memory(self) -> float:
+        if self.run.device.type == "cuda":
+            return torch.cuda.max_memory_allocated(self.run.device) / 2**20
+        return max(self.peak_rss, _rss_mb())
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.board is not None:
+            self.board.close()
+            self.board = None
 
 
 def _out_of_time(cfg: TrainConfig, t_start: float, world: int) -> bool:
@@ -431,16 +571,17 @@ def _out_of_time(cfg: TrainConfig, t_start: float, world: int) -> bool:
     return bool(flag.item())
 
 
-def _finish(cfg, out, model, problem, train_set, test_set, norm, history, step, clock, params, levels, device, peak, status) -> dict:
-    all_test = np.arange(len(test_set))
-    pred = predict(model, test_set, all_test, norm)
-    truth = test_set.get(all_test).target
-    sub = _rng(cfg.seed, 5).choice(len(train_set), min(len(test_set), len(train_set)), replace=False)
-    train_err = evaluate(model, train_set, sub, norm, problem.task)
+def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> dict:
+    """Final errors on the whole test set and a training subset, predictions.npz and summary.json."""
+    cfg, problem, task, out = run.cfg, run.problem, run.task, run.out
+    all_test = np.arange(len(run.test_set))
+    pred, truth = run.predict(run.test_set, all_test), run.test_set.get(all_test).target
+    train_part = Examples(run.train_source.sample(len(run.test_set), state.step))
+    train_err = task.error(run.predict(train_part, np.arange(len(train_part))), train_part.get(np.arange(len(train_part))).target)
     np.savez_compressed(out / "predictions.npz", prediction=pred, target=truth)
     reach = {}
-    for level in levels:
-        hit = next((h for h in history if h["smoothed_error"] <= level), None)
+    for level in run.levels:
+        hit = next((h for h in state.history if h["smoothed_error"] <= level), None)
         reach[f"{level:g}"] = None if hit is None else hit["time"]
     summary = {
         "problem": problem.id,
@@ -448,21 +589,25 @@ def _finish(cfg, out, model, problem, train_set, test_set, norm, history, step, 
         "task": problem.task,
         "target_range": list(problem.target_range),
         "status": status,
-        "steps": step,
-        "examples_seen": step * cfg.batch_size,
-        "smoothed_test_error": history[-1]["smoothed_error"] if history else None,
-        "test_error": error(problem.task, pred, truth),
+        "steps": state.step,
+        "examples_seen": state.step * cfg.batch_size,
+        "smoothed_test_error": state.history[-1]["smoothed_error"] if state.history else None,
+        "test_error": task.error(pred, truth),
         "train_error": train_err,
-        "params": params,
-        "seconds": clock["elapsed"],
-        "train_seconds": clock["train_seconds"],
-        "seconds_per_step": clock["train_seconds"] / max(step, 1),
-        "examples_per_second": step * cfg.batch_size / max(clock["train_seconds"], 1e-9),
+        "params": run.params,
+        "seconds": state.elapsed,
+        "train_seconds": state.train_seconds,
+        "seconds_per_step": state.train_seconds / max(state.step, 1),
+        "examples_per_second": state.step * cfg.batch_size / max(state.train_seconds, 1e-9),
         "time_to_error": reach,
-        "peak_memory_mb": peak,
-        "memory_kind": "cuda max allocated" if device.type == "cuda" else "process RSS",
-        "device": str(device),
-        "paper_error": problem.paper_errors.get(cfg.arch.partition(":")[0]),
+        "peak_memory_mb": peak_memory_mb,
+        "memory_kind": "cuda max allocated" if run.device.type == "cuda" else "process RSS",
+        "device": str(run.device),
+        "precision": run.precision,
+        "memory_format": "channels_last" if run.layout is not torch.contiguous_format else "contiguous",
+        "threads": torch.get_num_threads(),
+        "recipe": {k: getattr(cfg, k) for k in ("online", "augment", "schedule", "warmup", "weight_decay")},
+        "paper_error": problem.paper_errors.get(arch_family(cfg.arch)),
         "version": __version__,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -471,8 +616,6 @@ def _finish(cfg, out, model, problem, train_set, test_set, norm, history, step, 
 
 def load_run(run_dir: str | Path, device: str = "cpu"):
     """Rebuild a finished or checkpointed run: (model in eval mode, problem, config, normalizer)."""
-    from sidechannel.models import build_model
-
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
     cfg = config_from_dict(state["config"])
     problem = get_problem(cfg.problem, **cfg.problem_params)

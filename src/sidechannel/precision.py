@@ -1,0 +1,103 @@
+"""Numeric precision of training and inference: fp32, or bf16/fp16 autocast.
+
+Weights and optimizer state stay fp32; under autocast the convolutions and matrix
+products run in the low precision and the loss is computed in fp32 by the caller.
+`auto` means bf16 where the device runs it natively (CUDA with bf16 support; a CPU with
+AMX-BF16 or AVX512-BF16, read from the CPU's flags at run time), fp32 elsewhere. On
+this project's reference CPU (2-core Xeon with AMX) bf16 steps are 2-3.5x faster than
+fp32 (benchmarks/train_speed.py).
+
+Memory format: channels-last (2D) or channels-last-3d through the conv/pool stages.
+Measured on the reference CPU (benchmarks/train_speed.py): channels-last speeds every 2D
+network up in fp32 and in bf16 (100x100 networks 1.5x), and every 3D network in fp32, but
+slows 3D networks under bf16 (3D Block 2x slower: the bf16 3D max-pool is slow in that
+layout), so `auto` uses it except for 3D under bf16.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import warnings
+
+import torch
+
+from sidechannel.errors import UserError
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
+_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo); empty where unknown."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def cpu_native_bf16(flags: frozenset[str] | None = None) -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX-BF16 or AVX512-BF16)."""
+    flags = cpu_flags() if flags is None else flags
+    return bool({"amx_bf16", "avx512_bf16"} & flags)
+
+
+def native_bf16(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return cpu_native_bf16()
+    return False
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """The precision a run on `device` uses for `name` (one of PRECISIONS): fp32, bf16 or fp16."""
+    if name not in PRECISIONS:
+        raise UserError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    if name == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if name == "fp16" and device.type != "cuda":
+        raise UserError(f"precision fp16 needs a CUDA device (this run is on {device.type}); use bf16 or fp32")
+    if name == "bf16" and not native_bf16(device):
+        warnings.warn(f"bf16 is emulated on this {device.type} (no native bf16 support): expect it to be slower than fp32", stacklevel=2)
+    return name
+
+
+def autocast(precision: str, device: torch.device):
+    """The autocast context of a resolved precision (a no-op for fp32)."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=_DTYPES[precision])
+
+
+def grad_scaler(precision: str, device: torch.device) -> torch.amp.GradScaler:
+    """A loss scaler that is active for fp16 only (bf16 has fp32's exponent range)."""
+    return torch.amp.GradScaler(device.type, enabled=precision == "fp16")
+
+
+def memory_format(name: str, ndim: int, precision: str) -> torch.memory_format:
+    """The memory format of main-channel tensors and conv weights for a grid of `ndim` axes."""
+    if name not in MEMORY_FORMATS:
+        raise UserError(f"memory_format must be one of {', '.join(MEMORY_FORMATS)}, got {name!r}")
+    last = torch.channels_last if ndim == 2 else torch.channels_last_3d
+    if name == "auto":
+        return last if ndim == 2 or precision == "fp32" else torch.contiguous_format
+    return last if name == "channels_last" else torch.contiguous_format
+
+
+def to_memory_format(model: torch.nn.Module, layout: torch.memory_format) -> torch.nn.Module:
+    """Put the weights of every convolution of `model` in `layout` (in place). Only the
+    convolutions: other 4D/5D tensors (e.g. CoordConv's coordinate maps) keep theirs."""
+    if layout is torch.contiguous_format:
+        return model
+    for module in model.modules():
+        if isinstance(module, (torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose2d, torch.nn.ConvTranspose3d)):
+            if module.weight.dim() == (4 if layout is torch.channels_last else 5):
+                module.to(memory_format=layout)
+    return model

@@ -1,0 +1,116 @@
+"""Trainer options beyond the paper's recipe, and the checks of every config value:
+precision in the run's files, online data, learning-rate schedules, bad values."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import toy_problem  # noqa: F401  (registers the toy problems)
+from sidechannel.data import OnlineBatches
+from sidechannel.errors import UserError
+from sidechannel.problems import get_problem
+from sidechannel.train import TrainConfig, lr_at, train
+
+BASE = TrainConfig(
+    problem="toy-lookup-v1", arch="mixin", train_size=2000, test_size=300, batch_size=32,
+    steps=60, eval_every=20, eval_subset=100, smooth=2, checkpoint_every=30, device="cpu", precision="fp32",
+)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_precision_used_is_in_the_summary(tmp_path, precision):
+    summary = train(replace(BASE, precision=precision), tmp_path / "r", progress=False)
+    assert summary["precision"] == precision
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["precision"] == precision
+    assert math.isfinite(summary["test_error"])
+
+
+def test_online_batches_are_fresh_and_a_pure_function_of_seed_and_step():
+    problem = get_problem("toy-lookup-v1")
+    a, b = OnlineBatches(problem, 3, 16), OnlineBatches(problem, 3, 16, prefetch=0)
+    try:
+        first = [a.batch(s) for s in range(5)]
+        again = [b.batch(s) for s in (4, 0, 2)]  # any order, no prefetch: the same examples
+        for x, y in zip(again, (first[4], first[0], first[2])):
+            assert np.array_equal(x.main, y.main) and np.array_equal(x.side, y.side)
+        assert not np.array_equal(first[0].main, first[1].main)
+        assert not np.array_equal(OnlineBatches(problem, 4, 16, prefetch=0).batch(0).main, first[0].main)
+        sample = a.sample(40, 5)  # the last steps trained on
+        assert np.array_equal(sample.main, np.concatenate([b.main for b in first[2:]])[-40:])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_an_online_run_learns(tmp_path):
+    summary = train(replace(BASE, online=True, steps=300), tmp_path / "o", progress=False)
+    assert summary["recipe"]["online"] and summary["test_error"] < 0.15
+
+
+def test_schedules_by_hand():
+    cfg = replace(BASE, lr=0.1, warmup=4, schedule="cosine")
+    assert [lr_at(cfg, s, 14) for s in range(4)] == pytest.approx([0.025, 0.05, 0.075, 0.1])
+    assert lr_at(cfg, 4, 14) == pytest.approx(0.1)  # cosine starts at the peak after warm-up
+    assert lr_at(cfg, 9, 14) == pytest.approx(0.05)  # half way: half the rate
+    assert lr_at(cfg, 14, 14) == pytest.approx(0.0, abs=1e-12)
+    const = replace(cfg, schedule="constant", warmup=0)
+    assert {lr_at(const, s, 14) for s in range(14)} == {0.1}
+
+
+def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
+    from sidechannel.train import load_checkpoint
+
+    plain = train(replace(BASE, steps=40), tmp_path / "a", progress=False)
+    decayed = train(replace(BASE, steps=40, weight_decay=50.0, lr=1e-2), tmp_path / "b", progress=False)
+    assert plain and decayed
+    norm = lambda run: sum(float((v.float() ** 2).sum()) for k, v in load_checkpoint(run / "checkpoint.pt")["model"].items() if "weight" in k)
+    assert norm(tmp_path / "b") < norm(tmp_path / "a")
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"batch_size": 0}, "batch_size must be a whole number >= 1, got 0"),
+        ({"steps": -5}, "steps must be a whole number >= 1, got -5"),
+        ({"eval_every": 0}, "eval_every must be"),
+        ({"checkpoint_every": 0}, "checkpoint_every must be"),
+        ({"smooth": 0}, "smooth must be"),
+        ({"eval_subset": 0}, "eval_subset must be"),
+        ({"train_size": 0}, "train_size must be"),
+        ({"seed": -1}, "seed must be a whole number >= 0"),
+        ({"lr": 0.0}, "lr must be a finite number > 0"),
+        ({"lr": float("nan")}, "lr must be a finite number > 0"),
+        ({"lr": float("inf")}, "lr must be a finite number > 0"),
+        ({"epochs": -1.0}, "epochs must be a finite number > 0"),
+        ({"time_limit": 0.0}, "time_limit must be a finite number > 0"),
+        ({"warmup": -1}, "warmup must be a whole number of steps >= 0"),
+        ({"weight_decay": -0.1}, "weight_decay must be a finite number >= 0"),
+        ({"schedule": "linear"}, "schedule must be one of constant, cosine"),
+        ({"precision": "fp8"}, "precision must be one of"),
+        ({"precision": "fp16"}, "fp16 needs a CUDA device"),
+        ({"memory_format": "nhwc"}, "memory_format must be one of"),
+        ({"device": "cuda:7"}, "device 'cuda:7' is not available here"),
+        ({"device": "banana"}, "unknown device"),
+        ({"online": True, "data": "x.h5"}, "cannot be combined with a dataset file"),
+        ({"online": True, "epochs": 2.0}, "an online run has none"),
+        ({"test_data": "x.h5"}, "test_data given without data"),
+        ({"error_levels": (0.1, float("nan"))}, "error_levels must be finite"),
+    ],
+)
+def test_every_bad_value_is_one_line_and_leaves_no_folder(tmp_path, change, message):
+    out = tmp_path / "run"
+    with pytest.raises(UserError, match=message.replace("(", r"\(").replace(")", r"\)")) as err:
+        train(replace(BASE, **change), out, progress=False)
+    assert "\n" not in str(err.value)
+    assert not out.exists()
+
+
+def test_an_existing_file_is_not_a_run_folder(tmp_path):
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(UserError, match="exists and is not a folder"):
+        train(BASE, tmp_path / "f", progress=False)
