@@ -40,6 +40,16 @@ class Preset:
     activation_widths: tuple[int, ...]
     time_limit: float | None  # seconds per run, a safety net on slow machines
     description: str
+    # Per-problem budgets, by problem id without version: TrainConfig fields that replace
+    # the shared ones, so the expensive grids get budgets of their own.
+    per_problem: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+
+    def budget(self, problem_id: str) -> dict:
+        """The TrainConfig budget fields of this preset for one problem."""
+        shared = {k: getattr(self, k) for k in ("steps", "batch_size", "train_size", "test_size", "eval_every", "eval_subset", "smooth", "time_limit")}
+        family = problem_id.rsplit("-v", 1)[0]
+        shared.update(dict(dict(self.per_problem).get(family, ())))
+        return shared
 
 
 PRESETS = {
@@ -47,6 +57,24 @@ PRESETS = {
         "quick", steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50,
         eval_subset=500, smooth=10, activation_widths=(10, 1000), time_limit=150.0,
         description="minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+    ),
+    # Sized on the reference 2-core Xeon (AMX, bf16 autocast, one thread per run, two
+    # runs at once) so that `reproduce --preset cpu --jobs 2` takes about an hour when
+    # the machine is otherwise idle. Measured ms per step at these batches (bf16, one
+    # thread): 20x20 networks 9-35, 3D Block 65-300, 100x100 networks 130-500, Col Arm
+    # 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). The cap stops a run
+    # whose machine is busier than that; the report states the steps each run got.
+    "cpu": Preset(
+        "cpu", steps=3000, batch_size=100, train_size=200_000, test_size=5_000, eval_every=100,
+        eval_subset=500, smooth=10, activation_widths=(10, 1000, 2000), time_limit=400.0,
+        description="about an hour on a 2-core CPU for all seven problems; budgets per problem",
+        per_problem=(
+            ("3d-block", (("steps", 1000), ("batch_size", 20), ("train_size", 50_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("simulation", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("col2d-f", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("col2d-v", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("col-arm", (("steps", 150), ("batch_size", 8), ("train_size", 5_000), ("test_size", 500), ("eval_every", 25), ("eval_subset", 200), ("smooth", 4))),
+        ),
     ),
     "paper": Preset(
         "paper", steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500,
@@ -121,10 +149,10 @@ def compare(
         parse_arch(arch)  # every name and option is checked before the first run starts
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    budget = p.budget(problem.id)
     base = TrainConfig(
-        problem=problem.id, data=data, train_size=p.train_size, test_size=p.test_size, batch_size=p.batch_size,
-        steps=p.steps, eval_every=p.eval_every, eval_subset=p.eval_subset, smooth=p.smooth, seed=seed,
-        device=device, time_limit=p.time_limit, checkpoint_every=max(p.eval_every, p.steps // 10),
+        problem=problem.id, data=data, seed=seed, device=device,
+        checkpoint_every=max(budget["eval_every"], budget["steps"] // 10), **budget,
     )
     if overrides:
         unknown = sorted(set(overrides) - set(asdict(base)))

@@ -217,8 +217,16 @@ class Normalizer:
         return out[:, 0] * self.t_scale + self.t_low if self.regression else out.argmax(1)
 
 
-def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int = 500) -> np.ndarray:
+# Cells of main-channel input per inference batch: the first conv stage's output is about
+# channels x cells floats, so this bounds it near 50 x 2^21 x 4 B = 400 MB (Col Arm: 22
+# examples a batch, 20x20 grids: the cap of 500).
+_EVAL_CELLS = 2**21
+
+
+def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int | None = None) -> np.ndarray:
     """Predictions in problem units for examples[idx], in inference mode under `precision`."""
+    if batch_size is None:
+        batch_size = int(max(1, min(500, _EVAL_CELLS // math.prod(model.main_shape))))
     was_training = model.training
     model.eval()
     preds = []
