@@ -59,6 +59,10 @@ class Problem:
     # Pooling layer after which the paper stacked the side channel (its "*" cells of
     # Table II, where stacking onto the input ran out of GPU memory); 0 = the input.
     paper_stack_at: ClassVar[int] = 0
+    # Exact symmetries of the label (beyond the paper; see `symmetry`): the names of the
+    # group's elements, identity first, empty when the problem has none. A problem with
+    # a group implements `_transform`.
+    symmetries: ClassVar[tuple[str, ...]] = ()
 
     @property
     def main_shape(self) -> tuple[int, ...]:
@@ -79,6 +83,34 @@ class Problem:
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
         """Return `n` labelled examples; every random draw comes from `rng`."""
         raise NotImplementedError
+
+    def transform(self, batch: Batch, element: np.ndarray | int) -> Batch:
+        """Apply symmetry `element` (an index into `symmetries`; one per example, or one
+        for all) to grid, side channel and target together. The label of the result is
+        the label of the transformed scene. Returns a new plain `Batch`."""
+        if not self.symmetries:
+            raise UserError(self._no_group())
+        element = np.broadcast_to(np.asarray(element), (len(batch),))
+        if element.dtype.kind not in "iu" or ((element < 0) | (element >= len(self.symmetries))).any():
+            raise ValueError(f"symmetry elements of {self.id} are integers in [0, {len(self.symmetries)}), got {element}")
+        return self._transform(batch, element.astype(np.int64))
+
+    def augment(self, batch: Batch, rng: np.random.Generator) -> Batch:
+        """`transform` by one uniformly random element per example (drawn from `rng`)."""
+        if not self.symmetries:
+            raise UserError(self._no_group())
+        return self._transform(batch, rng.integers(0, len(self.symmetries), size=len(batch)))
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        """`transform` for a validated (n,) int64 element array."""
+        raise NotImplementedError
+
+    def _no_group(self) -> str:
+        with_group = [pid for pid, cls in _REGISTRY.items() if cls.symmetries]
+        return (
+            f"problem {self.id} has no symmetry group to augment with; "
+            f"problems with one: {', '.join(with_group) or '(none)'}"
+        )
 
     def params(self) -> dict:
         """The generator parameters, as plain data (stored in dataset files)."""

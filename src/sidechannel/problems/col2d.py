@@ -20,6 +20,7 @@ import numpy as np
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
 _SIZE = 100
@@ -315,6 +316,7 @@ class Col2DV(_Col2D):
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
     max_time: ClassVar[float] = 100.0  # fixed with the range, not a parameter
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE
 
     num_disks: tuple[int, int] = (4, 12)
     """Inclusive range of the number of disks per workspace."""
@@ -340,6 +342,14 @@ class Col2DV(_Col2D):
             np.array([0, 0, -v, -v], dtype=np.float32),
             np.array([_SIZE, _SIZE, v, v], dtype=np.float32),
         )
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # Disks, walls (the square's edge) and straight motion are all mapped onto
+        # themselves, so the time to the first hit is unchanged; position and velocity
+        # turn together. 100 - x rounds to float32 (within 2**-18 cell), as any stored
+        # float32 side channel does.
+        side = square_transform_side(batch.side, element, size=float(_SIZE), points=(0,), vectors=(2,))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
 
     def generate_with_disks(self, n, rng):
         centers, radii = sample_disks(n, rng, self.num_disks, self.radius)

@@ -18,19 +18,25 @@ import numpy as np
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 _SPEC = "C3/50-M2-C4/30-M2-F100-F100"  # Table I, shared by the three problems
 
 
-def _boxes(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> np.ndarray:
-    """(n, *shape) uint8 grids, each the union of `count` axis-aligned boxes whose side
-    lengths (in cells, per axis) are uniform in [size[0], size[1]] and whose position is
-    uniform among those that fit in the grid."""
+def _box_corners(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """`count` axis-aligned boxes per grid, as cell index ranges lo <= index < hi per axis
+    ((n, count, D) int64 each): side lengths (in cells, per axis) uniform in [size[0],
+    size[1]], position uniform among those that fit in the grid."""
     dims = len(shape)
     sides = rng.integers(size[0], size[1] + 1, size=(n, count, dims))
     lo = np.floor(rng.random((n, count, dims)) * (np.asarray(shape) - sides + 1)).astype(np.int64)
-    occ = np.zeros((n, *shape), dtype=np.uint8)
-    paint_boxes(occ, lo, lo + sides)
+    return lo, lo + sides
+
+
+def _paint(shape: tuple[int, ...], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(n, *shape) uint8 grids, each the union of its boxes."""
+    occ = np.zeros((len(lo), *shape), dtype=np.uint8)
+    paint_boxes(occ, lo, hi)
     return occ
 
 
@@ -54,9 +60,20 @@ class _LineCollision(Problem):
         high = np.tile(np.asarray(self.grid_shape, dtype=np.float32), 2)
         return np.zeros(2 * dims, dtype=np.float32), high
 
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE  # of the (x, y) square; z is kept
+
+    def scene(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """The obstacles as drawn, before rasterization: a tuple of arrays whose first
+        axis is the example (boxes: cell ranges lo, hi; independent cells: the grid)."""
+        raise NotImplementedError
+
+    def paint(self, scene: tuple[np.ndarray, ...]) -> np.ndarray:
+        """(n, *grid_shape) uint8 occupancy grids of a scene."""
+        raise NotImplementedError
+
     def obstacles(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, *grid_shape) uint8 occupancy grids."""
-        raise NotImplementedError
+        return self.paint(self.scene(n, rng))
 
     def endpoints(self, occ: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start and goal (n, D) float64 on the lattice for each grid, and a mask of the
@@ -64,15 +81,31 @@ class _LineCollision(Problem):
         raise NotImplementedError
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
-        occ = self.obstacles(n, rng)
+        return self.generate_with_scene(n, rng)[0]
+
+    def generate_with_scene(self, n: int, rng: np.random.Generator) -> tuple[Batch, tuple[np.ndarray, ...]]:
+        """`generate`, also returning the scene behind each grid (see `scene`)."""
+        scene = self.scene(n, rng)
+        occ = self.paint(scene)
         start, goal, bad = self.endpoints(occ, rng)
         while bad.any():  # a grid with no free cell for an end point: draw it again
             rows = np.flatnonzero(bad)
-            occ[rows] = self.obstacles(len(rows), rng)
+            redo = self.scene(len(rows), rng)
+            for part, new in zip(scene, redo):
+                part[rows] = new
+            occ[rows] = self.paint(redo)
             start[rows], goal[rows], bad[rows] = self.endpoints(occ[rows], rng)
         label = segments_hit(occ, start, goal)
         side = np.concatenate([start, goal], axis=1).astype(np.float32)  # exact: lattice values
-        return Batch(main=occ, side=side, target=label.astype(np.int64))
+        return Batch(main=occ, side=side, target=label.astype(np.int64)), scene
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # The exact label is a property of the segment and the occupied cells' interiors,
+        # both of which the square's symmetries map onto themselves; 20 - x keeps the
+        # 2**-16 lattice, and the end points stay off every cell face.
+        dims = len(self.grid_shape)
+        side = square_transform_side(batch.side, element, size=float(self.grid_shape[0]), points=(0, dims))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
 
     def axes_kwargs(self) -> dict:
         return {"projection": "3d"} if len(self.grid_shape) == 3 else {}
@@ -175,8 +208,11 @@ class Block2D(_LineCollision2D):
     def __post_init__(self):
         _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
 
-    def obstacles(self, n, rng):
-        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+    def scene(self, n, rng):
+        return _box_corners(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+    def paint(self, scene):
+        return _paint(self.grid_shape, *scene)
 
 
 @register_problem
@@ -218,9 +254,12 @@ class Indep2D(_LineCollision2D):
         if not 0.0 <= self.density < 1.0:
             raise UserError(f"density must be in [0, 1), got {self.density}")
 
-    def obstacles(self, n, rng):
+    def scene(self, n, rng):
         # float32 draws: twice as fast as float64, and 2**-24 resolution is plenty here.
-        return (rng.random((n, *self.grid_shape), dtype=np.float32) < self.density).astype(np.uint8)
+        return ((rng.random((n, *self.grid_shape), dtype=np.float32) < self.density).astype(np.uint8),)
+
+    def paint(self, scene):
+        return scene[0].copy()
 
 
 @register_problem
@@ -270,8 +309,11 @@ class Block3D(_LineCollision):
     def __post_init__(self):
         _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
 
-    def obstacles(self, n, rng):
-        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+    def scene(self, n, rng):
+        return _box_corners(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+    def paint(self, scene):
+        return _paint(self.grid_shape, *scene)
 
     def endpoints(self, occ, rng):
         n = len(occ)

@@ -33,6 +33,7 @@ import numpy as np
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import pick_free_cells
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 REACHED, SETTLED, BUDGET = 1, 0, 2  # outcomes of one simulation; only REACHED is label 1
 
@@ -340,6 +341,7 @@ class Simulation(Problem):
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 0.239, "mixin": 0.268, "stack": 0.350, "kernel": None, "baseline": 0.470,
     }
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE
 
     num_triangles: int = 22
     """Triangles per example (they may overlap)."""
@@ -400,6 +402,14 @@ class Simulation(Problem):
         outcome = self.simulate(tris, start, goal)
         side = np.concatenate([start, goal], axis=1).astype(np.float32)
         return SimulationBatch(main=occ, side=side, target=(outcome == REACHED).astype(np.int64), triangles=tris)
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # The pull toward the goal, the projection onto admissible directions and the
+        # square's walls are all invariant under its symmetries (a mirror flips triangle
+        # orientation, which the dynamics normalize). Triangles are not kept: the result
+        # is a plain Batch.
+        side = square_transform_side(batch.side, element, size=float(self.grid_shape[0]), points=(0, 2))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
 
     def simulate(self, tris: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Outcomes (n,) for triangles (n, K, 3, 2) and start/goal (n, 2) in cells."""
