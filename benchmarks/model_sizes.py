@@ -1,5 +1,6 @@
-"""Sizes of every architecture on the paper's 2D Block, 3D Block and Col Arm networks,
-plus the wall time of one Adam training step at a small batch.
+"""Sizes of every architecture on each distinct network of the registered problems
+(Table I: one problem per grid shape and layer spec), plus the wall time of one Adam
+training step at a small batch.
 
     python benchmarks/model_sizes.py [--batch 8] [--json benchmarks/results/model_sizes.json]
 
@@ -19,12 +20,18 @@ import torch
 
 from sidechannel.models import build_model, list_models
 from sidechannel.models.summary import model_size
+from sidechannel.problems import get_problem, list_problems
 
-CONFIGS = [
-    ("2D Block", (1, 20, 20), 4, "C3/50-M2-C4/30-M2-F100-F100", 2),
-    ("3D Block", (1, 20, 20, 20), 6, "C3/50-M2-C4/30-M2-F100-F100", 2),
-    ("Col Arm", (1, 52, 52, 34), 1, "C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500", 1),
-]
+def configs() -> list[tuple[str, tuple[int, ...], int, str, int]]:
+    """(name, main shape, side dim, spec, out dim) of the first registered problem of each
+    distinct (main shape, spec); named variants share their parent's network."""
+    seen, out = set(), []
+    for pid in list_problems():
+        p = get_problem(pid)
+        if (p.main_shape, p.spec) not in seen:
+            seen.add((p.main_shape, p.spec))
+            out.append((p.name, p.main_shape, p.side_dim, p.spec, p.out_dim))
+    return out
 
 
 def train_step_seconds(model: torch.nn.Module, batch: int, out_dim: int) -> float:
@@ -53,7 +60,7 @@ def main() -> None:
     torch.manual_seed(0)
     rows = []
     print(f"{'problem':9} {'arch':17} {'params':>12} {'GFLOP/ex':>9} {'act MB/ex':>9} {'step s':>8}  (batch {args.batch})")
-    for problem, shape, d, spec, out_dim in CONFIGS:
+    for problem, shape, d, spec, out_dim in configs():
         for arch in list_models():
             model = build_model(arch, main_shape=shape, side_dim=d, out_dim=out_dim, spec=spec)
             size = model_size(model)

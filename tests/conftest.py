@@ -1,6 +1,7 @@
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 # Test helper modules (toy problems) import as top-level modules.
@@ -8,3 +9,16 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 # The test networks are tiny: one thread is faster than two, and immune to a busy machine.
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def private_col_arm_cache(tmp_path_factory):
+    """Col Arm's path cache built in a test folder, not in the user's cache folder."""
+    from sidechannel.problems import col_arm
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SIDECHANNEL_CACHE_DIR", str(tmp_path_factory.mktemp("col_arm_cache")))
+    col_arm._MEMO.clear()
+    yield
+    col_arm._MEMO.clear()
+    mp.undo()

@@ -18,7 +18,7 @@ from sidechannel import __version__
 from sidechannel.cli import app
 from sidechannel.data import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
-from sidechannel.problems import Batch, get_problem
+from sidechannel.problems import Batch, Problem, get_problem, list_problems
 
 BLOCK = get_problem("2d-block-v1")
 
@@ -305,16 +305,22 @@ def test_cli_user_errors_are_one_line(tmp_path, args, message):
     assert not (tmp_path / "x.h5").exists()
 
 
-@pytest.mark.parametrize("pid", ["2d-block-v1", "2d-indep-v1", "3d-block-v1", "col2d-f-v1", "col2d-v-v1"])
-def test_every_problem_draws_its_label(pid):
+@pytest.mark.parametrize("pid", list_problems())
+def test_every_problem_draws_its_label(pid, private_col_arm_cache):
     from matplotlib.figure import Figure
 
     problem = get_problem(pid)
-    batch = problem.generate(1, np.random.default_rng(0))
-    ax = Figure().add_subplot(**problem.axes_kwargs())
-    problem.draw(ax, batch, 0)
-    title = ax.get_title()
+    if type(problem).draw is Problem.draw:
+        pytest.skip(f"{pid} has no picture")
+    batch = problem.generate(40, np.random.default_rng(0))
+    rows = [0] if problem.task == "regression" else [int(np.argmax(batch.target == c)) for c in (0, 1)]
+    titles = []
+    for i in rows:
+        ax = Figure().add_subplot(**problem.axes_kwargs())
+        problem.draw(ax, batch, i)
+        titles.append(ax.get_title())
     if problem.task == "classification":
-        assert title == ("collides" if batch.target[0] else "free")
+        assert set(batch.target[rows]) == {0, 1} and titles[0] != titles[1] and all(titles)  # the label shows
     else:
-        assert f"{batch.target[0]:.1f}".rstrip("0").rstrip(".") in title
+        t = batch.target[0]
+        assert str(int(t)) in titles[0] or f"{t:.1f}" in titles[0], titles[0]

@@ -148,28 +148,10 @@ def test_disk_collisions_enter_occupied_cells():
 
 
 @pytest.mark.parametrize("pid", COL2D)
-def test_batch_contract(pid):
-    problem = get_problem(pid)
-    batch = problem.generate(2000, np.random.default_rng(1))
-    assert batch.main.shape == (2000, 100, 100) and batch.main.dtype == np.uint8
-    assert batch.side.shape == (2000, problem.side_dim) and batch.side.dtype == np.float32
-    assert batch.target.shape == (2000,) and batch.target.dtype == np.float32
-    low, high = problem.side_range()
-    assert (batch.side >= low).all() and (batch.side <= high).all()
-    lo, hi = problem.target_range
-    assert (batch.target >= lo).all() and (batch.target <= hi).all()
-    assert batch.target.std() > 5  # the target varies
-
-
-@pytest.mark.parametrize("pid", COL2D)
-def test_same_seed_same_data_and_different_seeds_differ(pid):
-    problem = get_problem(pid)
-    a = problem.generate(200, np.random.default_rng(7))
-    b = problem.generate(200, np.random.default_rng(7))
-    c = problem.generate(200, np.random.default_rng(8))
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    assert not np.array_equal(a.main, c.main) and not np.array_equal(a.target, c.target)
+def test_targets_vary(pid):
+    # Shapes, dtypes, ranges and determinism: check_problem (tests/test_problems_check.py).
+    batch = get_problem(pid).generate(2000, np.random.default_rng(1))
+    assert batch.target.std() > 5
 
 
 @pytest.mark.parametrize("pid, n, tol", [("col2d-f-v1", 300, 25.0), ("col2d-v-v1", 300, 2.0)])

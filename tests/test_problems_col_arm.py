@@ -230,16 +230,6 @@ def test_people_stay_clear_of_the_base(batch):
     assert (np.maximum(np.abs(cyl[:, 0]), np.abs(cyl[:, 1])) + cyl[:, 2] <= 1.56).all()
 
 
-def test_determinism(geom):
-    p = ColArm()
-    a = p.generate(20, np.random.default_rng(3))
-    b = p.generate(20, np.random.default_rng(3))
-    c = p.generate(20, np.random.default_rng(4))
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    assert not np.array_equal(a.side, c.side)
-
-
 def test_dataset_file_round_trip(tmp_path, geom):
     from sidechannel.data import open_dataset, write_dataset
 

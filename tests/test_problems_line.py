@@ -164,16 +164,11 @@ def test_pick_free_cells_is_uniform_over_free_cells():
 
 
 @pytest.mark.parametrize("pid", LINE)
-def test_batch_contract(pid):
+def test_balance_and_end_points_in_free_cells(pid):
+    # Shapes, dtypes, ranges and determinism: check_problem (tests/test_problems_check.py).
     problem = get_problem(pid)
     batch = problem.generate(5000, np.random.default_rng(1))
     d = len(problem.grid_shape)
-    assert batch.main.shape == (5000, *problem.grid_shape) and batch.main.dtype == np.uint8
-    assert batch.side.shape == (5000, problem.side_dim) and batch.side.dtype == np.float32
-    assert batch.target.shape == (5000,) and batch.target.dtype == np.int64
-    assert set(np.unique(batch.main)) <= {0, 1}
-    low, high = problem.side_range()
-    assert (batch.side >= low).all() and (batch.side <= high).all()
     # Neither class dominates.
     assert 0.4 < batch.target.mean() < 0.6
     # End points lie strictly inside free cells (3D: in the free cell under / above them).
@@ -189,17 +184,6 @@ def test_batch_contract(pid):
         assert (batch.main[rows, i, j, 19] == 0).all()
         i, j = np.floor(goal[:, :2]).astype(int).T
         assert (batch.main[rows, i, j, 0] == 0).all()
-
-
-@pytest.mark.parametrize("pid", LINE)
-def test_same_seed_same_data_and_different_seeds_differ(pid):
-    problem = get_problem(pid)
-    a = problem.generate(300, np.random.default_rng(7))
-    b = problem.generate(300, np.random.default_rng(7))
-    c = problem.generate(300, np.random.default_rng(8))
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    assert not np.array_equal(a.main, c.main) and not np.array_equal(a.side, c.side)
 
 
 def test_obstacle_parameters_change_the_data():

@@ -117,15 +117,6 @@ def test_registered_with_spec_table():
         assert word in doc
 
 
-def test_shapes_dtypes_and_ranges(batch):
-    p = Simulation()
-    assert batch.main.shape == (2000, 100, 100) and batch.main.dtype == np.uint8
-    assert batch.side.shape == (2000, 4) and batch.side.dtype == np.float32
-    assert batch.target.dtype == np.int64 and set(np.unique(batch.target)) == {0, 1}
-    lo, hi = p.side_range()
-    assert (batch.side > lo).all() and (batch.side < hi).all()
-
-
 def test_balance_neither_class_dominates(batch):
     rate = batch.target.mean()
     print(f"\nSimulation: {rate:.1%} reached over {len(batch)} examples")
@@ -205,16 +196,6 @@ def test_budget_never_runs_out(batch):
     out = simulate(batch.triangles, count, batch.side[:, :2], batch.side[:, 2:])
     assert (out != BUDGET).all()
     np.testing.assert_array_equal(out == REACHED, batch.target == 1)
-
-
-def test_determinism():
-    p = Simulation()
-    a = p.generate(50, np.random.default_rng(7))
-    b = p.generate(50, np.random.default_rng(7))
-    c = p.generate(50, np.random.default_rng(8))
-    for name in ("main", "side", "target"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    assert not np.array_equal(a.side, c.side) and not np.array_equal(a.main, c.main)
 
 
 def test_dataset_file_round_trip(tmp_path):

@@ -16,9 +16,18 @@ from sidechannel.problems import Batch, Problem, register_problem, list_problems
 
 @dataclass(frozen=True)
 class ToyLookup(Problem):
-    """| grid | 6 x 6; each example draws a density p ~ U(0.2, 0.8), cells occupied with probability p |
-    | side | (t, u), t ~ U(0.2, 0.8) the threshold, u ~ U(0, 6) unused |
-    | label | 1 iff the occupied fraction exceeds t: neither channel predicts it alone |"""
+    """Toy lookup: is the grid fuller than the side-channel threshold?
+
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | (6, 6) uint8; each example draws a density p ~ U(0.2, 0.8), each |
+    |              | cell occupied with probability p                                 |
+    | Side channel | (t, u) float32: t ~ U(0.2, 0.8) the threshold, u ~ U(0, 6) unused |
+    | Target       | int64: 1 iff the occupied fraction exceeds t; neither channel    |
+    |              | predicts it alone                                                |
+
+    Version history: v1, first version.
+    """
 
     id = "toy-lookup-v1"
     name = "Toy lookup"
@@ -42,7 +51,16 @@ class ToyLookup(Problem):
 
 @dataclass(frozen=True)
 class ToyDistance(ToyLookup):
-    """Regression twin: the target is 6 x the occupied fraction + u, in [0, 12]."""
+    """Toy distance, the regression twin of Toy lookup.
+
+    | Item         | Value                                                            |
+    |--------------|------------------------------------------------------------------|
+    | Main channel | as Toy lookup                                                    |
+    | Side channel | as Toy lookup                                                    |
+    | Target       | float32: 6 x the occupied fraction + u, in [0, 12]               |
+
+    Version history: v1, first version.
+    """
 
     id = "toy-distance-v1"
     task = "regression"

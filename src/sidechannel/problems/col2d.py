@@ -130,7 +130,8 @@ class Col2DF(_Col2D):
     | Main channel | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied  |
     |              | iff a disk meets its interior                                    |
     | Side channel | (x, y) float32: the robot's current position on the path         |
-    | Path         | fixed, closed: r(theta) = 30 + 8 sin(3 theta) around (50, 50),   |
+    | Path         | fixed, closed: r(theta) = `path_radius` + `path_wobble` *        |
+    |              | sin(`path_lobes` theta), 30 + 8 sin(3 theta), around (50, 50),   |
     |              | 332 positions equally spaced in arc length (about 0.66 cells     |
     |              | apart; one step per time unit = uniform speed); the robot goes   |
     |              | round and round, counter-clockwise                               |
