@@ -113,3 +113,26 @@ def test_rule_names_the_problem_and_the_rule():
         check_problem(broken(generate=as_batch(target=lambda b: b.target + 5)))
     assert str(err.value).startswith("problem broken-v1 breaks rule 'target-in-range': generate: target")
     assert dataclasses.is_dataclass(Good) and err.value.rule == "target-in-range"
+
+
+# --- named variants ---------------------------------------------------------------------------
+
+VARIANTS = [pid for pid in list_problems() if get_problem(pid).variant_of]
+
+
+def test_the_calibrated_variants_exist():
+    assert {get_problem(pid).variant_of for pid in VARIANTS} >= {"2d-block-v1", "2d-indep-v1", "3d-block-v1", "simulation-v1"}
+
+
+@pytest.mark.parametrize("pid", VARIANTS)
+def test_variant_is_its_parent_with_other_defaults(pid):
+    variant = get_problem(pid)
+    parent = get_problem(variant.variant_of)
+    cls = type(variant)
+    assert cls.__bases__ == (type(parent),) and cls.variant_of == parent.id
+    # No code of its own: every method is the parent's.
+    own = {k for k, v in vars(cls).items() if callable(v) and not k.startswith("__")}
+    assert own == set(), own
+    assert variant.symmetries == parent.symmetries and variant.paper_errors == parent.paper_errors
+    assert variant.params() != parent.params() and type(parent)(**variant.params()).params() == variant.params()
+    assert f"`{pid}`" in type(parent).__doc__  # documented in the parent's spec table

@@ -7,10 +7,11 @@ import pytest
 import shapely
 
 from sidechannel.errors import UserError
-from sidechannel.problems import get_problem, reference
-from sidechannel.problems.col2d import _first_hit_times, rasterize, sample_disks
+from sidechannel.problems import get_problem, list_problems, reference
+from sidechannel.problems.col2d import _Col2D, _first_hit_times, rasterize, sample_disks
 
-COL2D = ["col2d-f-v1", "col2d-v-v1"]
+# The family's own problems (named variants have other balances).
+COL2D = [pid for pid in list_problems() if isinstance(get_problem(pid), _Col2D) and get_problem(pid).variant_of is None]
 
 
 # --- the grid: conservative rasterization of the disks ----------------------------------

@@ -7,11 +7,13 @@ import pytest
 import shapely
 
 from sidechannel.errors import UserError
-from sidechannel.problems import get_problem, reference
+from sidechannel.problems import get_problem, list_problems, reference
 from sidechannel.problems.base import parse_params
 from sidechannel.problems.geometry import LATTICE, pick_free_cells, segments_hit
+from sidechannel.problems.line_collision import _LineCollision
 
-LINE = ["2d-block-v1", "2d-indep-v1", "3d-block-v1"]
+# The family's own problems (named variants have other balances).
+LINE = [pid for pid in list_problems() if isinstance(get_problem(pid), _LineCollision) and get_problem(pid).variant_of is None]
 E = 1 / LATTICE  # the smallest step on the end-point lattice
 
 

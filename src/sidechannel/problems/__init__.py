@@ -3,7 +3,7 @@
 Importing this package registers every built-in problem.
 """
 
-from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem
+from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem, register_variant
 
 # Each module below registers its problems on import.
 from sidechannel.problems import line_collision  # noqa: E402,F401  (2D Block, 2D Indep, 3D Block)
@@ -14,4 +14,5 @@ from sidechannel.problems.check import ProblemCheckError, check_problem  # noqa:
 
 __all__ = [
     "Batch", "Problem", "ProblemCheckError", "Task", "check_problem", "get_problem", "list_problems", "register_problem",
+    "register_variant",
 ]

@@ -63,6 +63,9 @@ class Problem:
     # group's elements, identity first, empty when the problem has none. A problem with
     # a group implements `_transform`.
     symmetries: ClassVar[tuple[str, ...]] = ()
+    # A named variant (see `register_variant`): the id of the problem whose parameter
+    # set it changes; None for a problem in its own right.
+    variant_of: ClassVar[str | None] = None
 
     @property
     def main_shape(self) -> tuple[int, ...]:
@@ -136,6 +139,29 @@ def register_problem(cls: type[Problem]) -> type[Problem]:
         raise ValueError(f"problem id {cls.id!r} is registered twice")
     _REGISTRY[cls.id] = cls
     return cls
+
+
+def register_variant(parent: type[Problem], cls_name: str, id: str, *, name: str, note: str, **params) -> type[Problem]:
+    """Register a named parameter set of `parent` under its own id: a subclass that only
+    changes the defaults of some fields (same code, same symmetry group, same paper
+    numbers). Its docstring is `note` followed by the parent's spec table. Assign the
+    result to the module-level name `cls_name`, so that its instances pickle."""
+    fields = {f.name: f for f in dataclasses.fields(parent)}
+    unknown = sorted(set(params) - set(fields))
+    if unknown:
+        raise ValueError(f"{parent.__name__} has no parameter {', '.join(unknown)}")
+    settings = ", ".join(f"`{k}` = {v!r}" for k, v in params.items())
+    namespace = {
+        "__module__": parent.__module__,
+        "__qualname__": cls_name,
+        "__doc__": f"{name}: {parent.id} with {settings}. {note}\n\n    {parent.__doc__}",
+        "__annotations__": {k: fields[k].type for k in params},
+        "id": id,
+        "name": name,
+        "variant_of": parent.id,
+        **params,
+    }
+    return register_problem(dataclass(frozen=True)(type(cls_name, (parent,), namespace)))
 
 
 def list_problems() -> list[str]:

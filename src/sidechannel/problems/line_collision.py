@@ -16,7 +16,7 @@ from typing import ClassVar
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
@@ -187,6 +187,9 @@ class Block2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 51% collide (defaults); the best grid-only predictor errs 42%,   |
     |              | the best side-only one 26% (benchmarks/problem_stats.py)         |
+    | Variants     | `2d-block-paperbase-v1`: `num_boxes` = 16, calibrated to the     |
+    |              | paper's Base cell (27.2%): 73% collide, grid-only 27.2%,         |
+    |              | side-only 14% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -215,6 +218,15 @@ class Block2D(_LineCollision2D):
         return _paint(self.grid_shape, *scene)
 
 
+Block2DPaperBase = register_variant(
+    Block2D, "Block2DPaperBase", "2d-block-paperbase-v1", name="2D Block (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 27.2%: more rectangles make a collision likelier, so the grid "
+          "alone tells more."),
+    num_boxes=16,
+)
+
+
 @register_problem
 @dataclass(frozen=True)
 class Indep2D(_LineCollision2D):
@@ -234,6 +246,9 @@ class Indep2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 33% (benchmarks/problem_stats.py)         |
+    | Variants     | `2d-indep-paperbase-v1`: `density` = 0.1, calibrated to the      |
+    |              | paper's Base cell (33.8%): 66% collide, grid-only 34.0-34.3%,    |
+    |              | side-only 26% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -262,6 +277,15 @@ class Indep2D(_LineCollision2D):
         return scene[0].copy()
 
 
+Indep2DPaperBase = register_variant(
+    Indep2D, "Indep2DPaperBase", "2d-indep-paperbase-v1", name="2D Indep (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 33.8%: denser cells make a collision likelier, so the grid "
+          "alone tells more."),
+    density=0.1,
+)
+
+
 @register_problem
 @dataclass(frozen=True)
 class Block3D(_LineCollision):
@@ -285,6 +309,9 @@ class Block3D(_LineCollision):
     |              | or face is free                                                  |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 41% (benchmarks/problem_stats.py)         |
+    | Variants     | `3d-block-paperbase-v1`: `num_boxes` = 25, calibrated to the     |
+    |              | paper's Base cell (25.2%): 75% collide, grid-only 24.7%,         |
+    |              | side-only 24% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
 
     Version history: v1, first version.
@@ -332,3 +359,12 @@ class Block3D(_LineCollision):
         start = np.column_stack([_points_in_cells(start_cell, face, rng), np.full(n, float(depth))])
         goal = np.column_stack([_points_in_cells(goal_cell, face, rng), np.zeros(n)])
         return start, goal, bad
+
+
+Block3DPaperBase = register_variant(
+    Block3D, "Block3DPaperBase", "3d-block-paperbase-v1", name="3D Block (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 25.2%: more cuboids make a collision likelier, so the grid "
+          "alone tells more."),
+    num_boxes=25,
+)

@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
@@ -323,8 +323,11 @@ class Simulation(Problem):
     |              | exhausted in 10^5 default examples (at most 14 events seen)            |
     | Target       | int64: 1 iff the point reaches the goal, 0 iff it settles              |
     | Guarantee    | a start-goal segment that meets no triangle is always 1                |
-    | Balance      | 50% reached (defaults); the best grid-only predictor errs 42%          |
-    |              | (benchmarks/generators_ii.py; the paper's baseline CNN 47%)            |
+    | Balance      | 51% reached (defaults); the best grid-only predictor errs 42.5-44.0%   |
+    |              | (benchmarks/problem_stats.py; the paper's baseline CNN 47%)            |
+    | Variants     | `simulation-paperbase-v1`: `num_triangles` = 110, `radius` = (2, 5),   |
+    |              | calibrated to the paper's Base cell (47.0%): 48% reached, grid-only    |
+    |              | 45.4-47.6% (benchmarks/problem_stats.py)                               |
     | Network      | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                       |
 
     Version history: v1, first version.
@@ -440,3 +443,13 @@ class Simulation(Problem):
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title("reached" if reached else "settled", color=color)
+
+
+SimulationPaperBase = register_variant(
+    Simulation, "SimulationPaperBase", "simulation-paperbase-v1", name="Simulation (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 47.0%: many small triangles make every grid look alike, so "
+          "the grid alone tells less."),
+    num_triangles=110,
+    radius=(2.0, 5.0),
+)
