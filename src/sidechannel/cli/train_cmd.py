@@ -94,8 +94,8 @@ def reproduce(
     from sidechannel.report import write_table2
 
     ids = [get_problem(p.strip()).id for p in problems.split(",")] if problems else [
-        p for p in list_problems() if get_problem(p).paper_errors
-    ]
+        p for p in list_problems() if get_problem(p).paper_errors and not get_problem(p).variant_of
+    ]  # the paper's seven problems; named variants (e.g. *-paperbase) only when asked for
     out = out or Path("runs") / f"reproduce__{preset}__{seed}"
     overrides = {"steps": steps} if steps is not None else {}
     folders = []
