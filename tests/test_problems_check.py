@@ -102,6 +102,12 @@ def test_symmetry_rules():
         (("identity", "flip"), lambda self, b, e: Batch(b.main, np.where((e == 1)[:, None], 9 * b.side, b.side), b.target),
          "transform by flip: side"),
     ]
+
+    def in_place(self, b, e):
+        b.main[e == 1] = 0  # writes into the caller's batch
+        return flip(self, b, e)
+
+    cases.append((("identity", "flip"), in_place, "changed its input batch's main in place"))
     for names, transform, words in cases:
         with pytest.raises(ProblemCheckError, match="rule '(symmetries|side-in-range)'") as err:
             check_problem(broken(symmetries=names, _transform=transform))

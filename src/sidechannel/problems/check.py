@@ -36,7 +36,8 @@ def check_problem(problem: Problem, *, n: int = 64, seed: int = 0) -> None:
     the declared ranges; the same seed giving the same batch whatever numpy's global
     random state, different seeds different batches; and the symmetry declaration: names
     unique with the identity first, the identity element changing nothing, every element
-    keeping shapes and ranges, `augment` repeatable for a seed (or, without a group,
+    keeping shapes and ranges and leaving its input alone, `augment` repeatable for a
+    seed (or, without a group,
     `augment` refused with a UserError)."""
 
     def fail(rule: str, detail: str) -> None:
@@ -187,6 +188,7 @@ def _check_symmetries(problem, batch: Batch, low, high, fail) -> None:
         fail("symmetries", "a problem without symmetries must refuse augment with a UserError")
     if names[0] != "identity":
         fail("symmetries", f"the first element must be 'identity', got {names[0]!r}")
+    before = Batch(main=batch.main.copy(), side=batch.side.copy(), target=batch.target.copy())
     same = problem.transform(batch, 0)
     for name in ("main", "side", "target"):
         if not np.array_equal(getattr(same, name), getattr(batch, name)):
@@ -200,3 +202,6 @@ def _check_symmetries(problem, batch: Batch, low, high, fail) -> None:
     _check_batch(problem, problem.transform(batch, mixed), n, low, high, fail, "transform by per-example elements")
     if not (np.array_equal(a.main, b.main) and np.array_equal(a.side, b.side) and np.array_equal(a.target, b.target)):
         fail("symmetries", "augment with the same seed gives different batches")
+    for name in ("main", "side", "target"):
+        if not np.array_equal(getattr(batch, name), getattr(before, name)):
+            fail("symmetries", f"transform changed its input batch's {name} in place")
