@@ -146,6 +146,9 @@ class Col2DF(_Col2D):
     |              | range [0, 331] as in the paper                                   |
     | Distribution | mean 128, std 87 (defaults); the best grid-only predictor has    |
     |              | RMSE 79, the best side-only one 87 (benchmarks/problem_stats.py) |
+    | Symmetries   | none: the path's 332 stops are not mapped onto stops by its      |
+    |              | 3-fold rotation (332 / 3 is no integer; nor are cells onto       |
+    |              | cells), and its mirror reverses the direction of travel          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
 
     The path is closed so that "the first collision ahead" always exists; that is why
@@ -303,6 +306,9 @@ class Col2DV(_Col2D):
     |              | paper's range [0, 100]; without walls, 100 means "no collision"    |
     | Distribution | mean 8.4, std 7.7 (defaults); the best grid-only predictor has     |
     |              | RMSE 7.6, the best side-only one 5.4 (benchmarks/problem_stats.py) |
+    | Symmetries   | the 8 of the square (`symmetries`): cells, position and            |
+    |              | velocity move together (100 - x rounds to float32); target         |
+    |              | unchanged                                                          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
 
     Version history: v1, first version.

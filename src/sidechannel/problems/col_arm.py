@@ -413,6 +413,8 @@ class ColArm(Problem):
     |              | one)                                                                   |
     | Distribution | 17% zero (colliding now), median 272, mean 558, std 791, 90% below     |
     |              | 1510 (defaults; benchmarks/generators_ii.py)                           |
+    | Symmetries   | none declared: the fixed joint path (a mirror would need q1 -> -q1     |
+    |              | with the other joints' phases kept) breaks the workspace's symmetries  |
     | Network      | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)         |
 
     The path geometry is cached in the user's cache folder (`cache_file()`; override

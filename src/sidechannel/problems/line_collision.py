@@ -187,6 +187,9 @@ class Block2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 51% collide (defaults); the best grid-only predictor errs 42%,   |
     |              | the best side-only one 26% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
+    |              | both end points move together (20 - x keeps the lattice);        |
+    |              | label unchanged                                                  |
     | Variants     | `2d-block-paperbase-v1`: `num_boxes` = 16, calibrated to the     |
     |              | paper's Base cell (27.2%): 73% collide, grid-only 27.2%,         |
     |              | side-only 14% (benchmarks/problem_stats.py)                      |
@@ -246,6 +249,9 @@ class Indep2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 33% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
+    |              | both end points move together (20 - x keeps the lattice);        |
+    |              | label unchanged                                                  |
     | Variants     | `2d-indep-paperbase-v1`: `density` = 0.1, calibrated to the      |
     |              | paper's Base cell (33.8%): 66% collide, grid-only 34.0-34.3%,    |
     |              | side-only 26% (benchmarks/problem_stats.py)                      |
@@ -309,6 +315,8 @@ class Block3D(_LineCollision):
     |              | or face is free                                                  |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 41% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the (x, y) square, z kept (top stays top): cells        |
+    |              | and both end points move together; label unchanged               |
     | Variants     | `3d-block-paperbase-v1`: `num_boxes` = 25, calibrated to the     |
     |              | paper's Base cell (25.2%): 75% collide, grid-only 24.7%,         |
     |              | side-only 24% (benchmarks/problem_stats.py)                      |

@@ -325,6 +325,8 @@ class Simulation(Problem):
     | Guarantee    | a start-goal segment that meets no triangle is always 1                |
     | Balance      | 51% reached (defaults); the best grid-only predictor errs 42.5-44.0%   |
     |              | (benchmarks/problem_stats.py; the paper's baseline CNN 47%)            |
+    | Symmetries   | the 8 of the square (`symmetries`): cells, start, goal and walls       |
+    |              | move together (100 - x rounds to float32); label unchanged             |
     | Variants     | `simulation-paperbase-v1`: `num_triangles` = 110, `radius` = (2, 5),   |
     |              | calibrated to the paper's Base cell (47.0%): 48% reached, grid-only    |
     |              | 45.4-47.6% (benchmarks/problem_stats.py)                               |
