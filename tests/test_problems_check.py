@@ -4,13 +4,15 @@ a problem that breaks it (so a pass means something)."""
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 import toy_problem  # noqa: F401  (registers the toy problems: a user's own problem is checked too)
-from sidechannel.problems import Batch, ProblemCheckError, check_problem, get_problem, list_problems
+from sidechannel.data import open_dataset, write_dataset
+from sidechannel.problems import Batch, ProblemCheckError, check_problem, get_problem, list_problems, register_variant
 from toy_problem import ToyLookup
 
 
@@ -142,3 +144,17 @@ def test_variant_is_its_parent_with_other_defaults(pid):
     assert variant.symmetries == parent.symmetries and variant.paper_errors == parent.paper_errors
     assert variant.params() != parent.params() and type(parent)(**variant.params()).params() == variant.params()
     assert f"`{pid}`" in type(parent).__doc__  # documented in the parent's spec table
+    assert pickle.loads(pickle.dumps(variant)) == variant  # worker processes receive it
+
+
+def test_variant_file_round_trip(tmp_path):
+    problem = get_problem("2d-block-paperbase", endpoints_free=False)
+    path = write_dataset(tmp_path / "v.h5", problem, 50, seed=0, workers=1, progress=False)
+    with open_dataset(path, "2d-block-paperbase") as ds:
+        assert ds.problem == problem and ds.problem.id == "2d-block-paperbase-v1"
+        np.testing.assert_array_equal(ds.load().target, problem.generate(50, np.random.default_rng(np.random.SeedSequence(0).spawn(1)[0])).target)
+
+
+def test_variant_of_unknown_parameter_is_refused():
+    with pytest.raises(ValueError, match="no parameter colour"):
+        register_variant(Good, "GoodRed", "good-red-v1", name="Good (red)", note="", colour="red")
