@@ -175,3 +175,6 @@ def test_no_group_is_one_clear_error(pid):
         problem.augment(batch, np.random.default_rng(0))
     with pytest.raises(UserError, match="no symmetry group"):
         problem.transform(batch, 0)
+    with pytest.raises(UserError, match="no symmetry group"):
+        problem.require_symmetries()
+    get_problem("2d-block-v1").require_symmetries()  # a problem with a group passes

@@ -91,8 +91,7 @@ class Problem:
         """Apply symmetry `element` (an index into `symmetries`; one per example, or one
         for all) to grid, side channel and target together. The label of the result is
         the label of the transformed scene. Returns a new plain `Batch`."""
-        if not self.symmetries:
-            raise UserError(self._no_group())
+        self.require_symmetries()
         element = np.broadcast_to(np.asarray(element), (len(batch),))
         if element.dtype.kind not in "iu" or ((element < 0) | (element >= len(self.symmetries))).any():
             raise ValueError(f"symmetry elements of {self.id} are integers in [0, {len(self.symmetries)}), got {element}")
@@ -100,20 +99,22 @@ class Problem:
 
     def augment(self, batch: Batch, rng: np.random.Generator) -> Batch:
         """`transform` by one uniformly random element per example (drawn from `rng`)."""
-        if not self.symmetries:
-            raise UserError(self._no_group())
+        self.require_symmetries()
         return self._transform(batch, rng.integers(0, len(self.symmetries), size=len(batch)))
 
     def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
         """`transform` for a validated (n,) int64 element array."""
         raise NotImplementedError
 
-    def _no_group(self) -> str:
-        with_group = [pid for pid, cls in _REGISTRY.items() if cls.symmetries]
-        return (
-            f"problem {self.id} has no symmetry group to augment with; "
-            f"problems with one: {', '.join(with_group) or '(none)'}"
-        )
+    def require_symmetries(self) -> None:
+        """Raise the one-line UserError of `augment` if the problem has no symmetry group
+        (for checking a request up front, before any work)."""
+        if not self.symmetries:
+            with_group = [pid for pid, cls in _REGISTRY.items() if cls.symmetries]
+            raise UserError(
+                f"problem {self.id} has no symmetry group to augment with; "
+                f"problems with one: {', '.join(with_group) or '(none)'}"
+            )
 
     def params(self) -> dict:
         """The generator parameters, as plain data (stored in dataset files)."""
