@@ -305,7 +305,8 @@ def test_cli_user_errors_are_one_line(tmp_path, args, message):
     assert not (tmp_path / "x.h5").exists()
 
 
-@pytest.mark.parametrize("pid", list_problems())
+# Named variants draw with their parent's code.
+@pytest.mark.parametrize("pid", [pid for pid in list_problems() if not get_problem(pid).variant_of])
 def test_every_problem_draws_its_label(pid, private_col_arm_cache):
     from matplotlib.figure import Figure
 
