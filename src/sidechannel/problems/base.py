@@ -59,6 +59,13 @@ class Problem:
     # Pooling layer after which the paper stacked the side channel (its "*" cells of
     # Table II, where stacking onto the input ran out of GPU memory); 0 = the input.
     paper_stack_at: ClassVar[int] = 0
+    # Exact symmetries of the label (beyond the paper; see `symmetry`): the names of the
+    # group's elements, identity first, empty when the problem has none. A problem with
+    # a group implements `_transform`.
+    symmetries: ClassVar[tuple[str, ...]] = ()
+    # A named variant (see `register_variant`): the id of the problem whose parameter
+    # set it changes; None for a problem in its own right.
+    variant_of: ClassVar[str | None] = None
 
     @property
     def main_shape(self) -> tuple[int, ...]:
@@ -79,6 +86,35 @@ class Problem:
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
         """Return `n` labelled examples; every random draw comes from `rng`."""
         raise NotImplementedError
+
+    def transform(self, batch: Batch, element: np.ndarray | int) -> Batch:
+        """Apply symmetry `element` (an index into `symmetries`; one per example, or one
+        for all) to grid, side channel and target together. The label of the result is
+        the label of the transformed scene. Returns a new plain `Batch`."""
+        self.require_symmetries()
+        element = np.broadcast_to(np.asarray(element), (len(batch),))
+        if element.dtype.kind not in "iu" or ((element < 0) | (element >= len(self.symmetries))).any():
+            raise ValueError(f"symmetry elements of {self.id} are integers in [0, {len(self.symmetries)}), got {element}")
+        return self._transform(batch, element.astype(np.int64))
+
+    def augment(self, batch: Batch, rng: np.random.Generator) -> Batch:
+        """`transform` by one uniformly random element per example (drawn from `rng`)."""
+        self.require_symmetries()
+        return self._transform(batch, rng.integers(0, len(self.symmetries), size=len(batch)))
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        """`transform` for a validated (n,) int64 element array."""
+        raise NotImplementedError
+
+    def require_symmetries(self) -> None:
+        """Raise the one-line UserError of `augment` if the problem has no symmetry group
+        (for checking a request up front, before any work)."""
+        if not self.symmetries:
+            with_group = [pid for pid, cls in _REGISTRY.items() if cls.symmetries]
+            raise UserError(
+                f"problem {self.id} has no symmetry group to augment with; "
+                f"problems with one: {', '.join(with_group) or '(none)'}"
+            )
 
     def params(self) -> dict:
         """The generator parameters, as plain data (stored in dataset files)."""
@@ -104,6 +140,29 @@ def register_problem(cls: type[Problem]) -> type[Problem]:
         raise ValueError(f"problem id {cls.id!r} is registered twice")
     _REGISTRY[cls.id] = cls
     return cls
+
+
+def register_variant(parent: type[Problem], cls_name: str, id: str, *, name: str, note: str, **params) -> type[Problem]:
+    """Register a named parameter set of `parent` under its own id: a subclass that only
+    changes the defaults of some fields (same code, same symmetry group, same paper
+    numbers). Its docstring is `note` followed by the parent's spec table. Assign the
+    result to the module-level name `cls_name`, so that its instances pickle."""
+    fields = {f.name: f for f in dataclasses.fields(parent)}
+    unknown = sorted(set(params) - set(fields))
+    if unknown:
+        raise ValueError(f"{parent.__name__} has no parameter {', '.join(unknown)}")
+    settings = ", ".join(f"`{k}` = {v!r}" for k, v in params.items())
+    namespace = {
+        "__module__": parent.__module__,
+        "__qualname__": cls_name,
+        "__doc__": f"{name}: {parent.id} with {settings}. {note}\n\n    {parent.__doc__}",
+        "__annotations__": {k: fields[k].type for k in params},
+        "id": id,
+        "name": name,
+        "variant_of": parent.id,
+        **params,
+    }
+    return register_problem(dataclass(frozen=True)(type(cls_name, (parent,), namespace)))
 
 
 def list_problems() -> list[str]:

@@ -20,6 +20,7 @@ import numpy as np
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
 _SIZE = 100
@@ -129,7 +130,8 @@ class Col2DF(_Col2D):
     | Main channel | (100, 100) uint8; cell (i, j) = [i, i+1) x [j, j+1) is occupied  |
     |              | iff a disk meets its interior                                    |
     | Side channel | (x, y) float32: the robot's current position on the path         |
-    | Path         | fixed, closed: r(theta) = 30 + 8 sin(3 theta) around (50, 50),   |
+    | Path         | fixed, closed: r(theta) = `path_radius` + `path_wobble` *        |
+    |              | sin(`path_lobes` theta), 30 + 8 sin(3 theta), around (50, 50),   |
     |              | 332 positions equally spaced in arc length (about 0.66 cells     |
     |              | apart; one step per time unit = uniform speed); the robot goes   |
     |              | round and round, counter-clockwise                               |
@@ -144,6 +146,9 @@ class Col2DF(_Col2D):
     |              | range [0, 331] as in the paper                                   |
     | Distribution | mean 128, std 87 (defaults); the best grid-only predictor has    |
     |              | RMSE 79, the best side-only one 87 (benchmarks/problem_stats.py) |
+    | Symmetries   | none: the path's 332 stops are not mapped onto stops by its      |
+    |              | 3-fold rotation (332 / 3 is no integer; nor are cells onto       |
+    |              | cells), and its mirror reverses the direction of travel          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
 
     The path is closed so that "the first collision ahead" always exists; that is why
@@ -301,6 +306,9 @@ class Col2DV(_Col2D):
     |              | paper's range [0, 100]; without walls, 100 means "no collision"    |
     | Distribution | mean 8.4, std 7.7 (defaults); the best grid-only predictor has     |
     |              | RMSE 7.6, the best side-only one 5.4 (benchmarks/problem_stats.py) |
+    | Symmetries   | the 8 of the square (`symmetries`): cells, position and            |
+    |              | velocity move together (100 - x rounds to float32); target         |
+    |              | unchanged                                                          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
 
     Version history: v1, first version.
@@ -315,6 +323,7 @@ class Col2DV(_Col2D):
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
     max_time: ClassVar[float] = 100.0  # fixed with the range, not a parameter
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE
 
     num_disks: tuple[int, int] = (4, 12)
     """Inclusive range of the number of disks per workspace."""
@@ -340,6 +349,14 @@ class Col2DV(_Col2D):
             np.array([0, 0, -v, -v], dtype=np.float32),
             np.array([_SIZE, _SIZE, v, v], dtype=np.float32),
         )
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # Disks, walls (the square's edge) and straight motion are all mapped onto
+        # themselves, so the time to the first hit is unchanged; position and velocity
+        # turn together. 100 - x rounds to float32 (within 2**-18 cell), as any stored
+        # float32 side channel does.
+        side = square_transform_side(batch.side, element, size=float(_SIZE), points=(0,), vectors=(2,))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
 
     def generate_with_disks(self, n, rng):
         centers, radii = sample_disks(n, rng, self.num_disks, self.radius)

@@ -16,21 +16,27 @@ from typing import ClassVar
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 _SPEC = "C3/50-M2-C4/30-M2-F100-F100"  # Table I, shared by the three problems
 
 
-def _boxes(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> np.ndarray:
-    """(n, *shape) uint8 grids, each the union of `count` axis-aligned boxes whose side
-    lengths (in cells, per axis) are uniform in [size[0], size[1]] and whose position is
-    uniform among those that fit in the grid."""
+def _box_corners(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """`count` axis-aligned boxes per grid, as cell index ranges lo <= index < hi per axis
+    ((n, count, D) int64 each): side lengths (in cells, per axis) uniform in [size[0],
+    size[1]], position uniform among those that fit in the grid."""
     dims = len(shape)
     sides = rng.integers(size[0], size[1] + 1, size=(n, count, dims))
     lo = np.floor(rng.random((n, count, dims)) * (np.asarray(shape) - sides + 1)).astype(np.int64)
-    occ = np.zeros((n, *shape), dtype=np.uint8)
-    paint_boxes(occ, lo, lo + sides)
+    return lo, lo + sides
+
+
+def _paint(shape: tuple[int, ...], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(n, *shape) uint8 grids, each the union of its boxes."""
+    occ = np.zeros((len(lo), *shape), dtype=np.uint8)
+    paint_boxes(occ, lo, hi)
     return occ
 
 
@@ -54,9 +60,20 @@ class _LineCollision(Problem):
         high = np.tile(np.asarray(self.grid_shape, dtype=np.float32), 2)
         return np.zeros(2 * dims, dtype=np.float32), high
 
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE  # of the (x, y) square; z is kept
+
+    def scene(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """The obstacles as drawn, before rasterization: a tuple of arrays whose first
+        axis is the example (boxes: cell ranges lo, hi; independent cells: the grid)."""
+        raise NotImplementedError
+
+    def paint(self, scene: tuple[np.ndarray, ...]) -> np.ndarray:
+        """(n, *grid_shape) uint8 occupancy grids of a scene."""
+        raise NotImplementedError
+
     def obstacles(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, *grid_shape) uint8 occupancy grids."""
-        raise NotImplementedError
+        return self.paint(self.scene(n, rng))
 
     def endpoints(self, occ: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start and goal (n, D) float64 on the lattice for each grid, and a mask of the
@@ -64,15 +81,31 @@ class _LineCollision(Problem):
         raise NotImplementedError
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
-        occ = self.obstacles(n, rng)
+        return self.generate_with_scene(n, rng)[0]
+
+    def generate_with_scene(self, n: int, rng: np.random.Generator) -> tuple[Batch, tuple[np.ndarray, ...]]:
+        """`generate`, also returning the scene behind each grid (see `scene`)."""
+        scene = self.scene(n, rng)
+        occ = self.paint(scene)
         start, goal, bad = self.endpoints(occ, rng)
         while bad.any():  # a grid with no free cell for an end point: draw it again
             rows = np.flatnonzero(bad)
-            occ[rows] = self.obstacles(len(rows), rng)
+            redo = self.scene(len(rows), rng)
+            for part, new in zip(scene, redo):
+                part[rows] = new
+            occ[rows] = self.paint(redo)
             start[rows], goal[rows], bad[rows] = self.endpoints(occ[rows], rng)
         label = segments_hit(occ, start, goal)
         side = np.concatenate([start, goal], axis=1).astype(np.float32)  # exact: lattice values
-        return Batch(main=occ, side=side, target=label.astype(np.int64))
+        return Batch(main=occ, side=side, target=label.astype(np.int64)), scene
+
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # The exact label is a property of the segment and the occupied cells' interiors,
+        # both of which the square's symmetries map onto themselves; 20 - x keeps the
+        # 2**-16 lattice, and the end points stay off every cell face.
+        dims = len(self.grid_shape)
+        side = square_transform_side(batch.side, element, size=float(self.grid_shape[0]), points=(0, dims))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
 
     def axes_kwargs(self) -> dict:
         return {"projection": "3d"} if len(self.grid_shape) == 3 else {}
@@ -154,6 +187,12 @@ class Block2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 51% collide (defaults); the best grid-only predictor errs 42%,   |
     |              | the best side-only one 26% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
+    |              | both end points move together (20 - x keeps the lattice);        |
+    |              | label unchanged                                                  |
+    | Variants     | `2d-block-paperbase-v1`: `num_boxes` = 16, calibrated to the     |
+    |              | paper's Base cell (27.2%): 73% collide, grid-only 27.2%,         |
+    |              | side-only 14% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -175,8 +214,20 @@ class Block2D(_LineCollision2D):
     def __post_init__(self):
         _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
 
-    def obstacles(self, n, rng):
-        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+    def scene(self, n, rng):
+        return _box_corners(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+    def paint(self, scene):
+        return _paint(self.grid_shape, *scene)
+
+
+Block2DPaperBase = register_variant(
+    Block2D, "Block2DPaperBase", "2d-block-paperbase-v1", name="2D Block (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 27.2%: more rectangles make a collision likelier, so the grid "
+          "alone tells more."),
+    num_boxes=16,
+)
 
 
 @register_problem
@@ -198,6 +249,12 @@ class Indep2D(_LineCollision2D):
     |              | face is free, and so is running exactly along a grid line        |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 33% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
+    |              | both end points move together (20 - x keeps the lattice);        |
+    |              | label unchanged                                                  |
+    | Variants     | `2d-indep-paperbase-v1`: `density` = 0.1, calibrated to the      |
+    |              | paper's Base cell (33.8%): 66% collide, grid-only 34.0-34.3%,    |
+    |              | side-only 26% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -218,9 +275,21 @@ class Indep2D(_LineCollision2D):
         if not 0.0 <= self.density < 1.0:
             raise UserError(f"density must be in [0, 1), got {self.density}")
 
-    def obstacles(self, n, rng):
+    def scene(self, n, rng):
         # float32 draws: twice as fast as float64, and 2**-24 resolution is plenty here.
-        return (rng.random((n, *self.grid_shape), dtype=np.float32) < self.density).astype(np.uint8)
+        return ((rng.random((n, *self.grid_shape), dtype=np.float32) < self.density).astype(np.uint8),)
+
+    def paint(self, scene):
+        return scene[0].copy()
+
+
+Indep2DPaperBase = register_variant(
+    Indep2D, "Indep2DPaperBase", "2d-indep-paperbase-v1", name="2D Indep (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 33.8%: denser cells make a collision likelier, so the grid "
+          "alone tells more."),
+    density=0.1,
+)
 
 
 @register_problem
@@ -246,6 +315,11 @@ class Block3D(_LineCollision):
     |              | or face is free                                                  |
     | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
     |              | the best side-only one 41% (benchmarks/problem_stats.py)         |
+    | Symmetries   | the 8 of the (x, y) square, z kept (top stays top): cells        |
+    |              | and both end points move together; label unchanged               |
+    | Variants     | `3d-block-paperbase-v1`: `num_boxes` = 25, calibrated to the     |
+    |              | paper's Base cell (25.2%): 75% collide, grid-only 24.7%,         |
+    |              | side-only 24% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
 
     Version history: v1, first version.
@@ -270,8 +344,11 @@ class Block3D(_LineCollision):
     def __post_init__(self):
         _check_boxes(self.num_boxes, self.box_size, self.grid_shape)
 
-    def obstacles(self, n, rng):
-        return _boxes(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+    def scene(self, n, rng):
+        return _box_corners(n, rng, self.grid_shape, self.num_boxes, self.box_size)
+
+    def paint(self, scene):
+        return _paint(self.grid_shape, *scene)
 
     def endpoints(self, occ, rng):
         n = len(occ)
@@ -290,3 +367,12 @@ class Block3D(_LineCollision):
         start = np.column_stack([_points_in_cells(start_cell, face, rng), np.full(n, float(depth))])
         goal = np.column_stack([_points_in_cells(goal_cell, face, rng), np.zeros(n)])
         return start, goal, bad
+
+
+Block3DPaperBase = register_variant(
+    Block3D, "Block3DPaperBase", "3d-block-paperbase-v1", name="3D Block (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 25.2%: more cuboids make a collision likelier, so the grid "
+          "alone tells more."),
+    num_boxes=25,
+)

@@ -31,8 +31,9 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells
+from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 
 REACHED, SETTLED, BUDGET = 1, 0, 2  # outcomes of one simulation; only REACHED is label 1
 
@@ -322,8 +323,13 @@ class Simulation(Problem):
     |              | exhausted in 10^5 default examples (at most 14 events seen)            |
     | Target       | int64: 1 iff the point reaches the goal, 0 iff it settles              |
     | Guarantee    | a start-goal segment that meets no triangle is always 1                |
-    | Balance      | 50% reached (defaults); the best grid-only predictor errs 42%          |
-    |              | (benchmarks/generators_ii.py; the paper's baseline CNN 47%)            |
+    | Balance      | 51% reached (defaults); the best grid-only predictor errs 42.5-44.0%   |
+    |              | (benchmarks/problem_stats.py; the paper's baseline CNN 47%)            |
+    | Symmetries   | the 8 of the square (`symmetries`): cells, start, goal and walls       |
+    |              | move together (100 - x rounds to float32); label unchanged             |
+    | Variants     | `simulation-paperbase-v1`: `num_triangles` = 110, `radius` = (2, 5),   |
+    |              | calibrated to the paper's Base cell (47.0%): 48% reached, grid-only    |
+    |              | 45.4-47.6% (benchmarks/problem_stats.py)                               |
     | Network      | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                       |
 
     Version history: v1, first version.
@@ -340,6 +346,7 @@ class Simulation(Problem):
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 0.239, "mixin": 0.268, "stack": 0.350, "kernel": None, "baseline": 0.470,
     }
+    symmetries: ClassVar[tuple[str, ...]] = SQUARE
 
     num_triangles: int = 22
     """Triangles per example (they may overlap)."""
@@ -401,6 +408,14 @@ class Simulation(Problem):
         side = np.concatenate([start, goal], axis=1).astype(np.float32)
         return SimulationBatch(main=occ, side=side, target=(outcome == REACHED).astype(np.int64), triangles=tris)
 
+    def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
+        # The pull toward the goal, the projection onto admissible directions and the
+        # square's walls are all invariant under its symmetries (a mirror flips triangle
+        # orientation, which the dynamics normalize). Triangles are not kept: the result
+        # is a plain Batch.
+        side = square_transform_side(batch.side, element, size=float(self.grid_shape[0]), points=(0, 2))
+        return Batch(main=square_transform_grid(batch.main, element), side=side, target=batch.target.copy())
+
     def simulate(self, tris: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Outcomes (n,) for triangles (n, K, 3, 2) and start/goal (n, 2) in cells."""
         count = np.full(len(tris), tris.shape[1], dtype=np.int64)
@@ -430,3 +445,13 @@ class Simulation(Problem):
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title("reached" if reached else "settled", color=color)
+
+
+SimulationPaperBase = register_variant(
+    Simulation, "SimulationPaperBase", "simulation-paperbase-v1", name="Simulation (paper Base)",
+    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+          "much as the paper's Base cell, 47.0%: many small triangles make every grid look alike, so "
+          "the grid alone tells less."),
+    num_triangles=110,
+    radius=(2.0, 5.0),
+)
