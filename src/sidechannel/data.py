@@ -10,7 +10,11 @@ Layout (format version 1); a file in this layout, however it was made, can be tr
     target   int64 class labels (classification) or float32 values (regression), (n,)
     attrs    format_version = 1, problem_id (e.g. "2d-block-v1"), complete = True, and
              optionally params (JSON of the generator parameters; defaults otherwise),
-             seed, n, chunk, package_version, format = "sidechannel-dataset"
+             seed, n, chunk, package_version, format = "sidechannel-dataset";
+             problem (JSON) makes the file self-describing: written by `import_arrays`
+             (`sidechannel import`), it describes the user's own problem (grid shape,
+             side size, task, classes or target range, side range, network; see
+             problems/imported.py) and problem_id is then its name, registered nowhere
 
 `write_dataset` generates in chunks of `chunk` rows; chunk i is drawn from child i of
 `np.random.SeedSequence(seed)`, so a file is a function of (problem, params, seed,
@@ -48,6 +52,7 @@ from sidechannel import __version__
 from sidechannel.errors import UserError
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
+from sidechannel.problems.imported import ImportedProblem, from_arrays
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
@@ -238,7 +243,10 @@ class _progress:
 def save_batch(path: str | Path, problem: Problem, batch: Batch, **attrs) -> Path:
     """Write examples already in memory (your own, or a generator's) in the dataset
     layout, atomically; `attrs` are extra metadata (e.g. seed=3)."""
-    path = Path(path)
+    return _write_batch(Path(path), problem, batch, attrs)
+
+
+def _write_batch(path: Path, problem: Problem, batch: Batch, attrs: dict) -> Path:
     _check_batch(problem, batch)
 
     def fill(f: h5py.File) -> None:
@@ -430,6 +438,8 @@ def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
         )
     if not bool(attrs.get("complete", False)):
         raise UserError(f"{path}: incomplete file (its writer did not finish, no complete=True attribute); write it again")
+    if "problem" in attrs:
+        return _described_problem(path, attrs, problem_id)
     if "problem_id" not in attrs:
         raise UserError(f"{path}: no problem_id attribute; it says which problem the rows belong to")
     try:
@@ -450,6 +460,21 @@ def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
         return get_problem(cls.id, **params)
     except UserError as err:
         raise UserError(f"{path}: {err}") from None
+
+
+def _described_problem(path: Path, attrs, problem_id: str | None) -> ImportedProblem:
+    """The problem a self-describing file (from `sidechannel import`) describes."""
+    try:
+        problem = ImportedProblem.from_description(json.loads(attrs["problem"]))
+    except json.JSONDecodeError as err:
+        raise UserError(f"{path}: problem attribute is not valid JSON ({err})") from None
+    except UserError as err:
+        raise UserError(f"{path}: {err}") from None
+    if str(attrs.get("problem_id", "")) != problem.id:
+        raise UserError(f"{path}: problem_id {attrs.get('problem_id')!r} is not the described problem's name {problem.id!r}")
+    if problem_id is not None and problem_id != problem.id:
+        raise UserError(f"{path} holds problem {problem.id} (imported data), not {problem_id}")
+    return problem
 
 
 def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
@@ -476,3 +501,103 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
             raise UserError(f"{path}: {name} has dtype {ds.dtype}, expected {dtype} for {problem.id}")
     if "n" in f.attrs and int(f.attrs["n"]) != n:
         raise UserError(f"{path}: metadata says n = {int(f.attrs['n'])} but the datasets hold {n} rows")
+
+
+# --- which problem a run trains on ------------------------------------------------------
+
+
+def resolve_problem(
+    problem_id: str | None, params: dict | None = None, data: str | Path | None = None, test_data: str | Path | None = None
+) -> Problem:
+    """The problem a run trains on, from its config's problem, problem_params, data and
+    test_data (the one place that decides it, for training, reports and plots).
+
+    A self-describing file (from `sidechannel import`) names its own problem: it is that
+    one, `problem_id` must be None or its name, and there are no parameters. Otherwise
+    the registered problem `problem_id` (None: the data file's) with `params`; a data file
+    of another problem is a UserError. A test file must fit the training problem."""
+    params = params or {}
+    if data is None:
+        if problem_id is None:
+            raise UserError("give a problem id or a dataset file (--data)")
+        if test_data is not None:
+            raise UserError("test_data given without data; give both files or neither")
+        return get_problem(problem_id, **params)
+    with open_dataset(data, problem_id) as ds:
+        problem = ds.problem
+    if isinstance(problem, ImportedProblem):
+        if params:
+            raise UserError(f"problem {problem.id} is imported data and takes no parameters (got {', '.join(sorted(params))})")
+    else:
+        problem = get_problem(problem.id, **params)
+    if test_data is not None:
+        with open_dataset(test_data) as ds:
+            _check_fits(test_data, ds.problem, problem)
+    return problem
+
+
+def config_problem(cfg) -> Problem:
+    """`resolve_problem` for a TrainConfig or its dict (a run folder's config.json)."""
+    get = cfg.get if isinstance(cfg, dict) else lambda key: getattr(cfg, key)
+    return resolve_problem(get("problem"), get("problem_params"), get("data"), get("test_data"))
+
+
+def _check_fits(path, test: Problem, train: Problem) -> None:
+    same = (test.id, test.grid_shape, test.side_dim, test.task) == (train.id, train.grid_shape, train.side_dim, train.task)
+    if not same or (train.task == "classification" and test.num_classes > train.num_classes):
+        raise UserError(
+            f"{path} holds {test.id} ({'x'.join(map(str, test.grid_shape))} grid, side {test.side_dim}, {test.task}"
+            f"{f', {test.num_classes} classes' if test.task == 'classification' else ''}), which does not fit the "
+            f"training problem {train.id} ({'x'.join(map(str, train.grid_shape))}, side {train.side_dim}, {train.task}"
+            f"{f', {train.num_classes} classes' if train.task == 'classification' else ''})"
+        )
+
+
+# --- importing the user's own arrays ----------------------------------------------------
+
+
+def load_arrays(main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None,
+                npz: str | Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(main, side, target) from three .npy files, or from one .npz holding arrays with
+    those names; a missing or unreadable file is a UserError."""
+    if npz is not None:
+        if any(p is not None for p in (main, side, target)):
+            raise UserError("give either --npz or all of --main, --side and --target, not both")
+        with _load(npz) as z:
+            missing = [k for k in ("main", "side", "target") if k not in z.files]
+            if missing:
+                raise UserError(f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
+                                "(save with np.savez(FILE, main=..., side=..., target=...))")
+            return z["main"], z["side"], z["target"]
+    if any(p is None for p in (main, side, target)):
+        raise UserError("give all of --main, --side and --target (.npy files), or --npz")
+    return _load(main), _load(side), _load(target)
+
+
+def _load(path: str | Path):
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    try:
+        # A memory map: the checks read the arrays once, nothing is copied until written.
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise UserError(f"{path}: not a NumPy .npy/.npz file of numbers ({_reason(err)})") from None
+
+
+def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str,
+                  **describe) -> ImportedProblem:
+    """Check the user's arrays, describe them (`problems.imported.from_arrays`, whose
+    keyword arguments `describe` takes) and write a self-describing dataset file.
+
+    Everything is checked before the file is created; the name must not be a registered
+    problem's. Returns the problem."""
+    try:
+        taken = problem_class(name).id
+    except UserError:
+        taken = None
+    if taken is not None:
+        raise UserError(f"name {name!r} is taken by the registered problem {taken}; choose another --name")
+    problem, batch = from_arrays(main, side, target, name=name, **describe)
+    _write_batch(Path(path), problem, batch, {"problem": json.dumps(problem.describe())})
+    return problem
