@@ -21,7 +21,8 @@ import torch
 
 from sidechannel.errors import UserError
 from sidechannel.models import list_models, parse_arch
-from sidechannel.problems import Problem, get_problem
+from sidechannel.data import dataset_rows, resolve_problem
+from sidechannel.problems import Problem
 from sidechannel.train import TrainConfig, train
 
 
@@ -112,7 +113,12 @@ def compare(
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     p = PRESETS[preset]
-    problem = get_problem(problem_id)
+    overrides = dict(overrides or {})
+    # A data file decides the problem (its own, if self-describing); its last rows are the
+    # test pool unless a test file is given: the preset's number, at most a fifth of it.
+    problem = resolve_problem(problem_id, None, data, overrides.get("test_data"))
+    if data is not None and overrides.get("test_data") is None and "test_size" not in overrides:
+        overrides["test_size"] = max(1, min(p.test_size, dataset_rows(data) // 5))
     if not archs or archs == ["paper"]:
         archs = default_archs(problem, p)
     elif archs == ["all"]:

@@ -536,6 +536,12 @@ def resolve_problem(
     return problem
 
 
+def dataset_rows(path: str | Path) -> int:
+    """Number of examples in a dataset file (checked as `open_dataset` checks it)."""
+    with open_dataset(path) as ds:
+        return len(ds)
+
+
 def config_problem(cfg) -> Problem:
     """`resolve_problem` for a TrainConfig or its dict (a run folder's config.json)."""
     get = cfg.get if isinstance(cfg, dict) else lambda key: getattr(cfg, key)

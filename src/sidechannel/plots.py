@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from sidechannel.data import config_problem, open_dataset  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 
 
@@ -44,9 +45,7 @@ def _arch(run_dir: Path) -> str:
 
 def _error_label(run_dir: Path) -> tuple[str, bool]:
     cfg = json.loads((run_dir / "config.json").read_text())
-    from sidechannel.problems import get_problem
-
-    problem = get_problem(cfg["problem"])
+    problem = config_problem(cfg)
     if problem.task == "classification":
         return "test error rate (smoothed)", True
     return f"test RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
@@ -83,8 +82,14 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     return path
 
 
-def _examples(problem, n: int, seed: int):
-    return problem.generate(n, np.random.default_rng(np.random.SeedSequence([seed, 99])))
+def _examples(problem, cfg, n: int, seed: int):
+    """Examples to draw: a run on a dataset file shows its first held-out rows (the test
+    file's, or the first of the data file's last test_size rows); otherwise new ones."""
+    if cfg.data is None:
+        return problem.generate(n, np.random.default_rng(np.random.SeedSequence([seed, 99])))
+    with open_dataset(cfg.test_data or cfg.data) as ds:
+        start = 0 if cfg.test_data else max(0, len(ds) - cfg.test_size)
+        return ds.read(start, start + n)
 
 
 def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
@@ -97,7 +102,8 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
     model, problem, cfg, norm = load_run(run_dir)
     if not hasattr(model, "activation_map"):
         raise UserError(f"{cfg.arch} has no activation map to draw")
-    batch = _examples(problem, n, seed)
+    batch = _examples(problem, cfg, n, seed)
+    n = len(batch)
     _, side = norm.inputs(batch)
     with torch.no_grad():
         maps = model.activation_map(side)[:, 0].cpu().numpy()  # (n, *grid), channel 0
@@ -138,9 +144,7 @@ def plot_regression(run_dir: Path, path: Path) -> Path:
     if not file.exists():
         raise UserError(f"{run_dir} has no predictions.npz; is the run finished?")
     cfg = json.loads((run_dir / "config.json").read_text())
-    from sidechannel.problems import get_problem
-
-    if get_problem(cfg["problem"]).task != "regression":
+    if config_problem(cfg).task != "regression":
         raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
     data = np.load(file)
     pred, truth = data["prediction"].astype(float), data["target"].astype(float)

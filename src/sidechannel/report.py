@@ -7,6 +7,7 @@ import csv
 import json
 from pathlib import Path
 
+from sidechannel.data import config_problem
 from sidechannel.plots import plot_curves, plot_maps, plot_regression, run_dirs
 from sidechannel.problems import get_problem
 
@@ -69,7 +70,7 @@ def _cell(key: str, r: dict, paper: dict) -> str:
 def write_report(folder: Path) -> Path:
     folder = Path(folder)
     meta = json.loads((folder / "compare.json").read_text())
-    problem = get_problem(meta["problem"])
+    problem = config_problem(meta["config"])
     table = rows(folder)
     order = {r: i for i, r in enumerate(meta.get("archs", []))}
     table.sort(key=lambda r: order.get(r["arch"], len(order)))
@@ -97,7 +98,7 @@ def write_report(folder: Path) -> Path:
         "",
         f"Network `{c['spec'] or problem.spec}`; {unit}. Budget: preset `{meta['preset']['name']}`, "
         f"{c['steps']} steps of batch {c['batch_size']}, Adam lr {c['lr']:g}, "
-        f"{c['train_size']:,} training examples, test pool {c['test_size']:,} "
+        + _data_sentence(c) +
         f"(smoothed over {c['smooth']} evaluations of {c['eval_subset']} examples every {c['eval_every']} steps), seed {c['seed']}"
         + (f", at most {c['time_limit']:g} s per run" if c.get("time_limit") else "")
         + ".",
@@ -107,10 +108,14 @@ def write_report(folder: Path) -> Path:
         "|" + "---|" * len(COLUMNS),
     ]
     lines += ["| " + " | ".join(_cell(k, r, problem.paper_errors) for k, _ in COLUMNS) + " |" for r in table]
+    paper_note = (
+        "The paper's column is its Table II cell for the architecture family (for the activation map, its best width). "
+        if problem.paper_errors
+        else f"No paper cell exists: {problem.id} is not one of the paper's problems, so its Table II has nothing to compare with. "
+    )
     lines += [
         "",
-        "The paper's column is its Table II cell for the architecture family (for the activation map, "
-        "its best width). Time to error is wall time until the smoothed test error first reached each level; "
+        paper_note + "Time to error is wall time until the smoothed test error first reached each level; "
         "peak memory is " + (table[0]["memory_kind"] if table else "-") + ".",
         "",
     ]
@@ -118,6 +123,14 @@ def write_report(folder: Path) -> Path:
     path = folder / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _data_sentence(c: dict) -> str:
+    """Where the training examples and the test pool came from."""
+    if c.get("data") is None:
+        return f"{c['train_size']:,} training examples, test pool {c['test_size']:,} "
+    pool = f"test pool {c['test_data']}" if c.get("test_data") else f"test pool the last {c['test_size']:,} rows of it"
+    return f"training examples from {c['data']}, {pool} "
 
 
 def has_activation_map(arch: str) -> bool:

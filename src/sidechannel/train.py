@@ -34,8 +34,9 @@ import torch
 import torch.distributed as dist
 
 from sidechannel import __version__
+from sidechannel.data import config_problem
 from sidechannel.errors import UserError
-from sidechannel.problems import Batch, Problem, get_problem
+from sidechannel.problems import Batch, Problem
 
 
 @dataclass
@@ -308,7 +309,7 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
     from sidechannel.models import build_model
 
     rank, world = _dist_info()
-    problem = get_problem(cfg.problem, **cfg.problem_params)
+    problem = config_problem(cfg)
     cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
     if cfg.batch_size % world:
         raise UserError(f"batch_size={cfg.batch_size} does not split over {world} processes")
@@ -475,7 +476,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
 
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
     cfg = config_from_dict(state["config"])
-    problem = get_problem(cfg.problem, **cfg.problem_params)
+    problem = config_problem(cfg)
     model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
     model.load_state_dict(state["model"])
     dev = torch.device(device)

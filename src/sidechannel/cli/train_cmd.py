@@ -18,10 +18,13 @@ plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", 
 app.add_typer(plot_app, name="plot")
 
 
-def _problem_params(problem: str, items: list[str] | None) -> dict:
+def _problem_params(problem, items: list[str] | None) -> dict:
     from sidechannel.problems.base import parse_params
+    from sidechannel.problems.imported import ImportedProblem
 
-    return parse_params(problem, items or [])
+    if items and isinstance(problem, ImportedProblem):
+        raise UserError(f"problem {problem.id} is imported data and takes no --param")
+    return parse_params(problem.id, items) if items else {}
 
 
 def train_command(
@@ -32,32 +35,47 @@ def train_command(
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.compare import run_name
-    from sidechannel.problems import get_problem
+    from sidechannel.data import resolve_problem
     from sidechannel.train import train
 
-    fields["problem_params"] = _problem_params(fields["problem"], fields["problem_params"])
+    # Without --problem: the --data file's problem, else the config's default one.
+    problem = resolve_problem(fields["problem"] or (None if fields["data"] else TrainConfig.problem), None,
+                              fields["data"], fields["test_data"])
+    fields["problem"] = problem.id
+    fields["problem_params"] = _problem_params(problem, fields["problem_params"])
     fields["error_levels"] = tuple(fields["error_levels"] or ())
     cfg = TrainConfig(**fields)
     if out is None:
         if resume:
             raise UserError("--resume needs --out, the run folder to continue")
-        out = Path("runs") / f"{run_name(get_problem(cfg.problem).id, cfg.arch, cfg.seed)}__{int(time.time())}"
+        out = Path("runs") / f"{run_name(problem.id, cfg.arch, cfg.seed)}__{int(time.time())}"
     summary = train(cfg, out, resume=resume, progress=progress)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"run folder: {out}")
 
 
-app.command("train")(with_parameters(train_command, config_parameters(TrainConfig, rename={"problem_params": "param"})))
+def _train_parameters() -> list:
+    """TrainConfig's fields as options; --problem may be left out when --data names one."""
+    params = config_parameters(TrainConfig, rename={"problem_params": "param"})
+    problem_help = (f"Problem id (see `sidechannel problems`); default: the --data file's problem, else {TrainConfig.problem}. "
+                    "The latest version if given without one.")
+    option = Annotated[Optional[str], typer.Option("--problem", help=problem_help)]
+    return [p.replace(default=None, annotation=option) if p.name == "problem" else p for p in params]
+
+
+app.command("train")(with_parameters(train_command, _train_parameters()))
 
 
 @app.command()
 def compare(
-    problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block.")],
+    problem: Annotated[Optional[str], typer.Argument(help="Problem id, e.g. 2d-block; may be left out with --data (the file's problem).")] = None,
     preset: Annotated[str, typer.Option(help="Budget: quick (minutes on a CPU) or paper (long, for a GPU).")] = "quick",
     arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=1000 (repeatable); 'paper' (default) is the paper's set, 'all' adds every other registered one.")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset}__{seed}. Running again resumes it.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of data, order and initialization.")] = 0,
-    data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating.")] = None,
+    data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating (e.g. from `sidechannel import`).")] = None,
+    test_data: Annotated[Optional[str], typer.Option(help="Held-out test file; default: the last --test-size rows of --data.")] = None,
+    test_size: Annotated[Optional[int], typer.Option(help="Test pool size; default the preset's, at most a fifth of a --data file.")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Override the preset's step budget.")] = None,
     time_limit: Annotated[Optional[float], typer.Option(help="Override the preset's seconds per run.")] = None,
     batch_size: Annotated[Optional[int], typer.Option(help="Override the preset's batch size.")] = None,
@@ -68,11 +86,12 @@ def compare(
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
     from sidechannel.compare import compare as run_compare
-    from sidechannel.problems import get_problem
+    from sidechannel.data import resolve_problem
 
-    pid = get_problem(problem).id
+    pid = resolve_problem(problem, None, data, test_data).id
     out = out or Path("runs") / f"compare__{pid}__{preset}__{seed}"
-    overrides = {k: v for k, v in {"steps": steps, "time_limit": time_limit, "batch_size": batch_size, "spec": spec}.items() if v is not None}
+    overrides = {"steps": steps, "time_limit": time_limit, "batch_size": batch_size, "spec": spec, "test_data": test_data, "test_size": test_size}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     run_compare(pid, out, preset=preset, archs=arch, seed=seed, data=data, overrides=overrides, device=device, progress=progress, threads=threads)
     typer.echo(f"report: {out / 'report.md'}")
 

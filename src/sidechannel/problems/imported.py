@@ -77,7 +77,7 @@ class ImportedProblem(Problem):
 
     @property
     def name(self) -> str:
-        return f"{self.id} (imported data)"
+        return "imported data"
 
     def __post_init__(self):
         _check_description(self)
