@@ -14,6 +14,9 @@ Beyond the paper: the extensions its conclusion proposes (Section VI) and two mo
     film               per-channel scale and shift after each conv film.py
     coordconv          coordinate channels stacked, plus mix-in    coordconv.py
 
+Plugins add their own after these (entry point group `sidechannel.models`, see
+sidechannel/plugins.py).
+
 Shared pieces: the layer notation (spec.py), conv and FC stages (blocks.py), the common
 interface and input checks (base.py), the registry (registry.py), sizes (summary.py).
 """
@@ -24,6 +27,18 @@ from sidechannel.models import activation_deconv, hybrid, compact_stack, film, c
 from sidechannel.models.base import SideChannelNet
 from sidechannel.models.registry import build_model, list_models, model_options, parse_arch, register_model
 from sidechannel.models.spec import parse_spec, resolve_spec
+from sidechannel.models.registry import _REGISTRY
+from sidechannel.plugins import MODELS as _GROUP, load_plugins as _load_plugins
+
+
+def _register_plugin(ep, obj) -> None:
+    # A module registered its architectures when it was imported; a class is registered
+    # here under the entry point's name.
+    if isinstance(obj, type) and obj not in _REGISTRY.values():
+        register_model(ep.name)(obj)
+
+
+_load_plugins(_GROUP, _register_plugin)  # last: a plugin imports the names above
 
 __all__ = [
     "SideChannelNet",

@@ -1,8 +1,10 @@
 """Test problems of the paper (Section IV), one module per problem family.
 
-Importing this package registers every built-in problem.
+Importing this package registers every built-in problem, then those of plugins
+(entry point group `sidechannel.problems`, see sidechannel/plugins.py).
 """
 
+from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem
 
 # Each module below registers its problems on import.
@@ -10,5 +12,21 @@ from sidechannel.problems import line_collision  # noqa: E402,F401  (2D Block, 2
 from sidechannel.problems import col2d  # noqa: E402,F401  (Col 2D F, Col 2D V)
 from sidechannel.problems import simulation  # noqa: E402,F401  (Simulation)
 from sidechannel.problems import col_arm  # noqa: E402,F401  (Col Arm)
+from sidechannel.problems.base import problem_class as _problem_class  # noqa: E402
+from sidechannel.plugins import PROBLEMS as _GROUP, load_plugins as _load_plugins  # noqa: E402
+
+
+def _register_plugin(ep, obj) -> None:
+    # A module registered its problems when it was imported; a class is registered here.
+    if isinstance(obj, type) and issubclass(obj, Problem):
+        try:
+            if _problem_class(obj.id) is obj:
+                return
+        except UserError:
+            pass
+        register_problem(obj)
+
+
+_load_plugins(_GROUP, _register_plugin)  # last: a plugin imports the names above
 
 __all__ = ["Batch", "Problem", "Task", "get_problem", "list_problems", "register_problem"]
