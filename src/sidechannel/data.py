@@ -523,6 +523,8 @@ def resolve_problem(
         if test_data is not None:
             raise UserError("test_data given without data; give both files or neither")
         return get_problem(problem_id, **params)
+    if problem_id is not None and problem_id not in _imported_names(data):
+        problem_id = problem_class(problem_id).id  # the full id, for messages and checks
     with open_dataset(data, problem_id) as ds:
         problem = ds.problem
     if isinstance(problem, ImportedProblem):
@@ -534,6 +536,15 @@ def resolve_problem(
         with open_dataset(test_data) as ds:
             _check_fits(test_data, ds.problem, problem)
     return problem
+
+
+def _imported_names(path: str | Path) -> set[str]:
+    """The problem name of a self-describing file, as a set (empty otherwise)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return {str(f.attrs["problem_id"])} if "problem" in f.attrs and "problem_id" in f.attrs else set()
+    except OSError:
+        return set()  # open_dataset says what is wrong with the file
 
 
 def dataset_rows(path: str | Path) -> int:
