@@ -409,3 +409,29 @@ print(json.dumps(out))
     assert broken and all(line.startswith("sidechannel: plugin 'broken' (sc_broken_missing.problems from sc_broken")
                           and "ModuleNotFoundError" in line for line in broken), done.stderr
     assert len(broken) == 2, done.stderr
+
+
+def test_the_readme_example_imports_as_described(tmp_path, monkeypatch, capsys):
+    readme = (SRC.parent / "README.md").read_text()
+    section = readme[readme.index("## Your own data"):]
+    snippet = section[section.index("```python\n") + len("```python\n"):section.index("```\n", section.index("```python"))]
+    monkeypatch.chdir(tmp_path)
+    exec(compile(snippet, "README snippet", "exec"), {})
+    commands = section[section.index("```sh\n") + len("```sh\n"):].split("```")[0].splitlines()
+    import shlex
+
+    args = shlex.split(next(c for c in commands if c.startswith("sidechannel import")))[1:]
+    code, stdout, err = run(monkeypatch, capsys, *args)
+    assert code == 0, err
+    with open_dataset(tmp_path / "fuller.h5") as ds:
+        p, target = ds.problem, ds.load().target
+    assert (p.id, p.grid_shape, p.side_dim, p.num_classes) == ("fuller", (16, 16), 2, 2)
+    assert len(target) == 20_000 and 0.3 < target.mean() < 0.7  # both labels common
+
+
+def test_show_draws_an_imported_file(tmp_path, monkeypatch, capsys, imported):
+    (data, _), _ = imported
+    png = tmp_path / "toy.png"
+    code, _, err = run(monkeypatch, capsys, "show", "toy", "--data", str(data), "--n", "2", "--out", str(png))
+    assert code == 0, err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -90,6 +90,15 @@ class ImportedProblem(Problem):
             f"problem {self.id} is imported data and has no generator; train on its dataset file (--data FILE)"
         )
 
+    def draw(self, ax, batch: Batch, i: int) -> None:
+        """The grid (3D: occupied cells along the last axis, counted), the target in the
+        title; nothing is known of what the side channel means, so it is printed."""
+        grid = batch.main[i].sum(-1) if len(self.grid_shape) == 3 else batch.main[i]
+        ax.imshow(grid.T, origin="lower", cmap="Greys", extent=(0, grid.shape[0], 0, grid.shape[1]))
+        target = f"class {int(batch.target[i])}" if self.task == "classification" else f"{float(batch.target[i]):.3g}"
+        side = ", ".join(f"{v:.3g}" for v in batch.side[i][:6]) + (", ..." if self.side_dim > 6 else "")
+        ax.set_title(f"{target}\nside ({side})", fontsize=9)
+
     def params(self) -> dict:
         """No generator parameters: the description lives in `describe()`."""
         return {}
