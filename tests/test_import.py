@@ -126,6 +126,8 @@ def _bad(kind: str, folder: Path) -> tuple[list[str], str]:
         "collision": "name '2d-block' is taken by the registered problem 2d-block-v1; choose another --name",
         "bad name": "name 'my robot' must start with a letter or digit",
         "npz keys": "has no array target; it holds main, side",
+        "npz as npy": "is an .npz archive; give it with --npz",
+        "npy as npz": "is a single .npy array; give it with --main, --side or --target",
     }[kind]
     name = {"collision": "2d-block", "bad name": "my robot"}.get(kind, "mine")
     main = main.astype(np.uint8)
@@ -161,12 +163,18 @@ def _bad(kind: str, folder: Path) -> tuple[list[str], str]:
     if kind == "npz keys":
         np.savez(folder / "a.npz", main=main, side=side)
         return ["--npz", str(folder / "a.npz"), *extra, "--name", name], message
-    return [*save(folder, main, side, target), *extra, "--name", name], message
+    args = save(folder, main, side, target)
+    if kind == "npz as npy":
+        np.savez(folder / "a.npz", main=main, side=side, target=target)
+        args[1] = str(folder / "a.npz")
+    elif kind == "npy as npz":
+        args = ["--npz", args[1]]
+    return [*args, *extra, "--name", name], message
 
 
 @pytest.mark.parametrize("kind", ["lengths", "not01", "float grid", "nan side", "inf target", "fraction label",
                                   "negative label", "label range", "target range", "side range", "empty",
-                                  "collision", "bad name", "npz keys"])
+                                  "collision", "bad name", "npz keys", "npz as npy", "npy as npz"])
 def test_bad_input_is_one_line_exit_2_and_no_file(tmp_path, monkeypatch, capsys, kind):
     args, message = _bad(kind, tmp_path)
     out = tmp_path / "sub" / "out.h5"

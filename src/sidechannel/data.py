@@ -580,7 +580,10 @@ def load_arrays(main: str | Path | None = None, side: str | Path | None = None, 
     if npz is not None:
         if any(p is not None for p in (main, side, target)):
             raise UserError("give either --npz or all of --main, --side and --target, not both")
-        with _load(npz) as z:
+        z = _load(npz)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise UserError(f"{npz} is a single .npy array; give it with --main, --side or --target, or save all three with np.savez")
+        with z:
             missing = [k for k in ("main", "side", "target") if k not in z.files]
             if missing:
                 raise UserError(f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
@@ -588,7 +591,12 @@ def load_arrays(main: str | Path | None = None, side: str | Path | None = None, 
             return z["main"], z["side"], z["target"]
     if any(p is None for p in (main, side, target)):
         raise UserError("give all of --main, --side and --target (.npy files), or --npz")
-    return _load(main), _load(side), _load(target)
+    arrays = []
+    for key, path in (("main", main), ("side", side), ("target", target)):
+        arrays.append(_load(path))
+        if isinstance(arrays[-1], np.lib.npyio.NpzFile):
+            raise UserError(f"--{key} {path} is an .npz archive; give it with --npz, or one array per .npy file")
+    return tuple(arrays)
 
 
 def _load(path: str | Path):
