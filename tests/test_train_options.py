@@ -110,6 +110,16 @@ def test_every_bad_value_is_one_line_and_leaves_no_folder(tmp_path, change, mess
     assert not out.exists()
 
 
+def test_augment_needs_a_symmetry_group_and_keeps_runs_exact(tmp_path):
+    with pytest.raises(UserError, match="no symmetry group to augment with"):
+        train(replace(BASE, problem="col2d-f", augment=True), tmp_path / "f", progress=False)
+    assert not (tmp_path / "f").exists()
+    cfg = replace(BASE, problem="2d-block", spec="C3/4-M2-F16", augment=True, online=True, steps=30, test_size=200)
+    a = train(cfg, tmp_path / "a", progress=False)
+    b = train(cfg, tmp_path / "b", progress=False)
+    assert a["recipe"]["augment"] and a["test_error"] == b["test_error"]
+
+
 def test_an_existing_file_is_not_a_run_folder(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(UserError, match="exists and is not a folder"):

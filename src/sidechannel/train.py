@@ -46,13 +46,14 @@ from sidechannel.data import (
     EpochBatches,
     Examples,
     OnlineBatches,
+    config_problem,
     open_dataset,
     seeded,
 )
 from sidechannel.errors import UserError
 from sidechannel.models import arch_family, build_model
 from sidechannel.precision import MEMORY_FORMATS, PRECISIONS, autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
-from sidechannel.problems import Batch, Problem, get_problem
+from sidechannel.problems import Batch, Problem
 from sidechannel.tasks import Task, get_task
 
 SCHEDULES = ("constant", "cosine")
@@ -345,13 +346,13 @@ class Run:
     def __init__(self, cfg: TrainConfig, out: Path, *, resume: bool):
         cfg.validate()
         self.rank, self.world = _dist_info()
-        problem = get_problem(cfg.problem, **cfg.problem_params)
+        problem = config_problem(cfg)
         self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
         self.problem, self.task, self.out = problem, get_task(problem.task), out
         if cfg.batch_size % self.world:
             raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")
-        if cfg.augment and not problem.symmetries:
-            raise UserError(f"{problem.id} declares no symmetry (its label is not invariant under any rotation or mirror); drop --augment")
+        if cfg.augment:
+            problem.require_symmetries()
         if out.exists() and not out.is_dir():
             raise UserError(f"{out} exists and is not a folder; give a run folder")
         self.device = pick_device(cfg.device)
@@ -626,7 +627,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     """Rebuild a finished or checkpointed run: (model in eval mode, problem, config, normalizer)."""
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
     cfg = config_from_dict(state["config"])
-    problem = get_problem(cfg.problem, **cfg.problem_params)
+    problem = config_problem(cfg)
     model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
     model.load_state_dict(state["model"])
     dev = torch.device(device)
