@@ -63,11 +63,12 @@ PRESETS = {
     # runs at once) so that `reproduce --preset cpu --jobs 2` takes about an hour when
     # the machine is otherwise idle. Measured ms per step at these batches (bf16, one
     # thread): 20x20 networks 9-35, 3D Block 65-300, 100x100 networks 130-500, Col Arm
-    # 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). The cap stops a run
-    # whose machine is busier than that; the report states the steps each run got.
+    # 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). Budgets are in steps,
+    # so a cell does not depend on the machine's load; the 20-minute cap per run is only
+    # a safety net, and the report states the steps each run got.
     "cpu": Preset(
         "cpu", steps=3000, batch_size=100, train_size=200_000, test_size=5_000, eval_every=100,
-        eval_subset=500, smooth=10, activation_widths=(10, 1000, 2000), time_limit=400.0,
+        eval_subset=500, smooth=10, activation_widths=(10, 1000, 2000), time_limit=1200.0,
         description="about an hour on a 2-core CPU for all seven problems; budgets per problem",
         per_problem=(
             ("3d-block", (("steps", 1000), ("batch_size", 20), ("train_size", 50_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
