@@ -20,7 +20,7 @@ from sidechannel.compare import compare
 ROOT = Path(__file__).resolve().parent
 CASES = [
     # (problem, architectures, overrides of the quick preset, tolerance kind, tolerance)
-    ("2d-block", None, {}, "points", 1.5),
+    ("2d-block", None, {"time_limit": None}, "points", 1.5),  # steps decide, not the load
     ("col2d-v", ["mixin", "activation:hidden=1000"], {"steps": 300, "batch_size": 20, "train_size": 20_000, "test_size": 2_000, "eval_every": 50, "time_limit": None}, "relative", 0.05),
 ]
 
