@@ -71,11 +71,11 @@ PRESETS = {
         eval_subset=500, smooth=10, activation_widths=(10, 1000, 2000), time_limit=1200.0,
         description="about an hour on a 2-core CPU for all seven problems; budgets per problem",
         per_problem=(
-            ("3d-block", (("steps", 1000), ("batch_size", 20), ("train_size", 50_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("3d-block", (("steps", 600), ("batch_size", 20), ("train_size", 50_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
             ("simulation", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col2d-f", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col2d-v", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col-arm", (("steps", 150), ("batch_size", 8), ("train_size", 5_000), ("test_size", 500), ("eval_every", 25), ("eval_subset", 200), ("smooth", 4))),
+            ("col2d-f", (("steps", 400), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("col2d-v", (("steps", 400), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
+            ("col-arm", (("steps", 100), ("batch_size", 8), ("train_size", 5_000), ("test_size", 500), ("eval_every", 25), ("eval_subset", 200), ("smooth", 4))),
         ),
     ),
     "paper": Preset(
