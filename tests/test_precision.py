@@ -49,7 +49,7 @@ def test_the_cpu_flags_are_read_from_this_machine():
 def test_memory_format_rule():
     assert P.memory_format("auto", 2, "bf16") is torch.channels_last
     assert P.memory_format("auto", 3, "fp32") is torch.channels_last_3d
-    assert P.memory_format("auto", 3, "bf16") is torch.contiguous_format
+    assert P.memory_format("auto", 3, "bf16") is torch.channels_last_3d
     assert P.memory_format("contiguous", 2, "fp32") is torch.contiguous_format
     with pytest.raises(UserError, match="memory_format must be one of"):
         P.memory_format("nchw", 2, "fp32")

@@ -8,10 +8,10 @@ this project's reference CPU (2-core Xeon with AMX) bf16 steps are 2-3.5x faster
 fp32 (benchmarks/train_speed.py).
 
 Memory format: channels-last (2D) or channels-last-3d through the conv/pool stages.
-Measured on the reference CPU (benchmarks/train_speed.py): channels-last speeds every 2D
-network up in fp32 and in bf16 (100x100 networks 1.5x), and every 3D network in fp32, but
-slows 3D networks under bf16 (3D Block 2x slower: the bf16 3D max-pool is slow in that
-layout), so `auto` uses it except for 3D under bf16.
+Measured on the reference CPU (benchmarks/train_speed.py, one thread, CPU time): it
+speeds every network up, in fp32 and in bf16 (3D Block baseline at batch 20: bf16 80.5
+ms contiguous, 58.1 ms channels-last; fp32 91.6 and 63.9), so `auto` uses it always; the
+choice stays a setting for devices where it is not faster.
 """
 
 from __future__ import annotations
@@ -86,9 +86,7 @@ def memory_format(name: str, ndim: int, precision: str) -> torch.memory_format:
     if name not in MEMORY_FORMATS:
         raise UserError(f"memory_format must be one of {', '.join(MEMORY_FORMATS)}, got {name!r}")
     last = torch.channels_last if ndim == 2 else torch.channels_last_3d
-    if name == "auto":
-        return last if ndim == 2 or precision == "fp32" else torch.contiguous_format
-    return last if name == "channels_last" else torch.contiguous_format
+    return torch.contiguous_format if name == "contiguous" else last
 
 
 def to_memory_format(model: torch.nn.Module, layout: torch.memory_format) -> torch.nn.Module:
