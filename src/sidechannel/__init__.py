@@ -14,4 +14,13 @@ except PackageNotFoundError:  # running from a source tree without install
 
 from sidechannel.errors import UserError  # noqa: E402
 
-__all__ = ["UserError", "__version__"]
+__all__ = ["Predictor", "UserError", "__version__"]
+
+
+def __getattr__(name: str):
+    # `sidechannel.Predictor` without importing torch for every `import sidechannel`.
+    if name == "Predictor":
+        from sidechannel.predict import Predictor
+
+        return Predictor
+    raise AttributeError(f"module 'sidechannel' has no attribute {name!r}")

@@ -36,6 +36,7 @@ def _root() -> None:
 # Sub-command modules register on `app` when imported.
 from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
 from sidechannel.cli import data_cmd  # noqa: E402,F401  (generate, show)
+from sidechannel.cli import predict_cmd  # noqa: E402,F401  (predict, evaluate, export, plan)
 
 
 def main() -> None:

@@ -16,7 +16,9 @@ to run its per-example convolutions (`impl`):
     auto     (default) per layer: on a CPU, `bmm` while an example's convolution is
              small (< AUTO_LOOP_FLOPS forward FLOPs), else `loop`, since a convolution
              that big already runs at the CPU's convolution rate one example at a time
-             and the batched forms only add copies; on a GPU, `grouped`.
+             and the batched forms only add copies; on a GPU, `grouped`. Traced for
+             export (torch.jit.trace, torch.onnx.export), `bmm`: `loop` and `grouped`
+             bake the traced batch size into the graph.
 
 All four compute the same function (values and gradients agree to float rounding;
 on CUDA, `bmm`'s backward adds with atomics, so it is not bitwise reproducible there).
@@ -156,6 +158,8 @@ class ModulatedConv(nn.Module):
         """The implementation `auto` stands for at this input (B, C, *s)."""
         if self.impl != "auto":
             return self.impl
+        if torch.jit.is_tracing() or torch.compiler.is_exporting():
+            return "bmm"  # the one form whose traced graph does not fix the batch size
         if x.device.type != "cpu":
             return "grouped"
         positions = math.prod(s - k + 1 for s, k in zip(x.shape[2:], self.kernel))

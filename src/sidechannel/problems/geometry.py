@@ -111,6 +111,20 @@ def segments_hit(occ: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.nda
     return _segment_hits(occ.reshape(n, -1), shape, p0, p1, LATTICE)
 
 
+def segments_hit_grid(grid: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """`segments_hit` for many segments in one grid (a planner's candidate edges).
+
+    grid: (*grid) bool/uint8; start, goal: (m, D) lattice coordinates. Returns (m,) bool.
+    The grid is read through a stride-0 view, not copied once per segment."""
+    flat = np.ascontiguousarray(grid).reshape(-1)
+    shape = np.asarray(grid.shape, dtype=np.int64)
+    p0, p1 = to_lattice(start), to_lattice(goal)
+    upper = shape * LATTICE
+    if (p0 < 0).any() or (p1 < 0).any() or (p0 > upper).any() or (p1 > upper).any():
+        raise ValueError("segment end points must lie inside the grid box")
+    return _segment_hits(np.broadcast_to(flat, (len(p0), flat.size)), shape, p0, p1, LATTICE)
+
+
 @numba.njit(cache=True)
 def _paint_boxes(flat, shape, lo, hi):
     n, nbox, dims = lo.shape
