@@ -73,7 +73,7 @@ def _write_torchscript(predictor: Predictor, path: Path, optimize: bool) -> None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(predictor.net, example, check_trace=False)
-    torch.jit.save(traced, str(path))
+        torch.jit.save(traced, str(path))
 
 
 def run_onnx(path: str | Path, main: np.ndarray, side: np.ndarray, *, threads: int | None = None) -> np.ndarray:
@@ -93,7 +93,9 @@ def onnx_session(path: str | Path, *, threads: int | None = None):
 
 def run_torchscript(path: str | Path, main: np.ndarray, side: np.ndarray) -> np.ndarray:
     """Run an exported TorchScript file on the CPU."""
-    module = torch.jit.load(str(path), map_location="cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated, still the C++-loadable format
+        module = torch.jit.load(str(path), map_location="cpu")
     with torch.no_grad():
         return module(*_torch_inputs(main.astype(np.float32), side.astype(np.float32))).numpy()
 
