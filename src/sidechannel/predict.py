@@ -144,8 +144,9 @@ class Predictor:
         with self._autocast():
             for start in range(0, n, self.batch_size):
                 stop = min(start + self.batch_size, n)
-                m = torch.as_tensor(np.ascontiguousarray(main[start:stop]), device=self.device).float()
-                s = torch.as_tensor(np.ascontiguousarray(side[start:stop]), device=self.device).float()
+                # np.require: a writable C-ordered block (a broadcast grid is copied here, per batch).
+                m = torch.as_tensor(np.require(main[start:stop], requirements="CW"), device=self.device).float()
+                s = torch.as_tensor(np.require(side[start:stop], requirements="CW"), device=self.device).float()
                 out[start:stop] = self.net(m, s).float().cpu().numpy()
         return out
 
