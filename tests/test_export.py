@@ -69,6 +69,13 @@ def test_an_architecture_that_fixes_the_batch_is_refused_by_name(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
+def test_grouped_kernel_is_refused_too(tmp_path):
+    run = _run(tmp_path, "kernel:hidden=8,impl=grouped")  # groups = the traced batch size
+    with pytest.raises(UserError, match="architecture 'kernel:hidden=8,impl=grouped' cannot be exported to torchscript"):
+        export_run(run, "torchscript", tmp_path / "m.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
 def test_cli_unknown_format_is_one_line(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     result = subprocess.run([sys.executable, "-m", "sidechannel", "export", str(tmp_path), "--format", "tflite", "--out", "m.x"],

@@ -23,6 +23,7 @@ import contextlib
 import io
 import logging
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -138,13 +139,19 @@ def export_predictor(predictor: Predictor, fmt: str, out: str | Path, *, optimiz
         try:
             (_write_onnx if fmt == "onnx" else _write_torchscript)(predictor, tmp, optimize)
         except Exception as err:
-            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise UserError(f"architecture {arch!r} cannot be exported to {fmt}: {reason[:300]}") from None
+            raise UserError(f"architecture {arch!r} cannot be exported to {fmt}: {_first_line(err)}") from None
         _verify(predictor, fmt, tmp)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def _first_line(err: Exception) -> str:
+    """An exporter's error as one plain line (they print colour codes and pages of advice)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()
+    line = text.splitlines()[0] if text else type(err).__name__
+    return re.split(r"(?<=\.)\s", line)[0][:300]  # the first sentence
 
 
 def _verify(predictor: Predictor, fmt: str, path: Path) -> None:
@@ -157,10 +164,9 @@ def _verify(predictor: Predictor, fmt: str, path: Path) -> None:
         except UserError:
             raise
         except Exception as err:
-            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise UserError(
                 f"architecture {predictor.arch!r} cannot be exported to {fmt}: the exported graph fails at batch size {n} "
-                f"({reason[:200]})"
+                f"({_first_line(err)})"
             ) from None
         if got.shape != want.shape or not np.allclose(got, want, rtol=0, atol=ATOL):
             raise UserError(

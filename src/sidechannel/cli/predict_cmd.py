@@ -175,7 +175,9 @@ def plan(
     typer.echo("per query means; every returned path was re-checked exactly and is valid. wrong free: path edges the model "
                "called free that collide (repaired); wrong blocked: edges it called blocked that were free (found by the fallback)")
     shown = _draw_plan(picture, queries, results, predictor)
-    payload = {"run": str(run), "problem": predictor.problem.id, "arch": predictor.arch, "scenes": scenes, "seed": seed,
+    summary = json.loads((run / "summary.json").read_text())
+    payload = {"run": str(run), "problem": predictor.problem.id, "arch": predictor.arch, "spec": predictor.cfg.spec,
+               "model_test_error": summary.get("test_error"), "scenes": scenes, "seed": seed,
                "nodes": nodes, "neighbors": neighbors, "rounds": rounds, "precision": precision, "device": str(predictor.device),
                "direct_edge_free": direct, "drawn_scene": shown, "checkers": rows}
     json_out.parent.mkdir(parents=True, exist_ok=True)
