@@ -40,9 +40,10 @@ PROBLEMS = ("2d-block-v1", "2d-indep-v1", "3d-block-v1", "simulation-v1")  # tho
 OUT = Path(__file__).parent / "results" / "inference_speed.json"
 
 
-def timed(fn, seconds: float, min_reps: int = 1) -> float:
-    """Seconds per call of fn(): the median of repeated calls over about `seconds`."""
-    fn()  # warm up (allocations, JIT, caches)
+def timed(fn, seconds: float, min_reps: int = 1, warm=None) -> float:
+    """Seconds per call of fn(): the median of repeated calls over about `seconds`, after
+    one warm-up call of `warm` (default fn; allocations, JIT, caches)."""
+    (warm or fn)()
     times, start = [], time.perf_counter()
     while len(times) < min_reps or time.perf_counter() - start < seconds:
         t = time.perf_counter()
@@ -96,22 +97,31 @@ def main() -> None:
                 torch.set_num_threads(threads)
                 row = {"problem": pid, "arch": args.arch, "spec": problem.spec, "threads": threads,
                        "exact_examples_per_s": len(batch) / exact_s, "exact_latency_ms": exact_1 * 1e3}
+                # Throughput: warmed up on 64 examples, so a big network costs one full batch per row.
                 for prec, p in preds.items():
                     row[f"torch_{prec}_latency_ms"] = timed(lambda: p.outputs(main1, side1), args.seconds / 2, 5) * 1e3
-                    row[f"torch_{prec}_examples_per_s"] = len(batch) / timed(lambda: p.outputs(batch.main, batch.side), args.seconds)
+                    row[f"torch_{prec}_examples_per_s"] = len(batch) / timed(
+                        lambda: p.outputs(batch.main, batch.side), args.seconds, warm=lambda: p.outputs(batch.main[:64], batch.side[:64]))
                 session = onnx_session(onnx_file, threads=threads)
                 feed1 = {"main": mainf[:1], "side": sidef[:1]}
                 feed = {"main": mainf, "side": sidef}
                 row["onnx_fp32_latency_ms"] = timed(lambda: session.run(None, feed1), args.seconds / 2, 5) * 1e3
-                row["onnx_fp32_examples_per_s"] = len(batch) / timed(lambda: session.run(None, feed), args.seconds)
+                row["onnx_fp32_examples_per_s"] = len(batch) / timed(
+                    lambda: session.run(None, feed), args.seconds, warm=lambda: session.run(None, {"main": mainf[:64], "side": sidef[:64]}))
                 rows.append(row)
                 print(_line(row), flush=True)
-    payload = {"machine": platform.processor() or platform.machine(), "cores": cores, "torch": torch.__version__,
-               "batch": args.batch, "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(payload, indent=2) + "\n")
+                _write(args.out, cores, args.batch, rows)  # after every row: a long run keeps what it measured
     print(_table(rows))
     print(f"wrote {args.out}")
+
+
+def _write(out: Path, cores: int, batch: int, rows: list[dict]) -> None:
+    payload = {"machine": platform.processor() or platform.machine(), "cores": cores, "torch": torch.__version__,
+               "batch": batch, "rows": rows}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    os.replace(tmp, out)
 
 
 def _line(r: dict) -> str:

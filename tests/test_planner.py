@@ -5,7 +5,6 @@ planner solves exactly the queries the exact one solves, hand-made scenes, the C
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import heapq
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -114,7 +114,6 @@ class Plan:
     exact_seconds: float = 0.0
     learned_seconds: float = 0.0
     rounds: int = 0
-    extra: dict = field(default_factory=dict)
 
     def points(self) -> np.ndarray:
         return self.nodes[self.path]
