@@ -12,7 +12,7 @@ $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,onnx]'  # the export tests need the onnx extra
 	touch $@
 
 # The main job: every architecture on 2D Block under the quick budget, then the report
@@ -29,6 +29,7 @@ bench: $(BIN)/sidechannel
 	$(BIN)/python benchmarks/generators_ii.py
 	$(BIN)/python benchmarks/model_sizes.py
 	$(BIN)/python benchmarks/kernel_speed.py
+	$(BIN)/python benchmarks/inference_speed.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

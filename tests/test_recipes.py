@@ -1,0 +1,35 @@
+"""The recipe comparison: both recipes train under one budget, the report and figure are written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from sidechannel.recipes import recipe_comparison, recipe_overrides
+from sidechannel.problems import get_problem
+
+
+def test_recipes_are_what_they_say():
+    block, fixed = get_problem("2d-block"), get_problem("col2d-f")
+    assert recipe_overrides("paper", block, 100) == {"precision": "fp32", "online": False, "augment": False, "schedule": "constant", "warmup": 0}
+    fast = recipe_overrides("fast", block, 100)
+    assert fast["online"] and fast["augment"] and fast["schedule"] == "cosine" and fast["warmup"] == 2
+    assert recipe_overrides("fast", fixed, 100)["augment"] is False  # no symmetry group: no augmentation
+
+
+def test_a_recipe_comparison_writes_its_report(tmp_path):
+    path = recipe_comparison("2d-block", tmp_path / "r", archs=["mixin"], seconds=2, batch_size=32, spec="C3/4-M2-F16",
+                              train_size=2000, test_size=300, isolate=False)
+    text = path.read_text()
+    assert text.count("| paper | mixin |") == 1 and text.count("| fast | mixin |") == 1
+    assert (tmp_path / "r" / "recipes.png").stat().st_size > 0
+    fast = json.loads((tmp_path / "r" / "fast" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
+    assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine"
+    plan = json.loads((tmp_path / "r" / "plan.json").read_text())
+    assert fast["steps"] <= plan["fast mixin"]
+
+
+def test_bad_recipe_arguments_are_one_line():
+    proc = subprocess.run([sys.executable, "-m", "sidechannel", "recipes", "2d-block", "--arch", "nope"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown architecture" in proc.stderr and "Traceback" not in proc.stderr
