@@ -90,3 +90,177 @@ def test_cli_train_resume_of_another_config_and_wrong_dataset(tmp_path):
                     "--no-progress", "--out", str(tmp_path / "r2"))
     assert wrong.returncode == 2 and "Traceback" not in wrong.stderr
     assert "2d-indep-v1" in wrong.stderr and "2d-block-v1" in wrong.stderr
+
+
+# --------------------------------------------------------------------------- seeds, failures, jobs, executors
+
+TINY = {"steps": 40, "train_size": 1000, "test_size": 200, "eval_every": 10, "eval_subset": 100, "time_limit": None}
+
+
+def test_seeds_give_mean_and_std_of_the_seeds_runs(tmp_path):
+    seeds = [0, 1, 2]
+    compare("toy-lookup-v1", tmp_path, archs=["mixin"], seeds=seeds, overrides=TINY, progress=False, isolate=False, device="cpu")
+    table = json.loads((tmp_path / "table.json").read_text())
+    for row in table["rows"]:
+        # Independent of the report: the runs' own summary files, and numpy's statistics.
+        errors = [json.loads((tmp_path / f"toy-lookup-v1__{row['arch']}__{s}" / "summary.json").read_text())["test_error"] for s in seeds]
+        assert row["seeds"] == seeds
+        assert row["values"]["test_error"] == errors
+        assert row["test_error"] == pytest.approx(np.mean(errors))
+        assert row["std"]["test_error"] == pytest.approx(np.std(errors, ddof=1))
+    report = (tmp_path / "report.md").read_text()
+    assert "seeds 0, 1, 2 (mean ± standard deviation)" in report
+    assert "| architecture | seed 0 | seed 1 | seed 2 |" in report
+    base = table["rows"][0]
+    assert f"{100 * base['test_error']:.1f}% ± {100 * base['std']['test_error']:.1f}%" in report
+    table2 = write_table2([tmp_path], tmp_path / "table2.md").read_text()
+    assert f"{100 * base['test_error']:.1f}% ± {100 * base['std']['test_error']:.1f}%" in table2
+
+
+def test_a_failed_run_is_a_row_and_does_not_stop_the_others(tmp_path, monkeypatch):
+    import sidechannel.compare as cmp
+    from sidechannel.train import TrainingDiverged
+
+    real_train = cmp.train
+
+    def train_or_diverge(cfg, out, **kw):
+        if cfg.arch == "mixin":
+            raise TrainingDiverged("loss became nan at step 3 of mixin on toy-lookup-v1")
+        return real_train(cfg, out, **kw)
+
+    monkeypatch.setattr(cmp, "train", train_or_diverge)
+    archs = ["baseline", "mixin", "stack"]
+    summaries = compare("toy-lookup-v1", tmp_path, archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu")
+    assert [s["status"] for s in summaries] == ["done", "failed", "done"]
+    rows = {r["arch"]: r for r in json.loads((tmp_path / "table.json").read_text())["rows"]}
+    assert rows["mixin"]["status"] == "failed: loss became nan at step 3 of mixin on toy-lookup-v1"
+    assert rows["mixin"]["test_error"] is None and rows["stack"]["test_error"] is not None
+    assert "| mixin | - | - | - | - |" in (tmp_path / "report.md").read_text()
+    # Run again without the fault: the failed run is retried, the others are reused.
+    monkeypatch.setattr(cmp, "train", real_train)
+    summaries = compare("toy-lookup-v1", tmp_path, archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu")
+    assert [s["status"] for s in summaries] == ["done"] * 3
+    assert not (tmp_path / "toy-lookup-v1__mixin__0" / "failed.json").exists()
+
+
+def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
+    """Two runs at once in fresh processes give the same runs as one at a time in this one;
+    a comparison interrupted in one run resumes it to the uninterrupted result."""
+    import signal
+
+    import sidechannel.train as train_module
+
+    archs = ["baseline", "mixin", "stack"]
+    serial = compare("toy-lookup-v1", tmp_path / "serial", archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+    parallel = compare("toy-lookup-v1", tmp_path / "parallel", archs=archs, overrides=TINY, progress=False, jobs=2, threads=1, device="cpu")
+    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_test_error"])  # noqa: E731
+    assert [key(s) for s in parallel] == [key(s) for s in serial]
+
+    # Interrupt the stack run after its second evaluation (as a Ctrl-C would), then resume.
+    real_evaluate, calls = train_module.evaluate, []
+
+    def evaluate_then_interrupt(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            signal.raise_signal(signal.SIGINT)  # train stops at the next step, with a checkpoint
+        return real_evaluate(*args, **kw)
+
+    monkeypatch.setattr(train_module, "evaluate", evaluate_then_interrupt)
+    with pytest.raises(UserError, match="interrupted; finished runs are kept"):
+        compare("toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+    assert "interrupted at step 20" in json.loads((tmp_path / "resumed" / "toy-lookup-v1__stack__0" / "failed.json").read_text())["error"]
+    monkeypatch.setattr(train_module, "evaluate", real_evaluate)
+    again = compare("toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+    assert key(again[0]) == key(serial[2])
+
+
+def test_ray_executor_gives_the_local_executors_table(tmp_path):
+    ray = pytest.importorskip("ray")
+    archs = ["baseline", "mixin"]
+    # A real problem: Ray's workers know the built-in problems (not the tests' toy ones).
+    budget = {**TINY, "steps": 20, "eval_every": 10}
+    local = compare("2d-block", tmp_path / "local", archs=archs, overrides=budget, progress=False, jobs=2, device="cpu")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = compare("2d-block", tmp_path / "ray", archs=archs, overrides=budget, progress=False, jobs=2, executor="ray", device="cpu")
+    finally:
+        ray.shutdown()
+    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_test_error"], s["params"])  # noqa: E731
+    assert [key(s) for s in remote] == [key(s) for s in local]
+    rows = lambda p: [(r["arch"], r["test_error"], r["status"]) for r in json.loads((p / "table.json").read_text())["rows"]]  # noqa: E731
+    assert rows(tmp_path / "ray") == rows(tmp_path / "local")
+
+
+def test_missing_ray_is_one_line_naming_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(UserError, match=r"pip install 'sidechannel\[ray\]'"):
+        compare("toy-lookup-v1", tmp_path / "c", archs=["mixin"], overrides=TINY, executor="ray", progress=False)
+    assert not (tmp_path / "c").exists()
+
+
+def test_cpu_preset_has_a_budget_for_each_paper_problem():
+    from sidechannel.compare import PRESETS, default_archs
+    from sidechannel.problems import get_problem, list_problems
+
+    cpu = PRESETS["cpu"]
+    paper = [p for p in list_problems() if get_problem(p).paper_errors]
+    assert len(paper) == 7
+    for pid in paper:
+        b = cpu.budget(pid)
+        assert b != cpu.default, f"{pid} falls back to the default budget"
+        assert b.steps * b.batch_size <= b.train_size, f"{pid}: the budget repeats training examples"
+        assert b.time_limit is not None
+    assert "stack:at=1" in default_archs(get_problem("col2d-v"), cpu)
+    assert [a for a in default_archs(get_problem("2d-block"), cpu) if a.startswith("activation")] == [
+        "activation:hidden=10", "activation:hidden=1000", "activation:hidden=2000"]
+    assert PRESETS["quick"].budget("col2d-v-v1") == PRESETS["quick"].default
+
+
+def test_report_header_states_the_budget(tmp_path):
+    compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides={**TINY, "time_limit": 100.0}, progress=False, isolate=False, device="cpu")
+    report = (tmp_path / "report.md").read_text()
+    assert "40 steps of batch 100, 1,000 training examples, test pool 200, at most 100 s per run" in report
+    assert "| Toy lookup |" in write_table2([tmp_path], tmp_path / "t2.md").read_text()
+    assert "40 x 100, 1,000 ex, ≤100 s" in (tmp_path / "t2.md").read_text()
+
+
+def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
+    compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides=TINY, progress=False, isolate=False, device="cpu")
+    stamp = (tmp_path / "compare.json").stat().st_mtime_ns
+    with pytest.raises(UserError, match="holds a run of another config \\(differs in steps\\)"):
+        compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides={**TINY, "steps": 41}, progress=False, isolate=False, device="cpu")
+    assert (tmp_path / "compare.json").stat().st_mtime_ns == stamp
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["compare", "toy-lookup", "--jobs", "0"], "--jobs 0: runs at once must be an integer >= 1"),
+        (["compare", "toy-lookup", "--jobs", "two"], "--jobs two: runs at once must be an integer >= 1"),
+        (["compare", "toy-lookup", "--seeds", "0,x"], "--seeds 0,x: 'x' is not a seed"),
+        (["compare", "toy-lookup", "--seeds", "1,1"], "a seed is repeated"),
+        (["compare", "toy-lookup", "--seeds", "-1"], "'-1' is not a seed"),
+        (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, paper"),
+        (["compare", "toy-lookup", "--executor", "dask"], "--executor 'dask': known executors are local, ray"),
+        (["compare", "toy-lookup", "--steps", "0"], "steps=0: must be an integer >= 1"),
+        (["compare", "toy-lookup", "--time-limit", "-5"], "time_limit=-5.0: must be a number of seconds > 0"),
+        (["compare", "toy-lookup", "--threads", "0"], "--threads 0: threads per run must be an integer >= 1"),
+        (["compare", "toy-lookup", "--arch", "mixin", "--arch", "mixin"], "an architecture is named twice"),
+        (["reproduce", "--problems", "2d-block,,col2d-v"], "--problems '2d-block,,col2d-v': an empty name"),
+        (["reproduce", "--problems", "2d-block,nope"], "unknown problem 'nope'"),
+        (["reproduce", "--problems", "2d-block,2d-block-v1"], "a problem is named twice"),
+        (["reproduce", "--jobs", "-2"], "--jobs -2: runs at once must be an integer >= 1"),
+        (["reproduce", "--seeds", ""], "'' is not a seed"),
+        (["reproduce", "--preset", "fast"], "unknown preset 'fast'"),
+    ],
+)
+def test_compare_and_reproduce_options_are_checked_before_any_folder(tmp_path, args, message):
+    from typer.testing import CliRunner
+
+    from sidechannel.cli import app
+
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, [*args, "--out", str(out), "--no-progress"])
+    assert isinstance(result.exception, UserError), result.output
+    assert message in str(result.exception)
+    assert not out.exists()

@@ -10,26 +10,33 @@ an unfinished one resumes from its checkpoint when `compare` is run again.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib
 import json
+import math
 import multiprocessing
+import os
 import platform
 import re
-from dataclasses import asdict, dataclass, replace
+import threading
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any, Mapping
 
 import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.errors import UserError
 from sidechannel.models import list_models, parse_arch
 from sidechannel.problems import Problem, get_problem
-from sidechannel.train import TrainConfig, train
-
+from sidechannel.report import write_report, write_table2
+from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
+from sidechannel.train import TrainConfig, config_from_dict, pick_device, train
 
 @dataclass(frozen=True)
-class Preset:
-    """A budget shared by every architecture of a comparison."""
+class Budget:
+    """What one run of a comparison gets: the TrainConfig fields a preset sets."""
 
-    name: str
     steps: int
     batch_size: int
     train_size: int
@@ -37,28 +44,77 @@ class Preset:
     eval_every: int
     eval_subset: int
     smooth: int
-    activation_widths: tuple[int, ...]
-    time_limit: float | None  # seconds per run, a safety net on slow machines
-    description: str
+    time_limit: float | None  # seconds of training per run, a safety net on slow machines
 
+    def config_fields(self) -> dict:
+        """The TrainConfig fields of this budget (checkpoints about ten per run)."""
+        return {**asdict(self), "checkpoint_every": max(self.eval_every, self.steps // 10)}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
+    problem (looked up by its full id, then by the id without its `-vN` version)."""
+
+    name: str
+    description: str
+    default: Budget
+    activation_widths: tuple[int, ...]
+    per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def budget(self, problem_id: str) -> Budget:
+        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
+        return replace(self.default, **changes)
+
+
+_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
+
+# The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
+# one thread each) in about 2 hours on a 2-core machine. Each problem gets a share of
+# training seconds per run (sum over problems 1,650 s, so 49 runs / 2 jobs ~ 96 minutes of
+# training, plus data, evaluation and start-up), and its steps are that share divided by
+# the mean ms/step of its seven networks, measured at fp32 with one thread on the shared,
+# loaded 2-core Xeon (benchmarks/preset_steps.py, 3 timed steps; benchmarks/results/preset_steps.json):
+#
+#   problem      batch  ms/step: base  act10  act1000  act2000  mixin  stack  kernel   share
+#   2d-block      100          24     34      50      102     33     28      45    120 s
+#   2d-indep      100          39     32      46       79     25     29      64    120 s
+#   3d-block       50         500    524     583      685    512    518     560    240 s
+#   simulation     32        1660   3161    2676     4514   3125  10925    5748    330 s
+#   col2d-f        32        1148   2308    1822     2825   1483   2042    1238    240 s
+#   col2d-v        32        1623   2034    2789     3557   1858   2202    1225    240 s
+#   col-arm        16       13509  18721   20232    17510  10912  14894   23008    360 s
+#
+# The 100x100 grids and Col Arm train at half the measured batch (time per step about
+# halves) for twice the steps. Training in bf16 (TrainConfig.precision) is 1.5-4x faster,
+# which finishes these step budgets early; the time_limit (about 1.25 x the share) is the
+# safety net for the slowest networks (stacking on Simulation) and a busy machine. The
+# test pools are small on the big grids because the final evaluation is not timed.
+_CPU_BUDGETS = {
+    "2d-block": dict(steps=2500, batch_size=100, train_size=250_000, test_size=5000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0),
+    "2d-indep": dict(steps=2500, batch_size=100, train_size=250_000, test_size=5000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0),
+    "3d-block": dict(steps=450, batch_size=50, train_size=22_500, test_size=2000, eval_every=20, eval_subset=250, smooth=5, time_limit=300.0),
+    "simulation": dict(steps=140, batch_size=16, train_size=2240, test_size=300, eval_every=10, eval_subset=80, smooth=4, time_limit=420.0),
+    "col2d-f": dict(steps=260, batch_size=16, train_size=4160, test_size=500, eval_every=15, eval_subset=100, smooth=5, time_limit=300.0),
+    "col2d-v": dict(steps=220, batch_size=16, train_size=3520, test_size=500, eval_every=12, eval_subset=100, smooth=5, time_limit=300.0),
+    "col-arm": dict(steps=40, batch_size=8, train_size=320, test_size=200, eval_every=4, eval_subset=40, smooth=4, time_limit=450.0),
+}
 
 PRESETS = {
     "quick": Preset(
-        "quick", steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50,
-        eval_subset=500, smooth=10, activation_widths=(10, 1000), time_limit=150.0,
-        description="minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        _QUICK, activation_widths=(10, 1000),
+    ),
+    "cpu": Preset(
+        "cpu", "the paper's set on all seven problems in about 2 hours on 2 CPU cores (--jobs 2)",
+        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
     ),
     "paper": Preset(
-        "paper", steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500,
-        eval_subset=1000, smooth=20, activation_widths=(10, 1000, 2000), time_limit=None,
-        description="long budgets for a GPU, as in the paper's Table II",
+        "paper", "long budgets for a GPU, as in the paper's Table II",
+        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
+        activation_widths=(10, 1000, 2000),
     ),
 }
-
-# The paper's four architectures and its baseline; the activation map is run at each
-# width of the preset and Table II reports the best.
-PAPER_ARCHS = ("baseline", "activation", "mixin", "stack", "kernel")
-
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
     """The paper's set for `problem` (activation at the preset's widths, stacking where the
@@ -76,19 +132,419 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
     return archs
 
 
-def run_name(problem_id: str, arch: str, seed: int) -> str:
-    return f"{problem_id}__{re.sub(r'[^A-Za-z0-9=.-]+', '_', arch)}__{seed}"
+
+# ----------------------------------------------------------------------------- checks
+
+EXECUTORS = ("local", "ray")
+
+# The fields a comparison sets; a run folder already there must agree on them.
+_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "test_size",
+                   "eval_every", "eval_subset", "smooth", "time_limit")
+_POSITIVE_INTS = ("steps", "batch_size", "train_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
 
 
-def _run_one(cfg_dict: dict, out: str, progress: bool, threads: int | None) -> dict:
-    from sidechannel.train import config_from_dict
+def cpu_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
+
+def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
+    """`"0,1,2"` -> [0, 1, 2]: distinct integers >= 0."""
+    items = [str(t).strip() for t in text] if isinstance(text, (list, tuple)) else str(text).split(",")
+    seeds = []
+    for item in items:
+        item = item.strip()
+        if not re.fullmatch(r"\d+", item):
+            raise UserError(f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
+                            "give integers >= 0 separated by commas, e.g. 0,1,2")
+        seeds.append(int(item))
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds {','.join(map(str, seeds))}: a seed is repeated; give each seed once")
+    return seeds
+
+
+def parse_problems(text: str) -> list[str]:
+    """`"2d-block,col2d-v"` -> registered ids; unknown, empty or repeated names are refused."""
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):
+        raise UserError(f"--problems {text!r}: an empty name; give problem ids separated by commas, e.g. 2d-block,col2d-v")
+    ids = [get_problem(n).id for n in names]
+    if len(set(ids)) != len(ids):
+        raise UserError(f"--problems {text!r}: a problem is named twice")
+    return ids
+
+
+def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: str, device: str) -> None:
+    """Every option of compare/reproduce that is not a training field, before any work."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    if not isinstance(jobs, int) or jobs < 1:
+        raise UserError(f"--jobs {jobs}: runs at once must be an integer >= 1")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1")
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor {executor!r}: known executors are {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        _ray_module()
+    dev = pick_device(device)
+    if dev.type == "cuda" and executor == "local" and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: CUDA is not available on this machine")
+
+
+def _check_budget(cfg: TrainConfig) -> None:
+    for key in _POSITIVE_INTS:
+        value = getattr(cfg, key)
+        if not isinstance(value, int) or value < 1:
+            raise UserError(f"{key}={value!r}: must be an integer >= 1")
+    if cfg.time_limit is not None and not (math.isfinite(cfg.time_limit) and cfg.time_limit > 0):
+        raise UserError(f"time_limit={cfg.time_limit!r}: must be a number of seconds > 0")
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0):
+        raise UserError(f"lr={cfg.lr!r}: must be a number > 0")
+
+
+def _ray_module():
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--executor ray needs Ray, the optional extra: pip install 'sidechannel[ray]'") from None
+    return ray
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of a comparison: its config and its folder inside the comparison folder."""
+
+    config: TrainConfig
+    path: Path
+    # The module that registers the problem, imported first in the run's fresh process
+    # (a user's own problem is not among the built-in ones a new process knows).
+    module: str = "sidechannel.problems"
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def comparison_name(problem_id: str, preset: str, seeds: list[int]) -> str:
+    return f"compare__{problem_id}__{preset}__{'-'.join(map(str, seeds))}"
+
+
+def plan(
+    problem_id: str,
+    out: str | Path,
+    *,
+    preset: str = "quick",
+    archs: list[str] | None = None,
+    seeds: list[int] = (0,),
+    data: str | None = None,
+    overrides: dict | None = None,
+    device: str = "auto",
+) -> tuple[dict, list[PlannedRun]]:
+    """The comparison's meta data (compare.json) and its runs; checks everything and
+    creates nothing."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    p = PRESETS[preset]
+    problem = get_problem(problem_id)
+    seeds = parse_seeds(list(seeds))
+    if not seeds:
+        raise UserError("--seeds: give at least one seed")
+    if not archs or archs == ["paper"]:
+        archs = default_archs(problem, p)
+    elif archs == ["all"]:
+        archs = default_archs(problem, p, everything=True)
+    for arch in archs:
+        parse_arch(arch)  # every name and option is checked before the first run starts
+    if len(set(archs)) != len(archs):
+        raise UserError(f"an architecture is named twice in {', '.join(archs)}")
+    budget = p.budget(problem.id)
+    base = TrainConfig(problem=problem.id, data=data, seed=seeds[0], device=device, **budget.config_fields())
+    if overrides:
+        unknown = sorted(set(overrides) - set(asdict(base)))
+        if unknown:
+            raise UserError(f"unknown training options {', '.join(unknown)}")
+        base = replace(base, **overrides)
+    base = replace(base, spec=base.spec or problem.spec)  # as train() writes it, so folders compare equal
+    _check_budget(base)
+    out = Path(out)
+    module = type(problem).__module__
+    runs = [PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds]
+    for run in runs:
+        _check_existing(run)
+    meta = {
+        "problem": problem.id,
+        "problem_name": problem.name,
+        "preset": {"name": p.name, "description": p.description, "budget": asdict(budget)},
+        "archs": archs,
+        "seeds": seeds,
+        "runs": [{"run": r.name, "arch": r.config.arch, "seed": r.config.seed} for r in runs],
+        "config": asdict(base),
+        "machine": machine_description(),
+        "torch": torch.__version__,
+    }
+    return meta, runs
+
+
+def _check_existing(run: PlannedRun) -> None:
+    """A run folder already there is resumed or reused only if it is of the same budget."""
+    if not (run.path / "config.json").exists():
+        return
+    saved = read_config(run.path)
+    wanted = asdict(run.config)
+    diff = [k for k in _PLANNED_FIELDS if k in saved and saved[k] != wanted[k]]
+    if diff:
+        raise UserError(
+            f"{run.path} holds a run of another config (differs in {', '.join(diff)}); "
+            "use another --out, or remove that folder to train it again"
+        )
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidechannel.problems") -> dict:
+    """Train (or resume) one run; executed in a fresh process by either executor."""
+    importlib.import_module(module)
     if threads:
         torch.set_num_threads(threads)
     out_path = Path(out)
+    clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
     resume = (out_path / "checkpoint.pt").exists()
-    return train(cfg, out_path, resume=resume, progress=progress)
+    return train(cfg, out_path, resume=resume, progress=False)
+
+
+def _message(err: BaseException) -> str:
+    """One line for the table: a UserError's own message, else the type and message."""
+    text = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
+    return " ".join(text.split()) or type(err).__name__
+
+
+class _Board:
+    """Rich progress over the runs: each run's state (waiting, running, done, reused,
+    failed), its last logged step and smoothed error, and a line for the whole set."""
+
+    def __init__(self, runs: list[PlannedRun], enabled: bool):
+        self.runs = runs
+        self.enabled = enabled
+        self.state = {r.path: "waiting" for r in runs}
+        if not enabled:
+            return
+        self.progress = Progress(
+            TextColumn("{task.fields[state]:>8}"),
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[err]}"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        )
+        self.total = self.progress.add_task("all runs", total=len(runs), state="", err="")
+        self.tasks = {r.path: self.progress.add_task(r.name, total=r.config.steps, state="waiting", err="", start=False) for r in runs}
+        self.progress.start()
+
+    def set(self, run: PlannedRun, state: str, note: str = "") -> None:
+        self.state[run.path] = state
+        if not self.enabled:
+            return
+        task = self.tasks[run.path]
+        if state == "running":
+            self.progress.start_task(task)
+        fields = {"state": state}
+        if state in ("done", "reused"):
+            fields["completed"] = run.config.steps
+        if state == "failed":
+            fields["err"] = note[:80]
+            self.progress.console.log(f"{run.name} failed: {note}")
+        if state in ("done", "reused", "failed"):
+            self.progress.stop_task(task)
+        self.progress.update(task, **fields)
+
+    def refresh(self) -> None:
+        if not self.enabled:
+            return
+        for run in self.runs:
+            if self.state[run.path] == "running":
+                step = last_step(run.path)
+                err = _last_error(run.path)
+                self.progress.update(self.tasks[run.path], completed=step, err="" if err is None else f"err {err:.4g}")
+        counts = {s: list(self.state.values()).count(s) for s in ("done", "reused", "failed", "running")}
+        finished = counts["done"] + counts["reused"] + counts["failed"]
+        left = len(self.runs) - finished - counts["running"]
+        self.progress.update(
+            self.total, completed=finished,
+            state="", err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
+        )
+
+    def close(self) -> None:
+        if self.enabled:
+            self.refresh()
+            self.progress.stop()
+
+
+def _last_error(run_dir: Path) -> float | None:
+    try:
+        lines = [line for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+        return json.loads(lines[-1])["smoothed_error"] if lines else None
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def execute(
+    runs: list[PlannedRun],
+    *,
+    jobs: int = 1,
+    threads: int | None = None,
+    executor: str = "local",
+    progress: bool = True,
+    isolate: bool = True,
+) -> dict[Path, dict]:
+    """Run every planned run that has no summary.json yet, `jobs` at once; returns per run
+    folder {"state": "done" | "reused" | "failed", "summary": ..., "error": ...}.
+
+    Each run trains in a fresh process (local: a spawned process per run; ray: a task in a
+    worker that exits after it), with `threads` torch threads (default: the cores split
+    over the jobs). A run that fails is recorded in its folder's failed.json and does not
+    stop the others. An interrupted comparison resumes when run again."""
+    threads = threads or max(1, cpu_cores() // jobs)
+    board = _Board(runs, progress)
+    outcomes: dict[Path, dict] = {}
+    pending = []
+    for run in runs:
+        summary = read_summary(run.path)
+        if summary is not None:
+            outcomes[run.path] = {"state": "reused", "summary": summary}
+            board.set(run, "reused")
+        else:
+            pending.append(run)
+    board.refresh()
+    try:
+        if executor == "ray":
+            _execute_ray(pending, threads, board, outcomes)
+        else:
+            _execute_local(pending, jobs, threads, isolate, board, outcomes)
+    finally:
+        board.close()
+    return outcomes
+
+
+def _record(run: PlannedRun, board: _Board, outcomes: dict, summary: dict | None, error: BaseException | None) -> None:
+    if error is None:
+        outcomes[run.path] = {"state": "done", "summary": summary}
+        board.set(run, "done")
+    else:
+        message = _message(error)
+        write_failure(run.path, message)
+        outcomes[run.path] = {"state": "failed", "error": message}
+        board.set(run, "failed", message)
+
+
+_INTERRUPTED = "interrupted; finished runs are kept and unfinished ones resume from their checkpoints: run the same command again"
+
+
+def _execute_local(pending, jobs, threads, isolate, board, outcomes) -> None:
+    if not isolate:
+        _execute_inline(pending, threads, board, outcomes)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    stop = threading.Event()
+
+    def one(run: PlannedRun):
+        if stop.is_set():
+            return None
+        board.set(run, "running")
+        # A fresh process per run: its peak memory is its own, and a crash is contained.
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            return pool.submit(_run_one, asdict(run.config), str(run.path), threads, run.module).result()
+
+    with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(one, run): run for run in pending}
+        waiting = set(futures)
+        try:
+            while waiting:
+                done, waiting = cf.wait(waiting, timeout=1.0, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    err = fut.exception()
+                    _record(futures[fut], board, outcomes, None if err else fut.result(), err)
+                board.refresh()
+        except KeyboardInterrupt:
+            # The runs going get the same Ctrl-C and stop at a checkpoint; start no others.
+            stop.set()
+            cf.wait(waiting)
+            raise UserError(_INTERRUPTED) from None
+
+
+def _execute_inline(pending, threads, board, outcomes) -> None:
+    """One run after another in this process and thread (tests, notebooks): Ctrl-C
+    reaches the training loop, which stops at a checkpoint; then the comparison stops."""
+    for run in pending:
+        board.set(run, "running")
+        try:
+            _record(run, board, outcomes, _run_one(asdict(run.config), str(run.path), threads, run.module), None)
+        except KeyboardInterrupt:
+            raise UserError(_INTERRUPTED) from None
+        except Exception as err:
+            _record(run, board, outcomes, None, err)
+            if isinstance(err, UserError) and str(err).startswith("interrupted"):  # train's answer to Ctrl-C
+                raise UserError(_INTERRUPTED) from None
+
+
+def _execute_ray(pending, threads, board, outcomes) -> None:
+    ray = _ray_module()
+    own = not ray.is_initialized()
+    if own:
+        # RAY_ADDRESS (or a running `ray start`) points at a cluster; else a local instance.
+        ray.init(include_dashboard=False, log_to_driver=False)
+    try:
+        cuda = any(pick_device(r.config.device).type == "cuda" for r in pending) or (
+            any(r.config.device == "auto" for r in pending) and ray.cluster_resources().get("GPU", 0) > 0
+        )
+        # max_calls=1: the worker exits after its run, as a fresh local process would.
+        task = ray.remote(_run_one).options(num_cpus=threads, num_gpus=1 if cuda else 0, max_calls=1)
+        refs = {}
+        for run in pending:
+            refs[task.remote(asdict(run.config), str(run.path), threads, run.module)] = run
+            board.set(run, "queued")
+        waiting = list(refs)
+        try:
+            while waiting:
+                done, waiting = ray.wait(waiting, num_returns=len(waiting), timeout=1.0)
+                for ref in done:
+                    try:
+                        _record(refs[ref], board, outcomes, ray.get(ref), None)
+                    except Exception as err:  # the task's exception, wrapped by Ray
+                        _record(refs[ref], board, outcomes, None, getattr(err, "cause", None) or err)
+                for ref in waiting:
+                    if board.state[refs[ref].path] == "queued" and last_step(refs[ref].path) > 0:
+                        board.set(refs[ref], "running")
+                board.refresh()
+        except KeyboardInterrupt:
+            for ref in waiting:
+                ray.cancel(ref)
+            raise UserError(_INTERRUPTED) from None
+    finally:
+        if own:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def _results(runs: list[PlannedRun], outcomes: dict[Path, dict]) -> list[dict]:
+    out = []
+    for run in runs:
+        o = outcomes.get(run.path, {})
+        if o.get("summary") is not None:
+            out.append(o["summary"])
+        else:
+            out.append({"arch": run.config.arch, "seed": run.config.seed, "status": "failed", "error": o.get("error", "not run")})
+    return out
 
 
 def compare(
@@ -98,67 +554,62 @@ def compare(
     preset: str = "quick",
     archs: list[str] | None = None,
     seed: int = 0,
+    seeds: list[int] | None = None,
     data: str | None = None,
     overrides: dict | None = None,
     device: str = "auto",
     progress: bool = True,
     threads: int | None = None,
+    jobs: int = 1,
+    executor: str = "local",
     isolate: bool = True,
 ) -> list[dict]:
-    """Train each architecture on `problem_id` under `preset`, write the report in `out`.
+    """Train each architecture on `problem_id` under `preset` for each seed, write the
+    report in `out`; returns each run's summary (or {"status": "failed", "error": ...}).
 
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
     isolate: train each run in a fresh process (measures its own peak memory)."""
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    p = PRESETS[preset]
-    problem = get_problem(problem_id)
-    if not archs or archs == ["paper"]:
-        archs = default_archs(problem, p)
-    elif archs == ["all"]:
-        archs = default_archs(problem, p, everything=True)
-    for arch in archs:
-        parse_arch(arch)  # every name and option is checked before the first run starts
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    base = TrainConfig(
-        problem=problem.id, data=data, train_size=p.train_size, test_size=p.test_size, batch_size=p.batch_size,
-        steps=p.steps, eval_every=p.eval_every, eval_subset=p.eval_subset, smooth=p.smooth, seed=seed,
-        device=device, time_limit=p.time_limit, checkpoint_every=max(p.eval_every, p.steps // 10),
-    )
-    if overrides:
-        unknown = sorted(set(overrides) - set(asdict(base)))
-        if unknown:
-            raise UserError(f"unknown training options {', '.join(unknown)}")
-        base = replace(base, **overrides)
-    summaries = []
-    ctx = multiprocessing.get_context("spawn")
-    for arch in archs:
-        run_dir = out / run_name(problem.id, arch, seed)
-        done = run_dir / "summary.json"
-        if done.exists():
-            summaries.append(json.loads(done.read_text()))
-            continue
-        cfg = replace(base, arch=arch)
-        if isolate:
-            with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                summaries.append(pool.submit(_run_one, asdict(cfg), str(run_dir), progress, threads).result())
-        else:
-            summaries.append(_run_one(asdict(cfg), str(run_dir), progress, threads))
-    meta = {
-        "problem": problem.id,
-        "problem_name": problem.name,
-        "preset": asdict(p),
-        "archs": archs,
-        "config": asdict(base),
-        "machine": machine_description(),
-        "torch": torch.__version__,
-    }
-    (out / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
-    from sidechannel.report import write_report
+    check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
+    meta, runs = plan(problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds,
+                      data=data, overrides=overrides, device=device)
+    _write_meta(Path(out), meta)
+    outcomes = execute(runs, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+    write_report(Path(out))
+    return _results(runs, outcomes)
 
-    write_report(out)
-    return summaries
+
+def reproduce(
+    problem_ids: list[str],
+    out: str | Path,
+    *,
+    preset: str = "quick",
+    seeds: list[int] = (0,),
+    overrides: dict | None = None,
+    device: str = "auto",
+    progress: bool = True,
+    threads: int | None = None,
+    jobs: int = 1,
+    executor: str = "local",
+    isolate: bool = True,
+) -> Path:
+    """`compare` on each problem (one comparison folder per problem in `out`), all runs
+    sharing one pool of `jobs`; then Table II over them in out/table2.md."""
+    check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
+    out = Path(out)
+    plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
+    for meta, _ in plans:
+        _write_meta(out / meta["problem"], meta)
+    every = [run for _, runs in plans for run in runs]
+    execute(every, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+    folders = [out / meta["problem"] for meta, _ in plans]
+    for folder in folders:
+        write_report(folder)
+    return write_table2(folders, out / "table2.md")
+
+
+def _write_meta(folder: Path, meta: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
 def machine_description() -> str:
@@ -172,4 +623,3 @@ def machine_description() -> str:
         pass
     gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
     return f"{cpu}, {multiprocessing.cpu_count()} cores{gpu}"
-

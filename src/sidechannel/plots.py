@@ -18,44 +18,24 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from sidechannel.errors import UserError  # noqa: E402
-
-
-def read_metrics(run_dir: Path) -> list[dict]:
-    path = Path(run_dir) / "metrics.jsonl"
-    if not path.exists():
-        raise UserError(f"{run_dir} is not a run folder (no metrics.jsonl)")
-    return [json.loads(line) for line in path.read_text().splitlines() if line]
-
-
-def run_dirs(folder: Path) -> list[Path]:
-    """The run folders of a comparison folder, or the folder itself if it is a run."""
-    folder = Path(folder)
-    if (folder / "metrics.jsonl").exists():
-        return [folder]
-    runs = sorted(p.parent for p in folder.glob("*/metrics.jsonl"))
-    if not runs:
-        raise UserError(f"{folder} holds no runs (no */metrics.jsonl)")
-    return runs
+from sidechannel.problems import get_problem  # noqa: E402
+from sidechannel.runs import is_paper_arch, load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
 
 
 def _arch(run_dir: Path) -> str:
-    return json.loads((run_dir / "config.json").read_text())["arch"]
+    return read_config(run_dir)["arch"]
 
 
 def _error_label(run_dir: Path) -> tuple[str, bool]:
-    cfg = json.loads((run_dir / "config.json").read_text())
-    from sidechannel.problems import get_problem
-
-    problem = get_problem(cfg["problem"])
+    problem = get_problem(read_config(run_dir)["problem"])
     if problem.task == "classification":
         return "test error rate (smoothed)", True
     return f"test RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
 
 
 def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
-    """Fig. 9: the smoothed test error of every run, against steps and against time."""
-    from sidechannel.compare import PAPER_ARCHS
-
+    """Fig. 9: the smoothed test error of every run, against steps and against time.
+    The seeds of one architecture share its colour and its legend entry."""
     runs = run_dirs(folder)
     meta = Path(folder) / "compare.json"
     order = json.loads(meta.read_text()).get("archs", []) if meta.exists() else []
@@ -63,12 +43,16 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     ylabel, percent = _error_label(runs[0])
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     colors = plt.get_cmap("tab20").colors
-    for i, run in enumerate(runs):
+    archs = list(dict.fromkeys(_arch(r) for r in runs))
+    for run in runs:
+        arch = _arch(run)
+        i = archs.index(arch)
         rows = read_metrics(run)
         err = np.array([r["smoothed_error"] for r in rows]) * (100 if percent else 1)
         # Solid: the paper's architectures; dashed: the ones beyond it.
-        style = dict(color=colors[(2 * i) % 20 + (2 * i) // 20], ls="-" if _arch(run).partition(":")[0] in PAPER_ARCHS else "--")
-        axes[0].plot([r["step"] for r in rows], err, label=_arch(run), **style)
+        style = dict(color=colors[(2 * i) % 20 + (2 * i) // 20], ls="-" if is_paper_arch(arch) else "--")
+        first = run == next(r for r in runs if _arch(r) == arch)
+        axes[0].plot([r["step"] for r in rows], err, label=arch if first else None, **style)
         axes[1].plot([r["time"] for r in rows], err, **style)
     axes[0].set_xlabel("training step")
     axes[1].set_xlabel("wall time (s)")
@@ -92,8 +76,6 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
 
     2D: the map as an image. 3D: its maximum along the last axis, and its 500 largest
     values as points (Fig. 11, right)."""
-    from sidechannel.train import load_run
-
     model, problem, cfg, norm = load_run(run_dir)
     if not hasattr(model, "activation_map"):
         raise UserError(f"{cfg.arch} has no activation map to draw")
@@ -134,16 +116,10 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
 def plot_regression(run_dir: Path, path: Path) -> Path:
     """Fig. 10: prediction against ground truth, and the CDF of the absolute error."""
     run_dir = Path(run_dir)
-    file = run_dir / "predictions.npz"
-    if not file.exists():
-        raise UserError(f"{run_dir} has no predictions.npz; is the run finished?")
-    cfg = json.loads((run_dir / "config.json").read_text())
-    from sidechannel.problems import get_problem
-
+    pred, truth = (a.astype(float) for a in read_predictions(run_dir))
+    cfg = read_config(run_dir)
     if get_problem(cfg["problem"]).task != "regression":
         raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
-    data = np.load(file)
-    pred, truth = data["prediction"].astype(float), data["target"].astype(float)
     err = np.sort(np.abs(pred - truth))
     q95 = float(np.quantile(err, 0.95))
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))

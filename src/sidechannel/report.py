@@ -1,14 +1,23 @@
 """The comparison report: Table II for one problem, ours beside the paper's, with the
-measured costs, as report.md, table.csv and table.json, plus the figures."""
+measured costs, as report.md, table.csv and table.json, plus the figures (Figs. 9-14).
+
+With several seeds every cell is the mean ± the standard deviation over the seeds
+(sample standard deviation, n - 1), and the seeds' own values are kept beside it.
+A run that failed is a row marked failed, with its message.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
-from sidechannel.plots import plot_curves, plot_maps, plot_regression, run_dirs
+from sidechannel.models import arch_family
+from sidechannel.models.registry import model_class
+from sidechannel.plots import plot_curves, plot_maps, plot_regression
 from sidechannel.problems import get_problem
+from sidechannel.runs import read_failure, read_summary, run_dirs
 
 COLUMNS = [
     ("arch", "architecture"),
@@ -25,6 +34,8 @@ COLUMNS = [
     ("steps", "steps"),
     ("status", "status"),
 ]
+ERRORS = ("smoothed_test_error", "test_error", "train_error", "gap")
+NUMBERS = ERRORS + ("params", "seconds", "seconds_per_step", "examples_per_second", "peak_memory_mb", "steps")
 
 
 def fmt_error(value, task: str) -> str:
@@ -33,87 +44,191 @@ def fmt_error(value, task: str) -> str:
     return f"{100 * value:.1f}%" if task == "classification" else f"{value:.3g}"
 
 
-def rows(folder: Path) -> list[dict]:
-    out = []
-    for run in run_dirs(folder):
-        summary_path = run / "summary.json"
-        if summary_path.exists():
-            s = json.loads(summary_path.read_text())
-            s["gap"] = s["test_error"] - s["train_error"]
-            s["run"] = run.name
-            out.append(s)
-    return out
+def fmt_mean_std(mean, std, task: str) -> str:
+    if mean is None:
+        return "-"
+    return fmt_error(mean, task) + ("" if std is None else f" ± {fmt_error(std, task)}")
 
 
-def _cell(key: str, r: dict, paper: dict) -> str:
+def mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    """Mean and sample standard deviation (None with fewer than two values)."""
+    if not values:
+        return None, None
+    mean = sum(values) / len(values)
+    if len(values) < 2:
+        return mean, None
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+
+
+def run_records(folder: Path) -> list[dict]:
+    """One record per planned run of a comparison: its summary (state done), its failure
+    (state failed, with error), or state unfinished."""
+    folder = Path(folder)
+    meta = json.loads((folder / "compare.json").read_text())
+    planned = meta.get("runs")
+    if planned is None:  # a comparison folder written before compare.json listed its runs
+        planned = []
+        for run in run_dirs(folder):
+            cfg = json.loads((run / "config.json").read_text())
+            planned.append({"run": run.name, "arch": cfg["arch"], "seed": cfg["seed"]})
+    records = []
+    for p in planned:
+        run = folder / p["run"]
+        summary = read_summary(run)
+        if summary is not None:
+            summary = dict(summary, gap=summary["test_error"] - summary["train_error"])
+            records.append({**p, "state": "done", "summary": summary})
+        elif (failure := read_failure(run)) is not None:
+            records.append({**p, "state": "failed", "error": failure["error"]})
+        else:
+            records.append({**p, "state": "unfinished"})
+    return records
+
+
+def aggregate(arch: str, records: list[dict], task: str, paper: dict) -> dict:
+    """One table row for an architecture over its seeds."""
+    done = [r for r in records if r["state"] == "done"]
+    row = {"arch": arch, "task": task, "seeds": [r["seed"] for r in records], "runs": [r["run"] for r in records]}
+    row["values"] = {k: [r["summary"].get(k) if r["state"] == "done" else None for r in records] for k in NUMBERS}
+    row["std"] = {}
+    for k in NUMBERS:
+        row[k], row["std"][k] = mean_std([v for v in row["values"][k] if v is not None])
+    levels = {}
+    for r in done:
+        for level, t in r["summary"]["time_to_error"].items():
+            levels.setdefault(level, []).append(t)
+    row["time_to_error"] = {
+        level: {"mean": mean_std([t for t in ts if t is not None])[0], "reached": sum(t is not None for t in ts), "of": len(ts)}
+        for level, ts in levels.items()
+    }
+    family = arch_family(arch)
+    row["paper_error"] = paper.get(family) if family in paper else None
+    row["in_paper"] = family in paper
+    failed = [r for r in records if r["state"] == "failed"]
+    row["errors"] = {str(r["seed"]): r["error"] for r in failed}
+    statuses = sorted({r["summary"]["status"] for r in done})
+    parts = []
+    if done:
+        parts.append("/".join(statuses) + ("" if len(records) == 1 else f" ({len(done)} of {len(records)})"))
+    if failed:
+        parts.append(f"failed{'' if len(records) == 1 else f' ({len(failed)})'}: {failed[0]['error']}")
+    if len(done) + len(failed) < len(records):
+        parts.append(f"unfinished ({len(records) - len(done) - len(failed)})")
+    row["status"] = "; ".join(parts)
+    row["precision"] = sorted({r["summary"]["precision"] for r in done if "precision" in r["summary"]})
+    return row
+
+
+def table_rows(folder: Path) -> tuple[dict, list[dict], list[dict]]:
+    """(meta, rows per architecture in the comparison's order, records per run)."""
+    folder = Path(folder)
+    meta = json.loads((folder / "compare.json").read_text())
+    problem = get_problem(meta["problem"])
+    records = run_records(folder)
+    archs = list(dict.fromkeys(meta.get("archs", []) + [r["arch"] for r in records]))
+    rows = [aggregate(a, [r for r in records if r["arch"] == a], problem.task, problem.paper_errors) for a in archs]
+    return meta, [r for r in rows if r["runs"]], records
+
+
+def _cell(key: str, r: dict) -> str:
     v = r.get(key)
-    if key in ("smoothed_test_error", "test_error", "train_error", "gap"):
-        return "-" if v is None else fmt_error(v, r["task"])
+    task = r["task"]
+    if key in ERRORS:
+        return fmt_mean_std(v, r["std"][key], task)
     if key == "paper_error":
-        family = r["arch"].partition(":")[0]
-        return fmt_error(paper[family], r["task"]) if family in paper else "-"
+        return fmt_error(v, task) if r["in_paper"] else "-"
+    if v is None:
+        return "-"
     if key == "params":
-        return f"{v:,}"
+        return f"{v:,.0f}"
     if key == "seconds_per_step":
         return f"{v * 1000:.1f} ms"
-    if key in ("examples_per_second", "peak_memory_mb"):
+    if key in ("examples_per_second", "peak_memory_mb", "steps"):
         return f"{v:,.0f}"
     if key == "time_to_error":
-        unit = "%" if r["task"] == "classification" else ""
-        return ", ".join(
-            f"{float(k) * (100 if unit else 1):g}{unit}: {'-' if t is None else f'{t:.0f}'}" for k, t in v.items()
-        )
-    return str(v)
+        percent = task == "classification"
+        cells = []
+        for level, t in v.items():
+            label = f"{float(level) * (100 if percent else 1):g}{'%' if percent else ''}"
+            value = "-" if t["mean"] is None else f"{t['mean']:.0f}"
+            cells.append(f"{label}: {value}" + ("" if t["reached"] in (0, t["of"]) else f" ({t['reached']}/{t['of']})"))
+        return ", ".join(cells)
+    return str(v).replace("|", "/")
+
+
+def budget_text(meta: dict, rows: list[dict]) -> str:
+    """The budget a comparison's runs got, in words (for the report and Table II)."""
+    c = meta["config"]
+    precision = sorted({p for r in rows for p in r.get("precision", [])})
+    return (
+        f"preset `{meta['preset']['name']}`: {c['steps']:,} steps of batch {c['batch_size']}, "
+        f"{c['train_size']:,} training examples, test pool {c['test_size']:,}"
+        + (f", at most {c['time_limit']:g} s per run" if c.get("time_limit") else "")
+        + (f", precision {'/'.join(precision)}" if precision else "")
+    )
 
 
 def write_report(folder: Path) -> Path:
     folder = Path(folder)
-    meta = json.loads((folder / "compare.json").read_text())
+    meta, table, records = table_rows(folder)
     problem = get_problem(meta["problem"])
-    table = rows(folder)
-    order = {r: i for i, r in enumerate(meta.get("archs", []))}
-    table.sort(key=lambda r: order.get(r["arch"], len(order)))
-    (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table}, indent=2) + "\n")
+    (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table, "runs": records}, indent=2) + "\n")
     with open(folder / "table.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow([key for key, _ in COLUMNS])
+        w.writerow([key for key, _ in COLUMNS] + [f"{k}_std" for k in ERRORS] + ["seeds"])
         for r in table:
-            w.writerow([json.dumps(r.get(k)) if isinstance(r.get(k), dict) else r.get(k) for k, _ in COLUMNS])
+            w.writerow(
+                [json.dumps(r.get(k)) if isinstance(r.get(k), dict) else r.get(k) for k, _ in COLUMNS]
+                + [r["std"][k] for k in ERRORS]
+                + [" ".join(map(str, r["seeds"]))]
+            )
 
-    figures = [plot_curves(folder, folder / "learning_curves.png", title=f"{problem.name}: learning curves")]
+    done = [r for r in records if r["state"] == "done"]
+    figures = []
+    if done:
+        figures.append(plot_curves(folder, folder / "learning_curves.png", title=f"{problem.name}: learning curves"))
     for r in table:
-        run = folder / r["run"]
-        if has_activation_map(r["arch"]):
-            figures.append(plot_maps(run, folder / f"maps__{r['run']}.png"))
-    if problem.task == "regression" and table:
-        best = min(table, key=lambda r: r["test_error"])
+        first = next((rec for rec in done if rec["arch"] == r["arch"]), None)  # the maps of its first seed
+        if first is not None and has_activation_map(r["arch"]):
+            figures.append(plot_maps(folder / first["run"], folder / f"maps__{first['run']}.png"))
+    if problem.task == "regression" and done:
+        best = min(done, key=lambda rec: rec["summary"]["test_error"])
         figures.append(plot_regression(folder / best["run"], folder / f"regression__{best['run']}.png"))
 
     lo, hi = problem.target_range
     unit = "error rate" if problem.task == "classification" else f"RMSE (targets in [{lo:g}, {hi:g}])"
     c = meta["config"]
+    seeds = meta.get("seeds", [c["seed"]])
     lines = [
         f"# {problem.name} ({problem.id}): architecture comparison",
         "",
-        f"Network `{c['spec'] or problem.spec}`; {unit}. Budget: preset `{meta['preset']['name']}`, "
-        f"{c['steps']} steps of batch {c['batch_size']}, Adam lr {c['lr']:g}, "
-        f"{c['train_size']:,} training examples, test pool {c['test_size']:,} "
-        f"(smoothed over {c['smooth']} evaluations of {c['eval_subset']} examples every {c['eval_every']} steps), seed {c['seed']}"
-        + (f", at most {c['time_limit']:g} s per run" if c.get("time_limit") else "")
-        + ".",
+        f"Network `{c['spec'] or problem.spec}`; {unit}. Budget: {budget_text(meta, table)}; Adam lr {c['lr']:g}; "
+        f"smoothed over {c['smooth']} evaluations of {c['eval_subset']} examples every {c['eval_every']} steps; "
+        + (f"seed {seeds[0]}." if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (mean ± standard deviation)."),
         f"Machine: {meta['machine']}; torch {meta['torch']}.",
         "",
         "| " + " | ".join(label for _, label in COLUMNS) + " |",
         "|" + "---|" * len(COLUMNS),
     ]
-    lines += ["| " + " | ".join(_cell(k, r, problem.paper_errors) for k, _ in COLUMNS) + " |" for r in table]
+    lines += ["| " + " | ".join(_cell(k, r) for k, _ in COLUMNS) + " |" for r in table]
     lines += [
         "",
         "The paper's column is its Table II cell for the architecture family (for the activation map, "
         "its best width). Time to error is wall time until the smoothed test error first reached each level; "
-        "peak memory is " + (table[0]["memory_kind"] if table else "-") + ".",
+        "peak memory is " + (done[0]["summary"]["memory_kind"] if done else "-") + ".",
         "",
     ]
+    if len(seeds) > 1:
+        lines += ["Full-test-set error of each seed:", "", "| architecture | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+                  "|" + "---|" * (len(seeds) + 1)]
+        for r in table:
+            by_seed = dict(zip(r["seeds"], r["values"]["test_error"]))
+            cells = ["failed" if str(s) in r["errors"] else "-" if by_seed.get(s) is None else fmt_error(by_seed[s], problem.task) for s in seeds]
+            lines.append(f"| {r['arch']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    failures = [rec for rec in records if rec["state"] == "failed"]
+    if failures:
+        lines += ["Failed runs:", ""] + [f"- `{rec['run']}`: {rec['error']}" for rec in failures] + [""]
     lines += [f"![{fig.stem}]({fig.name})" for fig in figures]
     path = folder / "report.md"
     path.write_text("\n".join(lines) + "\n")
@@ -122,40 +237,60 @@ def write_report(folder: Path) -> Path:
 
 def has_activation_map(arch: str) -> bool:
     """Whether the architecture's models expose `activation_map(side)`."""
-    from sidechannel.models.registry import model_class
+    return hasattr(model_class(arch_family(arch)), "activation_map")
 
-    return hasattr(model_class(arch.partition(":")[0]), "activation_map")
+
+FAMILIES = (("activation", "Act"), ("mixin", "Mix-In"), ("stack", "Stack"), ("kernel", "Kernel"), ("baseline", "Base"))
 
 
 def write_table2(folders: list[Path], path: Path) -> Path:
     """Table II over several comparison folders: ours (paper) per problem and family.
 
-    For each family the best run counts, as the paper's "Act" column does for widths."""
-    families = ("activation", "mixin", "stack", "kernel", "baseline")
-    header = ["problem", "Act", "Mix-In", "Stack", "Kernel", "Base", "range", "budget"]
+    For each family the best architecture (lowest mean full-test-set error) counts, as
+    the paper's "Act" column does for widths."""
+    header = ["problem"] + [label for _, label in FAMILIES] + ["range", "budget"]
+    metas = [json.loads((Path(f) / "compare.json").read_text()) for f in folders]
+    seeds = sorted({tuple(m.get("seeds", [m["config"]["seed"]])) for m in metas})
     lines = [
         "# Table II, reproduced",
         "",
         "Each cell: ours (paper). Classification: test error rate; regression: RMSE. "
-        "Ours is the full-test-set error of the best run of the family.",
+        "Ours is the full-test-set error of the family's best architecture"
+        + (", mean ± standard deviation over seeds " + "; ".join(", ".join(map(str, s)) for s in seeds) if any(len(s) > 1 for s in seeds) else "")
+        + ". Budget: steps x batch, training examples, time cap per run, precision.",
+        "",
+        f"Machine: {metas[0]['machine'] if metas else '-'}; torch {metas[0]['torch'] if metas else '-'}.",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
     ]
+    notes = []
     for folder in folders:
-        meta = json.loads((Path(folder) / "compare.json").read_text())
+        meta, table, records = table_rows(folder)
         problem = get_problem(meta["problem"])
-        table = rows(folder)
         cells = [problem.name]
-        for fam in families:
-            runs = [r for r in table if r["arch"].partition(":")[0] == fam]
-            ours = fmt_error(min(r["test_error"] for r in runs), problem.task) if runs else "-"
+        for fam, _ in FAMILIES:
+            rows = [r for r in table if arch_family(r["arch"]) == fam]
+            scored = [r for r in rows if r["test_error"] is not None]
             paper = fmt_error(problem.paper_errors[fam], problem.task) if fam in problem.paper_errors else "-"
+            if scored:
+                best = min(scored, key=lambda r: r["test_error"])
+                ours = fmt_mean_std(best["test_error"], best["std"]["test_error"], problem.task)
+            else:
+                ours = "failed" if any(r["errors"] for r in rows) else "-"
             cells.append(f"{ours} ({paper})")
         lo, hi = problem.target_range
         cells.append("[0, 100%]" if problem.task == "classification" else f"[{lo:g}, {hi:g}]")
         c = meta["config"]
-        cells.append(f"{meta['preset']['name']}: {c['steps']} x {c['batch_size']}")
+        precision = sorted({p for r in table for p in r.get("precision", [])})
+        cells.append(
+            f"{meta['preset']['name']}: {c['steps']:,} x {c['batch_size']}, {c['train_size']:,} ex"
+            + (f", ≤{c['time_limit']:g} s" if c.get("time_limit") else "")
+            + (f", {'/'.join(precision)}" if precision else "")
+        )
         lines.append("| " + " | ".join(cells) + " |")
+        notes += [f"- {problem.name}, `{rec['run']}`: {rec['error']}" for rec in records if rec["state"] == "failed"]
+    if notes:
+        lines += ["", "Failed runs:", ""] + notes
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -469,19 +469,6 @@ def _finish(cfg, out, model, problem, train_set, test_set, norm, history, step, 
     return summary
 
 
-def load_run(run_dir: str | Path, device: str = "cpu"):
-    """Rebuild a finished or checkpointed run: (model in eval mode, problem, config, normalizer)."""
-    from sidechannel.models import build_model
-
-    state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
-    cfg = config_from_dict(state["config"])
-    problem = get_problem(cfg.problem, **cfg.problem_params)
-    model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
-    model.load_state_dict(state["model"])
-    dev = torch.device(device)
-    return model.to(dev).eval(), problem, cfg, Normalizer(problem, dev)
-
-
 def _ckpt_step(path: Path) -> int:
     return load_checkpoint(path)["step"]
 

@@ -35,6 +35,7 @@ def _root() -> None:
 
 # Sub-command modules register on `app` when imported.
 from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
+from sidechannel.cli import compare_cmd  # noqa: E402,F401  (compare, reproduce, plot)
 from sidechannel.cli import data_cmd  # noqa: E402,F401  (generate, show)
 
 

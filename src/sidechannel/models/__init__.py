@@ -22,11 +22,12 @@ interface and input checks (base.py), the registry (registry.py), sizes (summary
 from sidechannel.models import baseline, activation, mixin, stack, kernel  # noqa: F401,I001  (register)
 from sidechannel.models import activation_deconv, hybrid, compact_stack, film, coordconv  # noqa: F401,I001  (register)
 from sidechannel.models.base import SideChannelNet
-from sidechannel.models.registry import build_model, list_models, model_options, parse_arch, register_model
+from sidechannel.models.registry import arch_family, build_model, list_models, model_options, parse_arch, register_model
 from sidechannel.models.spec import parse_spec, resolve_spec
 
 __all__ = [
     "SideChannelNet",
+    "arch_family",
     "build_model",
     "list_models",
     "model_options",

@@ -51,9 +51,15 @@ def model_options(arch: str) -> dict[str, Any]:
     return {k: p.default for k, p in params.items() if k not in _COMMON and p.kind is p.KEYWORD_ONLY}
 
 
+def arch_family(text: str) -> str:
+    """The registered name an architecture string is built from:
+    `"activation:hidden=1000"` -> `"activation"` (not checked against the registry)."""
+    return text.partition(":")[0]
+
+
 def parse_arch(text: str) -> tuple[str, dict[str, Any]]:
     """`"activation:hidden=1000,depth=2"` -> `("activation", {"hidden": 1000, "depth": 2})`."""
-    name, _, rest = text.partition(":")
+    name, rest = arch_family(text), text.partition(":")[2]
     defaults = model_options(name)
     options: dict[str, Any] = {}
     for item in filter(None, rest.split(",")):

@@ -1,0 +1,70 @@
+"""Milliseconds per training step of each paper problem's Table I network, per
+architecture of the paper's set, at the batch the `cpu` preset uses: the numbers the
+`cpu` preset's per-problem budgets are sized from (sidechannel.compare.PRESETS).
+
+    OMP_NUM_THREADS=1 nice python benchmarks/preset_steps.py [--steps 3] [--json benchmarks/results/preset_steps.json]
+
+Random inputs of the problem's shapes (no data generation); one warm-up step, then the
+median of `--steps` timed Adam steps, fp32, one thread. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from sidechannel.models import build_model, parse_arch
+from sidechannel.problems import get_problem, list_problems
+from sidechannel.compare import PRESETS, default_archs, machine_description
+
+
+def step_ms(problem, arch: str, batch: int, steps: int) -> float:
+    name, options = parse_arch(arch)
+    torch.manual_seed(0)
+    model = build_model(name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    main = (torch.rand(batch, *problem.main_shape) < 0.3).float()
+    side = torch.rand(batch, problem.side_dim) * 2 - 1
+    classify = problem.task == "classification"
+    target = torch.randint(0, problem.out_dim, (batch,)) if classify else torch.rand(batch, 1)
+    loss_fn = torch.nn.CrossEntropyLoss() if classify else torch.nn.MSELoss()
+    times = []
+    for _ in range(steps + 1):
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss_fn(model(main, side), target).backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times[1:])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--problems", default=None, help="comma-separated ids; default the paper's seven")
+    ap.add_argument("--json", type=Path, default=Path("benchmarks/results/preset_steps.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    preset = PRESETS[args.preset]
+    ids = args.problems.split(",") if args.problems else [p for p in list_problems() if get_problem(p).paper_errors]
+    rows = []
+    for pid in ids:
+        problem = get_problem(pid)
+        budget = preset.budget(problem.id)
+        for arch in default_archs(problem, preset):
+            ms = step_ms(problem, arch, budget.batch_size, args.steps)
+            rows.append({"problem": problem.id, "arch": arch, "batch": budget.batch_size, "ms_per_step": ms})
+            print(f"{problem.id:14s} {arch:26s} batch {budget.batch_size:4d} {ms:9.1f} ms/step", flush=True)
+    meta = {"machine": machine_description(), "threads": 1, "torch": torch.__version__, "steps_timed": args.steps, "preset": args.preset}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
