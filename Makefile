@@ -12,7 +12,7 @@ $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,ray]'  # ray: the tests run a comparison on a local Ray instance
 	touch $@
 
 # The main job: every architecture on 2D Block under the quick budget, then the report

@@ -179,7 +179,8 @@ def test_ray_executor_gives_the_local_executors_table(tmp_path):
     archs = ["baseline", "mixin"]
     # A real problem: Ray's workers know the built-in problems (not the tests' toy ones).
     budget = {**TINY, "steps": 20, "eval_every": 10}
-    local = compare("2d-block", tmp_path / "local", archs=archs, overrides=budget, progress=False, jobs=2, device="cpu")
+    # In this process (the parallel test shows it equals fresh processes), one thread as Ray's tasks.
+    local = compare("2d-block", tmp_path / "local", archs=archs, overrides=budget, progress=False, isolate=False, threads=1, device="cpu")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         remote = compare("2d-block", tmp_path / "ray", archs=archs, overrides=budget, progress=False, jobs=2, executor="ray", device="cpu")

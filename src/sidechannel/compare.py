@@ -506,7 +506,7 @@ def _execute_ray(pending, threads, board, outcomes) -> None:
             any(r.config.device == "auto" for r in pending) and ray.cluster_resources().get("GPU", 0) > 0
         )
         # max_calls=1: the worker exits after its run, as a fresh local process would.
-        task = ray.remote(_run_one).options(num_cpus=threads, num_gpus=1 if cuda else 0, max_calls=1)
+        task = ray.remote(num_cpus=threads, num_gpus=1 if cuda else 0, max_calls=1)(_run_one)
         refs = {}
         for run in pending:
             refs[task.remote(asdict(run.config), str(run.path), threads, run.module)] = run
