@@ -29,6 +29,7 @@ bench: $(BIN)/sidechannel
 	$(BIN)/python benchmarks/generators_ii.py
 	$(BIN)/python benchmarks/model_sizes.py
 	$(BIN)/python benchmarks/kernel_speed.py
+	$(BIN)/python benchmarks/preset_steps.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

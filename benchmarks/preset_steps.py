@@ -6,6 +6,9 @@ architecture of the paper's set, at the batch the `cpu` preset uses: the numbers
 
 Random inputs of the problem's shapes (no data generation); one warm-up step, then the
 median of `--steps` timed Adam steps, fp32, one thread. Prints a table and writes JSON.
+`--batch-scale` multiplies the preset's batches. The committed results were measured before
+the preset halved the batch of the 100x100 problems (32 -> 16) and of Col Arm (16 -> 8);
+each row records its batch.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--batch-scale", type=float, default=1.0, help="multiply the preset's batch sizes")
     ap.add_argument("--problems", default=None, help="comma-separated ids; default the paper's seven")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/preset_steps.json"))
     args = ap.parse_args()
@@ -56,11 +60,11 @@ def main() -> None:
     rows = []
     for pid in ids:
         problem = get_problem(pid)
-        budget = preset.budget(problem.id)
+        batch = max(1, round(preset.budget(problem.id).batch_size * args.batch_scale))
         for arch in default_archs(problem, preset):
-            ms = step_ms(problem, arch, budget.batch_size, args.steps)
-            rows.append({"problem": problem.id, "arch": arch, "batch": budget.batch_size, "ms_per_step": ms})
-            print(f"{problem.id:14s} {arch:26s} batch {budget.batch_size:4d} {ms:9.1f} ms/step", flush=True)
+            ms = step_ms(problem, arch, batch, args.steps)
+            rows.append({"problem": problem.id, "arch": arch, "batch": batch, "ms_per_step": ms})
+            print(f"{problem.id:14s} {arch:26s} batch {batch:4d} {ms:9.1f} ms/step", flush=True)
     meta = {"machine": machine_description(), "threads": 1, "torch": torch.__version__, "steps_timed": args.steps, "preset": args.preset}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")

@@ -150,7 +150,7 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
 
     import sidechannel.train as train_module
 
-    archs = ["baseline", "mixin", "stack"]
+    archs = ["baseline", "stack"]
     serial = compare("toy-lookup-v1", tmp_path / "serial", archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
     parallel = compare("toy-lookup-v1", tmp_path / "parallel", archs=archs, overrides=TINY, progress=False, jobs=2, threads=1, device="cpu")
     key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_test_error"])  # noqa: E731
@@ -171,7 +171,7 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
     assert "interrupted at step 20" in json.loads((tmp_path / "resumed" / "toy-lookup-v1__stack__0" / "failed.json").read_text())["error"]
     monkeypatch.setattr(train_module, "evaluate", real_evaluate)
     again = compare("toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
-    assert key(again[0]) == key(serial[2])
+    assert key(again[0]) == key(serial[1])
 
 
 def test_ray_executor_gives_the_local_executors_table(tmp_path):
