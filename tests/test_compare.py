@@ -200,12 +200,13 @@ def test_missing_ray_is_one_line_naming_the_extra(tmp_path, monkeypatch):
 
 
 def test_cpu_preset_has_a_budget_for_each_paper_problem():
-    from sidechannel.compare import PRESETS, default_archs
+    from sidechannel.compare import PAPER_PROBLEMS, PRESETS, default_archs
     from sidechannel.problems import get_problem, list_problems
 
     cpu = PRESETS["cpu"]
-    paper = [p for p in list_problems() if get_problem(p).paper_errors]
-    assert len(paper) == 7
+    paper = [get_problem(p).id for p in PAPER_PROBLEMS]
+    # Table II's rows are the registered problems that carry the paper's numbers.
+    assert sorted(paper) == sorted(p for p in list_problems() if type(get_problem(p)).__dict__.get("paper_errors"))
     for pid in paper:
         b = cpu.budget(pid)
         assert b != cpu.default, f"{pid} falls back to the default budget"

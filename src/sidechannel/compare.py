@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import platform
 import re
+import sys
 import threading
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -115,6 +116,10 @@ PRESETS = {
         activation_widths=(10, 1000, 2000),
     ),
 }
+
+# Table II's rows, in the paper's order: `reproduce`'s default problems.
+PAPER_PROBLEMS = ("2d-block", "2d-indep", "3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
+
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
     """The paper's set for `problem` (activation at the preset's widths, stacking where the
@@ -343,7 +348,8 @@ class _Board:
             MofNCompleteColumn(),
             TextColumn("{task.fields[err]}"),
             TimeElapsedColumn(),
-            console=Console(stderr=True),
+            # Not a terminal (a log file): wide enough that names and states are not cut.
+            console=Console(stderr=True) if sys.stderr.isatty() else Console(stderr=True, width=160),
         )
         self.total = self.progress.add_task("all runs", total=len(runs), state="", err="")
         self.tasks = {r.path: self.progress.add_task(r.name, total=r.config.steps, state="waiting", err="", start=False) for r in runs}

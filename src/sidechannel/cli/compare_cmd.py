@@ -12,11 +12,11 @@ import typer
 
 from sidechannel import plots
 from sidechannel.cli import app
-from sidechannel.compare import PRESETS, check_run_options, comparison_name, parse_problems, parse_seeds
+from sidechannel.compare import PAPER_PROBLEMS, PRESETS, check_run_options, comparison_name, parse_problems, parse_seeds
 from sidechannel.compare import compare as run_compare
 from sidechannel.compare import reproduce as run_reproduce
 from sidechannel.errors import UserError
-from sidechannel.problems import get_problem, list_problems
+from sidechannel.problems import get_problem
 from sidechannel.report import write_report
 
 plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", no_args_is_help=True)
@@ -70,7 +70,7 @@ def compare(
 
 @app.command()
 def reproduce(
-    problems: Annotated[Optional[str], typer.Option(help="Comma-separated problem ids; default all seven of the paper.")] = None,
+    problems: Annotated[Optional[str], typer.Option(help="Comma-separated problem ids; default the seven of Table II, in its order.")] = None,
     preset: Annotated[str, typer.Option(help=f"Budget for every problem: {_PRESETS_HELP}.")] = "quick",
     out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset}__{seeds}. Running again resumes it.")] = None,
     seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
@@ -86,7 +86,7 @@ def reproduce(
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
     check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
-    ids = parse_problems(problems) if problems is not None else [p for p in list_problems() if get_problem(p).paper_errors]
+    ids = parse_problems(problems if problems is not None else ",".join(PAPER_PROBLEMS))
     out = out or Path("runs") / f"reproduce__{preset}__{'-'.join(map(str, seed_list))}"
     path = run_reproduce(ids, out, preset=preset, seeds=seed_list, overrides=_overrides(steps=steps, time_limit=time_limit),
                          device=device, progress=progress, threads=threads, jobs=n_jobs, executor=executor)
