@@ -226,6 +226,12 @@ def test_report_header_states_the_budget(tmp_path):
     assert "40 x 100, 1,000 ex, ≤100 s" in (tmp_path / "t2.md").read_text()
 
 
+def test_an_output_path_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(UserError, match="exists and is not a folder"):
+        compare("toy-lookup-v1", tmp_path / "file", archs=["mixin"], overrides=TINY, progress=False, isolate=False)
+
+
 def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
     compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides=TINY, progress=False, isolate=False, device="cpu")
     stamp = (tmp_path / "compare.json").stat().st_mtime_ns
@@ -248,6 +254,7 @@ def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
         (["compare", "toy-lookup", "--time-limit", "-5"], "time_limit=-5.0: must be a number of seconds > 0"),
         (["compare", "toy-lookup", "--threads", "0"], "--threads 0: threads per run must be an integer >= 1"),
         (["compare", "toy-lookup", "--arch", "mixin", "--arch", "mixin"], "an architecture is named twice"),
+        (["compare", "toy-lookup", "--spec", "C9/4-F8"], "larger than its input"),
         (["reproduce", "--problems", "2d-block,,col2d-v"], "--problems '2d-block,,col2d-v': an empty name"),
         (["reproduce", "--problems", "2d-block,nope"], "unknown problem 'nope'"),
         (["reproduce", "--problems", "2d-block,2d-block-v1"], "a problem is named twice"),

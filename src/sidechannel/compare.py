@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.errors import UserError
-from sidechannel.models import list_models, parse_arch
+from sidechannel.models import list_models, parse_arch, resolve_spec
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
@@ -276,8 +276,11 @@ def plan(
             raise UserError(f"unknown training options {', '.join(unknown)}")
         base = replace(base, **overrides)
     base = replace(base, spec=base.spec or problem.spec)  # as train() writes it, so folders compare equal
+    resolve_spec(base.spec, problem.main_shape)  # a network that does not fit the grid fails here, not in every run
     _check_budget(base)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
     module = type(problem).__module__
     runs = [PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds]
     for run in runs:
