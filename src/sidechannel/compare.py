@@ -19,6 +19,7 @@ import platform
 import re
 import sys
 import threading
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -517,6 +518,7 @@ def _execute_ray(pending, threads, board, outcomes) -> None:
         # max_calls=1: the worker exits after its run, as a fresh local process would.
         task = ray.remote(num_cpus=threads, num_gpus=1 if cuda else 0, max_calls=1)(_run_one)
         refs = {}
+        submitted = time.time() - 1  # file times are coarse on some file systems
         for run in pending:
             refs[task.remote(asdict(run.config), str(run.path), threads, run.module)] = run
             board.set(run, "queued")
@@ -530,8 +532,11 @@ def _execute_ray(pending, threads, board, outcomes) -> None:
                     except Exception as err:  # the task's exception, wrapped by Ray
                         _record(refs[ref], board, outcomes, None, getattr(err, "cause", None) or err)
                 for ref in waiting:
-                    if board.state[refs[ref].path] == "queued" and last_step(refs[ref].path) > 0:
-                        board.set(refs[ref], "running")
+                    run = refs[ref]
+                    # Ray does not say when a task starts; train writes config.json when it does.
+                    config = run.path / "config.json"
+                    if board.state[run.path] == "queued" and config.exists() and config.stat().st_mtime >= submitted:
+                        board.set(run, "running")
                 board.refresh()
         except KeyboardInterrupt:
             for ref in waiting:
@@ -605,6 +610,8 @@ def reproduce(
     sharing one pool of `jobs`; then Table II over them in out/table2.md."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
     plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
     for meta, _ in plans:
         _write_meta(out / meta["problem"], meta)
