@@ -12,7 +12,7 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel.compare import compare
 from sidechannel.errors import UserError
-from sidechannel.report import write_table2
+from sidechannel.report import write_report, write_table2
 
 SMALL = {"steps": 150, "train_size": 3000, "test_size": 300, "eval_every": 25, "eval_subset": 200, "time_limit": None}
 
@@ -36,6 +36,10 @@ def test_compare_writes_the_report_with_every_architecture(tmp_path):
     assert (tmp_path / "toy-lookup-v1__mixin__0" / "summary.json").stat().st_mtime_ns == stamp
     table2 = write_table2([tmp_path], tmp_path / "table2.md").read_text()
     assert "| Toy lookup |" in table2
+    # Committed results keep figures but not weights: the report keeps the maps it drew.
+    (tmp_path / "toy-lookup-v1__activation_hidden=16__0" / "checkpoint.pt").unlink()
+    write_report(tmp_path)
+    assert "(maps__toy-lookup-v1__activation_hidden=16__0.png)" in (tmp_path / "report.md").read_text()
 
 
 def test_regression_report_has_the_prediction_figure(tmp_path):

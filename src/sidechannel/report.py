@@ -190,7 +190,11 @@ def write_report(folder: Path) -> Path:
     for r in table:
         first = next((rec for rec in done if rec["arch"] == r["arch"]), None)  # the maps of its first seed
         if first is not None and has_activation_map(r["arch"]):
-            figures.append(plot_maps(folder / first["run"], folder / f"maps__{first['run']}.png"))
+            figure = folder / f"maps__{first['run']}.png"
+            if (folder / first["run"] / "checkpoint.pt").exists():
+                figures.append(plot_maps(folder / first["run"], figure))
+            elif figure.exists():  # committed results keep the figure, not the weights
+                figures.append(figure)
     if problem.task == "regression" and done:
         best = min(done, key=lambda rec: rec["summary"]["test_error"])
         figures.append(plot_regression(folder / best["run"], folder / f"regression__{best['run']}.png"))
