@@ -292,7 +292,7 @@ def test_compare_on_an_imported_file_says_there_is_no_paper_cell(tmp_path, monke
     assert "test pool the last 80 rows of it" in report  # a fifth of 400 rows, below the preset's 5,000
     table = json.loads((out / "table.json").read_text())
     assert [r["arch"] for r in table["rows"]] == ["baseline", "activation:hidden=10"]
-    assert all(r["problem"] == "toy" and r["paper_error"] is None for r in table["rows"])
+    assert table["meta"]["problem"] == "toy" and all(r["paper_error"] is None for r in table["rows"])
     assert (out / "maps__toy__activation_hidden=10__0.png").exists()  # drawn from the held-out rows
 
 

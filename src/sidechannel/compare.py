@@ -10,27 +10,36 @@ an unfinished one resumes from its checkpoint when `compare` is run again.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib
 import json
+import math
 import multiprocessing
+import os
 import platform
 import re
-from dataclasses import asdict, dataclass, replace
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any, Mapping
 
 import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.errors import UserError
-from sidechannel.models import list_models, parse_arch
+from sidechannel.models import list_models, parse_arch, resolve_spec
 from sidechannel.data import dataset_rows, resolve_problem
-from sidechannel.problems import Problem
-from sidechannel.train import TrainConfig, train
-
+from sidechannel.problems import Problem, get_problem
+from sidechannel.report import write_report, write_table2
+from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
+from sidechannel.train import TrainConfig, config_from_dict, pick_device, train
 
 @dataclass(frozen=True)
-class Preset:
-    """A budget shared by every architecture of a comparison."""
+class Budget:
+    """What one run of a comparison gets: the TrainConfig fields a preset sets."""
 
-    name: str
     steps: int
     batch_size: int
     train_size: int
@@ -38,56 +47,68 @@ class Preset:
     eval_every: int
     eval_subset: int
     smooth: int
-    activation_widths: tuple[int, ...]
-    time_limit: float | None  # seconds per run, a safety net on slow machines
+    time_limit: float | None  # seconds of training per run, a safety net on slow machines
+
+    def config_fields(self) -> dict:
+        """The TrainConfig fields of this budget (checkpoints about ten per run)."""
+        return {**asdict(self), "checkpoint_every": max(self.eval_every, self.steps // 10)}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
+    problem (looked up by its full id, then by the id without its `-vN` version)."""
+
+    name: str
     description: str
-    # Per-problem budgets, by problem id without version: TrainConfig fields that replace
-    # the shared ones, so the expensive grids get budgets of their own.
-    per_problem: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+    default: Budget
+    activation_widths: tuple[int, ...]
+    per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
-    def budget(self, problem_id: str) -> dict:
-        """The TrainConfig budget fields of this preset for one problem."""
-        shared = {k: getattr(self, k) for k in ("steps", "batch_size", "train_size", "test_size", "eval_every", "eval_subset", "smooth", "time_limit")}
-        family = problem_id.rsplit("-v", 1)[0]
-        shared.update(dict(dict(self.per_problem).get(family, ())))
-        return shared
+    def budget(self, problem_id: str) -> Budget:
+        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
+        return replace(self.default, **changes)
 
+
+_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
+
+# The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
+# one thread each) in about an hour on the reference 2-core Xeon (AMX) when it is otherwise
+# idle. Budgets are in steps, so a cell does not depend on the machine's load; the
+# 20-minute time_limit is only a safety net. Measured ms per training step at these
+# batches, bf16 autocast and channels-last, one thread (benchmarks/train_speed.py, CPU
+# time): 20x20 networks 17-47, 3D Block 58-220, 100x100 networks about 145-500, Col Arm
+# 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). fp32 costs 1.2-3.5x
+# more (benchmarks/preset_steps.py has fp32 times measured on a loaded machine).
+_CPU_SAFETY = 1200.0
+_CPU_BUDGETS = {
+    "2d-block": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
+    "2d-indep": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
+    "3d-block": dict(steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "simulation": dict(steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col2d-f": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col2d-v": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col-arm": dict(steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY),
+}
 
 PRESETS = {
     "quick": Preset(
-        "quick", steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50,
-        eval_subset=500, smooth=10, activation_widths=(10, 1000), time_limit=150.0,
-        description="minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        _QUICK, activation_widths=(10, 1000),
     ),
-    # Sized on the reference 2-core Xeon (AMX, bf16 autocast, one thread per run, two
-    # runs at once) so that `reproduce --preset cpu --jobs 2` takes about an hour when
-    # the machine is otherwise idle. Measured ms per step at these batches (bf16, one
-    # thread): 20x20 networks 9-35, 3D Block 65-300, 100x100 networks 130-500, Col Arm
-    # 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). Budgets are in steps,
-    # so a cell does not depend on the machine's load; the 20-minute cap per run is only
-    # a safety net, and the report states the steps each run got.
     "cpu": Preset(
-        "cpu", steps=3000, batch_size=100, train_size=200_000, test_size=5_000, eval_every=100,
-        eval_subset=500, smooth=10, activation_widths=(10, 1000, 2000), time_limit=1200.0,
-        description="about an hour on a 2-core CPU for all seven problems; budgets per problem",
-        per_problem=(
-            ("3d-block", (("steps", 600), ("batch_size", 20), ("train_size", 50_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("simulation", (("steps", 600), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col2d-f", (("steps", 400), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col2d-v", (("steps", 400), ("batch_size", 20), ("train_size", 20_000), ("test_size", 2_000), ("eval_every", 50), ("eval_subset", 300))),
-            ("col-arm", (("steps", 100), ("batch_size", 8), ("train_size", 5_000), ("test_size", 500), ("eval_every", 25), ("eval_subset", 200), ("smooth", 4))),
-        ),
+        "cpu", "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
+        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
     ),
     "paper": Preset(
-        "paper", steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500,
-        eval_subset=1000, smooth=20, activation_widths=(10, 1000, 2000), time_limit=None,
-        description="long budgets for a GPU, as in the paper's Table II",
+        "paper", "long budgets for a GPU, as in the paper's Table II",
+        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
+        activation_widths=(10, 1000, 2000),
     ),
 }
 
-# The paper's four architectures and its baseline; the activation map is run at each
-# width of the preset and Table II reports the best.
-PAPER_ARCHS = ("baseline", "activation", "mixin", "stack", "kernel")
+# Table II's rows, in the paper's order: `reproduce`'s default problems.
+PAPER_PROBLEMS = ("2d-block", "2d-indep", "3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
 
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
@@ -106,19 +127,432 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
     return archs
 
 
-def run_name(problem_id: str, arch: str, seed: int) -> str:
-    return f"{problem_id}__{re.sub(r'[^A-Za-z0-9=.-]+', '_', arch)}__{seed}"
+
+# ----------------------------------------------------------------------------- checks
+
+EXECUTORS = ("local", "ray")
+
+# The fields a comparison sets; a run folder already there must agree on them.
+_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "test_size",
+                   "eval_every", "eval_subset", "smooth", "time_limit")
+_POSITIVE_INTS = ("steps", "batch_size", "train_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
 
 
-def _run_one(cfg_dict: dict, out: str, progress: bool, threads: int | None) -> dict:
-    from sidechannel.train import config_from_dict
+def cpu_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
+
+def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
+    """`"0,1,2"` -> [0, 1, 2]: distinct integers >= 0."""
+    items = [str(t).strip() for t in text] if isinstance(text, (list, tuple)) else str(text).split(",")
+    seeds = []
+    for item in items:
+        item = item.strip()
+        if not re.fullmatch(r"\d+", item):
+            raise UserError(f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
+                            "give integers >= 0 separated by commas, e.g. 0,1,2")
+        seeds.append(int(item))
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds {','.join(map(str, seeds))}: a seed is repeated; give each seed once")
+    return seeds
+
+
+def parse_problems(text: str) -> list[str]:
+    """`"2d-block,col2d-v"` -> registered ids; unknown, empty or repeated names are refused."""
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):
+        raise UserError(f"--problems {text!r}: an empty name; give problem ids separated by commas, e.g. 2d-block,col2d-v")
+    ids = [get_problem(n).id for n in names]
+    if len(set(ids)) != len(ids):
+        raise UserError(f"--problems {text!r}: a problem is named twice")
+    return ids
+
+
+def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: str, device: str) -> None:
+    """Every option of compare/reproduce that is not a training field, before any work."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    if not isinstance(jobs, int) or jobs < 1:
+        raise UserError(f"--jobs {jobs}: runs at once must be an integer >= 1")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1")
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor {executor!r}: known executors are {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        _ray_module()
+    dev = pick_device(device)
+    if dev.type == "cuda" and executor == "local" and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: CUDA is not available on this machine")
+
+
+def _check_budget(cfg: TrainConfig) -> None:
+    for key in _POSITIVE_INTS:
+        value = getattr(cfg, key)
+        if not isinstance(value, int) or value < 1:
+            raise UserError(f"{key}={value!r}: must be an integer >= 1")
+    if cfg.time_limit is not None and not (math.isfinite(cfg.time_limit) and cfg.time_limit > 0):
+        raise UserError(f"time_limit={cfg.time_limit!r}: must be a number of seconds > 0")
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0):
+        raise UserError(f"lr={cfg.lr!r}: must be a number > 0")
+
+
+def _ray_module():
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--executor ray needs Ray, the optional extra: pip install 'sidechannel[ray]'") from None
+    return ray
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of a comparison: its config and its folder inside the comparison folder."""
+
+    config: TrainConfig
+    path: Path
+    # The module that registers the problem, imported first in the run's fresh process
+    # (a user's own problem is not among the built-in ones a new process knows).
+    module: str = "sidechannel.problems"
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def comparison_name(problem_id: str, preset: str, seeds: list[int]) -> str:
+    return f"compare__{problem_id}__{preset}__{'-'.join(map(str, seeds))}"
+
+
+def plan(
+    problem_id: str,
+    out: str | Path,
+    *,
+    preset: str = "quick",
+    archs: list[str] | None = None,
+    seeds: list[int] = (0,),
+    data: str | None = None,
+    overrides: dict | None = None,
+    device: str = "auto",
+) -> tuple[dict, list[PlannedRun]]:
+    """The comparison's meta data (compare.json) and its runs; checks everything and
+    creates nothing."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    p = PRESETS[preset]
+    overrides = dict(overrides or {})
+    # A data file decides the problem (its own, if self-describing); its last rows are the
+    # test pool unless a test file is given: the preset's number, at most a fifth of it.
+    problem = resolve_problem(problem_id, None, data, overrides.get("test_data"))
+    if data is not None and overrides.get("test_data") is None and "test_size" not in overrides:
+        overrides["test_size"] = max(1, min(p.budget(problem.id).test_size, dataset_rows(data) // 5))
+    seeds = parse_seeds(list(seeds))
+    if not seeds:
+        raise UserError("--seeds: give at least one seed")
+    if not archs or archs == ["paper"]:
+        archs = default_archs(problem, p)
+    elif archs == ["all"]:
+        archs = default_archs(problem, p, everything=True)
+    for arch in archs:
+        parse_arch(arch)  # every name and option is checked before the first run starts
+    if len(set(archs)) != len(archs):
+        raise UserError(f"an architecture is named twice in {', '.join(archs)}")
+    budget = p.budget(problem.id)
+    base = TrainConfig(problem=problem.id, data=data, seed=seeds[0], device=device, **budget.config_fields())
+    if overrides:
+        unknown = sorted(set(overrides) - set(asdict(base)))
+        if unknown:
+            raise UserError(f"unknown training options {', '.join(unknown)}")
+        base = replace(base, **overrides)
+    base = replace(base, spec=base.spec or problem.spec)  # as train() writes it, so folders compare equal
+    resolve_spec(base.spec, problem.main_shape)  # a network that does not fit the grid fails here, not in every run
+    _check_budget(base)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
+    module = type(problem).__module__
+    runs = [PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds]
+    for run in runs:
+        _check_existing(run)
+    meta = {
+        "problem": problem.id,
+        "problem_name": problem.name,
+        "preset": {"name": p.name, "description": p.description, "budget": asdict(budget)},
+        "archs": archs,
+        "seeds": seeds,
+        "runs": [{"run": r.name, "arch": r.config.arch, "seed": r.config.seed} for r in runs],
+        "config": asdict(base),
+        "machine": machine_description(),
+        "torch": torch.__version__,
+    }
+    return meta, runs
+
+
+def _check_existing(run: PlannedRun) -> None:
+    """A run folder already there is resumed or reused only if it is of the same budget."""
+    if not (run.path / "config.json").exists():
+        return
+    saved = read_config(run.path)
+    wanted = asdict(run.config)
+    diff = [k for k in _PLANNED_FIELDS if k in saved and saved[k] != wanted[k]]
+    if diff:
+        raise UserError(
+            f"{run.path} holds a run of another config (differs in {', '.join(diff)}); "
+            "use another --out, or remove that folder to train it again"
+        )
+
+
+# ----------------------------------------------------------------------------- running
+
+
+def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidechannel.problems") -> dict:
+    """Train (or resume) one run; executed in a fresh process by either executor."""
+    importlib.import_module(module)
     if threads:
         torch.set_num_threads(threads)
     out_path = Path(out)
+    clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
     resume = (out_path / "checkpoint.pt").exists()
-    return train(cfg, out_path, resume=resume, progress=progress)
+    return train(cfg, out_path, resume=resume, progress=False)
+
+
+def _message(err: BaseException) -> str:
+    """One line for the table: a UserError's own message, else the type and message."""
+    text = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
+    return " ".join(text.split()) or type(err).__name__
+
+
+class _Board:
+    """Rich progress over the runs: each run's state (waiting, running, done, reused,
+    failed), its last logged step and smoothed error, and a line for the whole set."""
+
+    def __init__(self, runs: list[PlannedRun], enabled: bool):
+        self.runs = runs
+        self.enabled = enabled
+        self.state = {r.path: "waiting" for r in runs}
+        if not enabled:
+            return
+        self.progress = Progress(
+            TextColumn("{task.fields[state]:>8}"),
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[err]}"),
+            TimeElapsedColumn(),
+            # Not a terminal (a log file): wide enough that names and states are not cut.
+            console=Console(stderr=True) if sys.stderr.isatty() else Console(stderr=True, width=160),
+        )
+        self.total = self.progress.add_task("all runs", total=len(runs), state="", err="")
+        self.tasks = {r.path: self.progress.add_task(r.name, total=r.config.steps, state="waiting", err="", start=False) for r in runs}
+        self.progress.start()
+
+    def set(self, run: PlannedRun, state: str, note: str = "") -> None:
+        self.state[run.path] = state
+        if not self.enabled:
+            return
+        task = self.tasks[run.path]
+        if state == "running":
+            self.progress.start_task(task)
+        fields = {"state": state}
+        if state in ("done", "reused"):
+            fields["completed"] = run.config.steps
+        if state == "failed":
+            fields["err"] = note[:80]
+            self.progress.console.log(f"{run.name} failed: {note}")
+        if state in ("done", "reused", "failed"):
+            self.progress.stop_task(task)
+        self.progress.update(task, **fields)
+
+    def refresh(self) -> None:
+        if not self.enabled:
+            return
+        for run in self.runs:
+            if self.state[run.path] == "running":
+                step = last_step(run.path)
+                err = _last_error(run.path)
+                self.progress.update(self.tasks[run.path], completed=step, err="" if err is None else f"err {err:.4g}")
+        counts = {s: list(self.state.values()).count(s) for s in ("done", "reused", "failed", "running")}
+        finished = counts["done"] + counts["reused"] + counts["failed"]
+        left = len(self.runs) - finished - counts["running"]
+        self.progress.update(
+            self.total, completed=finished,
+            state="", err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
+        )
+
+    def close(self) -> None:
+        if self.enabled:
+            self.refresh()
+            self.progress.stop()
+
+
+def _last_error(run_dir: Path) -> float | None:
+    try:
+        lines = [line for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+        return json.loads(lines[-1])["smoothed_error"] if lines else None
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def execute(
+    runs: list[PlannedRun],
+    *,
+    jobs: int = 1,
+    threads: int | None = None,
+    executor: str = "local",
+    progress: bool = True,
+    isolate: bool = True,
+) -> dict[Path, dict]:
+    """Run every planned run that has no summary.json yet, `jobs` at once; returns per run
+    folder {"state": "done" | "reused" | "failed", "summary": ..., "error": ...}.
+
+    Each run trains in a fresh process (local: a spawned process per run; ray: a task in a
+    worker that exits after it), with `threads` torch threads (default: the cores split
+    over the jobs). A run that fails is recorded in its folder's failed.json and does not
+    stop the others. An interrupted comparison resumes when run again."""
+    threads = threads or max(1, cpu_cores() // jobs)
+    board = _Board(runs, progress)
+    outcomes: dict[Path, dict] = {}
+    pending = []
+    for run in runs:
+        summary = read_summary(run.path)
+        if summary is not None:
+            outcomes[run.path] = {"state": "reused", "summary": summary}
+            board.set(run, "reused")
+        else:
+            pending.append(run)
+    board.refresh()
+    try:
+        if executor == "ray":
+            _execute_ray(pending, threads, board, outcomes)
+        else:
+            _execute_local(pending, jobs, threads, isolate, board, outcomes)
+    finally:
+        board.close()
+    return outcomes
+
+
+def _record(run: PlannedRun, board: _Board, outcomes: dict, summary: dict | None, error: BaseException | None) -> None:
+    if error is None:
+        outcomes[run.path] = {"state": "done", "summary": summary}
+        board.set(run, "done")
+    else:
+        message = _message(error)
+        write_failure(run.path, message)
+        outcomes[run.path] = {"state": "failed", "error": message}
+        board.set(run, "failed", message)
+
+
+_INTERRUPTED = "interrupted; finished runs are kept and unfinished ones resume from their checkpoints: run the same command again"
+
+
+def _execute_local(pending, jobs, threads, isolate, board, outcomes) -> None:
+    if not isolate:
+        _execute_inline(pending, threads, board, outcomes)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    stop = threading.Event()
+
+    def one(run: PlannedRun):
+        if stop.is_set():
+            return None
+        board.set(run, "running")
+        # A fresh process per run: its peak memory is its own, and a crash is contained.
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            return pool.submit(_run_one, asdict(run.config), str(run.path), threads, run.module).result()
+
+    with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(one, run): run for run in pending}
+        waiting = set(futures)
+        try:
+            while waiting:
+                done, waiting = cf.wait(waiting, timeout=1.0, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    err = fut.exception()
+                    _record(futures[fut], board, outcomes, None if err else fut.result(), err)
+                board.refresh()
+        except KeyboardInterrupt:
+            # The runs going get the same Ctrl-C and stop at a checkpoint; start no others.
+            stop.set()
+            cf.wait(waiting)
+            raise UserError(_INTERRUPTED) from None
+
+
+def _execute_inline(pending, threads, board, outcomes) -> None:
+    """One run after another in this process and thread (tests, notebooks): Ctrl-C
+    reaches the training loop, which stops at a checkpoint; then the comparison stops."""
+    for run in pending:
+        board.set(run, "running")
+        try:
+            _record(run, board, outcomes, _run_one(asdict(run.config), str(run.path), threads, run.module), None)
+        except KeyboardInterrupt:
+            raise UserError(_INTERRUPTED) from None
+        except Exception as err:
+            _record(run, board, outcomes, None, err)
+            if isinstance(err, UserError) and str(err).startswith("interrupted"):  # train's answer to Ctrl-C
+                raise UserError(_INTERRUPTED) from None
+
+
+def _execute_ray(pending, threads, board, outcomes) -> None:
+    ray = _ray_module()
+    own = not ray.is_initialized()
+    if own:
+        # RAY_ADDRESS (or a running `ray start`) points at a cluster; else a local instance.
+        ray.init(include_dashboard=False, log_to_driver=False)
+    try:
+        cuda = any(pick_device(r.config.device).type == "cuda" for r in pending) or (
+            any(r.config.device == "auto" for r in pending) and ray.cluster_resources().get("GPU", 0) > 0
+        )
+        # max_calls=1: the worker exits after its run, as a fresh local process would.
+        task = ray.remote(num_cpus=threads, num_gpus=1 if cuda else 0, max_calls=1)(_run_one)
+        refs = {}
+        submitted = time.time() - 1  # file times are coarse on some file systems
+        for run in pending:
+            refs[task.remote(asdict(run.config), str(run.path), threads, run.module)] = run
+            board.set(run, "queued")
+        waiting = list(refs)
+        try:
+            while waiting:
+                done, waiting = ray.wait(waiting, num_returns=len(waiting), timeout=1.0)
+                for ref in done:
+                    try:
+                        _record(refs[ref], board, outcomes, ray.get(ref), None)
+                    except Exception as err:  # the task's exception, wrapped by Ray
+                        _record(refs[ref], board, outcomes, None, getattr(err, "cause", None) or err)
+                for ref in waiting:
+                    run = refs[ref]
+                    # Ray does not say when a task starts; train writes config.json when it does.
+                    config = run.path / "config.json"
+                    if board.state[run.path] == "queued" and config.exists() and config.stat().st_mtime >= submitted:
+                        board.set(run, "running")
+                board.refresh()
+        except KeyboardInterrupt:
+            for ref in waiting:
+                ray.cancel(ref)
+            raise UserError(_INTERRUPTED) from None
+    finally:
+        if own:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def _results(runs: list[PlannedRun], outcomes: dict[Path, dict]) -> list[dict]:
+    out = []
+    for run in runs:
+        o = outcomes.get(run.path, {})
+        if o.get("summary") is not None:
+            out.append(o["summary"])
+        else:
+            out.append({"arch": run.config.arch, "seed": run.config.seed, "status": "failed", "error": o.get("error", "not run")})
+    return out
 
 
 def compare(
@@ -128,72 +562,64 @@ def compare(
     preset: str = "quick",
     archs: list[str] | None = None,
     seed: int = 0,
+    seeds: list[int] | None = None,
     data: str | None = None,
     overrides: dict | None = None,
     device: str = "auto",
     progress: bool = True,
     threads: int | None = None,
+    jobs: int = 1,
+    executor: str = "local",
     isolate: bool = True,
 ) -> list[dict]:
-    """Train each architecture on `problem_id` under `preset`, write the report in `out`.
+    """Train each architecture on `problem_id` under `preset` for each seed, write the
+    report in `out`; returns each run's summary (or {"status": "failed", "error": ...}).
 
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
     isolate: train each run in a fresh process (measures its own peak memory)."""
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    p = PRESETS[preset]
-    overrides = dict(overrides or {})
-    # A data file decides the problem (its own, if self-describing); its last rows are the
-    # test pool unless a test file is given: the preset's number, at most a fifth of it.
-    problem = resolve_problem(problem_id, None, data, overrides.get("test_data"))
-    if data is not None and overrides.get("test_data") is None and "test_size" not in overrides:
-        overrides["test_size"] = max(1, min(p.test_size, dataset_rows(data) // 5))
-    if not archs or archs == ["paper"]:
-        archs = default_archs(problem, p)
-    elif archs == ["all"]:
-        archs = default_archs(problem, p, everything=True)
-    for arch in archs:
-        parse_arch(arch)  # every name and option is checked before the first run starts
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    budget = p.budget(problem.id)
-    base = TrainConfig(
-        problem=problem.id, data=data, seed=seed, device=device,
-        checkpoint_every=max(budget["eval_every"], budget["steps"] // 10), **budget,
-    )
-    if overrides:
-        unknown = sorted(set(overrides) - set(asdict(base)))
-        if unknown:
-            raise UserError(f"unknown training options {', '.join(unknown)}")
-        base = replace(base, **overrides)
-    summaries = []
-    ctx = multiprocessing.get_context("spawn")
-    for arch in archs:
-        run_dir = out / run_name(problem.id, arch, seed)
-        done = run_dir / "summary.json"
-        if done.exists():
-            summaries.append(json.loads(done.read_text()))
-            continue
-        cfg = replace(base, arch=arch)
-        if isolate:
-            with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-                summaries.append(pool.submit(_run_one, asdict(cfg), str(run_dir), progress, threads).result())
-        else:
-            summaries.append(_run_one(asdict(cfg), str(run_dir), progress, threads))
-    meta = {
-        "problem": problem.id,
-        "problem_name": problem.name,
-        "preset": asdict(p),
-        "archs": archs,
-        "config": asdict(base),
-        "machine": machine_description(),
-        "torch": torch.__version__,
-    }
-    (out / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
-    from sidechannel.report import write_report
+    check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
+    meta, runs = plan(problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds,
+                      data=data, overrides=overrides, device=device)
+    _write_meta(Path(out), meta)
+    outcomes = execute(runs, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+    write_report(Path(out))
+    return _results(runs, outcomes)
 
-    write_report(out)
-    return summaries
+
+def reproduce(
+    problem_ids: list[str],
+    out: str | Path,
+    *,
+    preset: str = "quick",
+    seeds: list[int] = (0,),
+    overrides: dict | None = None,
+    device: str = "auto",
+    progress: bool = True,
+    threads: int | None = None,
+    jobs: int = 1,
+    executor: str = "local",
+    isolate: bool = True,
+) -> Path:
+    """`compare` on each problem (one comparison folder per problem in `out`), all runs
+    sharing one pool of `jobs`; then Table II over them in out/table2.md."""
+    check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
+    plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
+    for meta, _ in plans:
+        _write_meta(out / meta["problem"], meta)
+    every = [run for _, runs in plans for run in runs]
+    execute(every, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+    folders = [out / meta["problem"] for meta, _ in plans]
+    for folder in folders:
+        write_report(folder)
+    return write_table2(folders, out / "table2.md")
+
+
+def _write_meta(folder: Path, meta: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
 def machine_description() -> str:
@@ -207,4 +633,3 @@ def machine_description() -> str:
         pass
     gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
     return f"{cpu}, {multiprocessing.cpu_count()} cores{gpu}"
-

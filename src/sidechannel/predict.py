@@ -26,7 +26,8 @@ from torch import nn
 from sidechannel.errors import UserError
 from sidechannel.problems import Problem
 from sidechannel.precision import autocast
-from sidechannel.train import Normalizer, TrainConfig, load_run, pick_device
+from sidechannel.runs import load_run
+from sidechannel.train import Normalizer, TrainConfig, pick_device
 
 PRECISIONS = ("fp32", "bf16")
 

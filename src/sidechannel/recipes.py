@@ -29,7 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sidechannel.compare import compare, run_name  # noqa: E402
+from sidechannel.compare import compare  # noqa: E402
+from sidechannel.runs import run_name  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.tasks import get_task  # noqa: E402
