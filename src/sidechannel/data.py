@@ -36,6 +36,8 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import fields
@@ -46,6 +48,7 @@ import numpy as np
 
 from sidechannel import __version__
 from sidechannel.errors import UserError
+from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 
@@ -68,6 +71,44 @@ def _block_rows(problem: Problem, chunk: int) -> int:
 
 def _target_dtype(problem: Problem) -> np.dtype:
     return np.dtype(np.int64) if problem.task == "classification" else np.dtype(np.float32)
+
+
+def _file_bound(problem: Problem, n: int) -> int:
+    """An upper bound on a dataset file's size: uncompressed packed rows (gzip at
+    level 1 does not grow them by more than a little) plus 1 MB for metadata."""
+    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    return int(n * row * 1.01) + 2**20
+
+
+def example_bytes(problem: Problem) -> int:
+    """Bytes of one example in memory, unpacked (grid as uint8, side, target)."""
+    return _cells(problem) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new allocations (Linux /proc/meminfo), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(problem: Problem, n: int, what: str) -> None:
+    """Refuse up front to hold `n` examples of `problem` in memory when they need more
+    than half of the available memory (a generator also makes temporaries of a few
+    times its output)."""
+    need = n * example_bytes(problem)
+    free = available_memory()
+    if free is not None and need > free // 2:
+        raise UserError(
+            f"{what}: {n:,} examples of {problem.id} need {need / 2**30:,.1f} GiB in memory "
+            f"({example_bytes(problem):,} bytes each), more than half of the {free / 2**30:,.1f} GiB available; "
+            f"use fewer examples or a dataset file written with `sidechannel generate`"
+        )
 
 
 def _pack(main: np.ndarray) -> np.ndarray:
@@ -101,27 +142,6 @@ def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> 
     )
 
 
-def _atomic_h5(path: Path, fill) -> None:
-    """Write an HDF5 file with `fill(f)` into a temporary file beside `path`, mark it
-    complete, and rename it into place; on any failure leave nothing behind."""
-    if path.is_dir():
-        raise UserError(f"{path} is a folder; give a file name such as {path / 'data.h5'}")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        f = h5py.File(tmp, "w")
-    except OSError as err:
-        raise UserError(f"cannot write {path} ({_reason(err)})") from None
-    try:
-        with f:
-            fill(f)
-            f.attrs["complete"] = True  # last: a file without it was cut short
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_dataset(
     path: str | Path,
     problem: Problem,
@@ -142,7 +162,10 @@ def write_dataset(
     sizes = [min(chunk, n - start) for start in range(0, n, chunk)]
     seeds = np.random.SeedSequence(seed).spawn(len(sizes))
 
-    def fill(f: h5py.File) -> None:
+    check_file_target(path)
+    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)")
+
+    def fill(f: h5py.File, check) -> None:
         _create(f, problem, n, chunk, {"seed": seed})
         with (
             _Chunks(problem, seeds, sizes, workers) as chunks,
@@ -154,11 +177,37 @@ def write_dataset(
                 f["main"][start:stop] = main
                 f["side"][start:stop] = side
                 f["target"][start:stop] = target
+                check()
                 start = stop
                 advance(len(target))
 
-    _atomic_h5(path, fill)
+    atomic_h5(path, fill, need=_file_bound(problem, n))
     return path
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when its parent dies, however it dies
+    (`kill -9` included), instead of generating on for nobody. On Linux the kernel
+    sends SIGKILL at the parent's death (PR_SET_PDEATHSIG); everywhere a daemon
+    thread also checks once a second that the parent is still the one that started
+    the worker (a dead parent's children are adopted by another process)."""
+    if sys.platform == "linux":
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 class _Chunks:
@@ -179,7 +228,9 @@ class _Chunks:
     def __enter__(self) -> _Chunks:
         if self.workers > 1:
             method = "fork" if sys.platform == "linux" else "spawn"
-            self.pool = cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method))
+            self.pool = cf.ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context(method), initializer=_die_with_parent, initargs=(os.getpid(),)
+            )
             for _ in range(2 * self.workers):
                 self._submit()
         return self
@@ -241,13 +292,13 @@ def save_batch(path: str | Path, problem: Problem, batch: Batch, **attrs) -> Pat
     path = Path(path)
     _check_batch(problem, batch)
 
-    def fill(f: h5py.File) -> None:
+    def fill(f: h5py.File, check) -> None:
         _create(f, problem, len(batch), DEFAULT_CHUNK, attrs)
         f["main"][:] = _pack(batch.main)
         f["side"][:] = batch.side
         f["target"][:] = batch.target
 
-    _atomic_h5(path, fill)
+    atomic_h5(path, fill, need=_file_bound(problem, len(batch)))
     return path
 
 

@@ -1,0 +1,275 @@
+"""Safe output files and folders: what every writer of the package shares (dataset
+files, checkpoints, run and comparison folders). Not in the paper; it keeps a long
+experiment from losing data to a full disk, a typo in a path or a second process.
+
+- `check_file_target` / `check_folder_target`: an existing output path must be of the
+  right kind; a device, pipe or socket is refused, never replaced.
+- `atomic_write`: write into a temporary file beside the target, flush it to disk, and
+  rename it into place; on any failure (a full or read-only disk included) the
+  temporary file is removed and the OS error becomes one line naming the path.
+- `atomic_h5`: the same for HDF5. The HDF5 library is not safe against failed writes
+  (a full disk made it raise from destructors, then crash with a segfault), so it never
+  sees one: it writes through a Python file object that records the first OS error and
+  then discards writes, the writer stops at the next check, the file is closed normally
+  and the error is reported.
+- `folder_lock`: one writer per folder, by an OS-level lock (`flock` on POSIX,
+  `msvcrt.locking` on Windows) that the kernel releases when the process dies, however it dies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import stat
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from sidechannel.errors import UserError
+
+LOCK_NAME = ".lock"
+
+
+def os_error(path: str | Path, err: OSError, action: str = "write") -> UserError:
+    """One line naming the path and the OS error, e.g. `cannot write x.h5: No space
+    left on device (errno 28)`."""
+    reason = os.strerror(err.errno) if err.errno else (str(err).split("\n")[0] or type(err).__name__)
+    code = f" (errno {err.errno})" if err.errno else ""
+    return UserError(f"cannot {action} {path}: {reason}{code}")
+
+
+def check_file_target(path: str | Path) -> Path:
+    """`path` as an output file: it may be missing or a regular file (then it gets
+    replaced); a folder, device, pipe or socket is refused. A symbolic link is
+    followed, so the file it names is replaced and the link kept."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return path
+    except OSError as err:
+        raise os_error(path, err) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise UserError(f"{path} is a folder; give a file name such as {path / 'data.h5'}")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"{path} exists and is not a regular file (a device, pipe or socket); refusing to replace it")
+    return path.resolve() if path.is_symlink() else path
+
+
+def check_folder_target(path: str | Path) -> Path:
+    """`path` as an output folder: missing (created later) or a folder; anything else
+    (a file, a device) is refused."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} exists and is not a folder; give a folder path")
+    return path
+
+
+def check_free_space(folder: str | Path, need: int, path: str | Path) -> None:
+    """Refuse up front when the file system of `folder` has less than `need` bytes free."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # no answer (e.g. an unusual file system): the write itself will tell
+    if free < need:
+        raise UserError(f"cannot write {path}: it needs up to {need / 1e6:,.1f} MB and {folder} has {free / 1e6:,.1f} MB free")
+
+
+def _temp_beside(path: Path) -> Path:
+    """A new, empty temporary file in the folder of `path` (created there, so the
+    final rename stays on one file system)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise os_error(path, err) from None
+    os.close(fd)
+    return Path(name)
+
+
+class WriteFailed(Exception):
+    """Raised by `RecordingFile.check` to stop a writer at once after a failed write."""
+
+
+class RecordingFile:
+    """A binary file that never fails a write: the first OSError is kept in `error`
+    and later writes are dropped (the file will be discarded). Writers that handle a
+    failed write badly (HDF5 crashed, torch.save raised a cryptic RuntimeError) then
+    finish normally, and `atomic_write` reports the error; `check()` lets a long writer
+    stop early."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "r+b")
+        self.error: OSError | None = None
+
+    def _guard(self, call, *args, fallback=None):
+        if self.error is None:
+            try:
+                return call(*args)
+            except OSError as err:
+                self.error = err
+        return fallback
+
+    def write(self, data) -> int:
+        size = memoryview(data).nbytes
+        written = self._guard(self._f.write, data, fallback=size)
+        return size if written is None else written
+
+    def flush(self) -> None:
+        self._guard(self._f.flush)
+
+    def truncate(self, size: int | None = None) -> int:
+        return self._guard(self._f.truncate, size, fallback=size or 0)
+
+    def read(self, size: int = -1) -> bytes:
+        return self._f.read(size)
+
+    def readinto(self, buffer) -> int:
+        return self._f.readinto(buffer)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._f.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def seekable(self) -> bool:
+        return True
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise WriteFailed
+
+    def close(self) -> None:
+        """Flush to the disk (fsync, so a rename after it cannot expose a partial file)."""
+        if self._f.closed:
+            return
+        self._guard(self._f.flush)
+        self._guard(os.fsync, self._f.fileno())
+        self._f.close()
+
+
+def atomic_write(path: str | Path, write: Callable[[RecordingFile], None], *, need: int = 0) -> Path:
+    """Replace the file `path` by what `write(f)` writes into `f`, a `RecordingFile`
+    on a temporary file beside `path`.
+
+    `path` is checked first (`check_file_target`), and so is the free space when
+    `need` (an upper bound on the size in bytes) is given. Afterwards `path` holds
+    either its old content or the complete new one, never a partial file. A failed
+    write anywhere becomes a `UserError` naming `path` and the OS error; on any
+    failure the temporary file is removed."""
+    path = check_file_target(path)
+    if need:
+        check_free_space(_existing_parent(path), need, path)
+    tmp = _temp_beside(path)
+    sink = None
+    try:
+        sink = RecordingFile(tmp)
+        try:
+            write(sink)
+        except WriteFailed:
+            pass
+        sink.close()
+        if sink.error is not None:
+            raise sink.error
+        os.replace(tmp, path)
+    except OSError as err:
+        _discard(sink, tmp)
+        raise os_error(path, sink.error if sink is not None and sink.error is not None else err) from None
+    except Exception:
+        _discard(sink, tmp)
+        if sink is not None and sink.error is not None:  # the writer choked on the failed write
+            raise os_error(path, sink.error) from None
+        raise
+    except BaseException:
+        _discard(sink, tmp)
+        raise
+    return path
+
+
+def _discard(sink: RecordingFile | None, tmp: Path) -> None:
+    if sink is not None:
+        with contextlib.suppress(OSError):
+            sink.close()
+    tmp.unlink(missing_ok=True)
+
+
+def atomic_h5(path: str | Path, fill: Callable, *, need: int = 0) -> Path:
+    """Write an HDF5 file with `fill(f, check)` through `atomic_write`; `fill` should
+    call `check()` after each large write, to stop as soon as a write failed. The
+    attribute complete = True is set last."""
+    import h5py
+
+    def write(sink: RecordingFile) -> None:
+        with h5py.File(sink, "w") as f:
+            fill(f, sink.check)
+            sink.check()
+            f.attrs["complete"] = True  # last: a file without it was cut short
+
+    return atomic_write(path, write, need=need)
+
+
+def _existing_parent(path: Path) -> Path:
+    for parent in path.parents:
+        if parent.exists():
+            return parent
+    return Path(".")
+
+
+def _try_lock(fd: int) -> bool:
+    """Take an exclusive lock on the open file `fd` without waiting; False if held."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+
+        try:
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+        except OSError:
+            return False
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
+    """Hold the only writer's lock of `folder` (created if missing) for the block.
+
+    A second process (or a second lock in this one) is refused at once with a
+    `UserError`; the kernel drops the lock when the holder exits or is killed, so a
+    lock file left behind by a dead process is no obstacle. A folder this call
+    created and that holds nothing but the lock file afterwards (the run was refused
+    before writing) is removed again."""
+    folder = check_folder_target(folder)
+    created = not folder.exists()
+    lock_path = folder / LOCK_NAME
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise os_error(lock_path, err, "create") from None
+    try:
+        if not _try_lock(fd):
+            raise UserError(
+                f"{folder} is in use by another sidechannel process (it holds the lock {lock_path}); "
+                f"wait for it to finish or choose another {what}"
+            )
+        yield folder
+    finally:
+        os.close(fd)  # releases the lock
+        if created:
+            with contextlib.suppress(OSError):
+                if [p.name for p in folder.iterdir()] in ([], [LOCK_NAME]):
+                    lock_path.unlink(missing_ok=True)
+                    folder.rmdir()
