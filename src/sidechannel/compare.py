@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from sidechannel.errors import UserError
+from sidechannel.fsio import locks_folder
 from sidechannel.models import list_models, parse_arch
 from sidechannel.problems import Problem, get_problem
 from sidechannel.train import TrainConfig, train
@@ -91,6 +92,7 @@ def _run_one(cfg_dict: dict, out: str, progress: bool, threads: int | None) -> d
     return train(cfg, out_path, resume=resume, progress=progress)
 
 
+@locks_folder("out", "comparison folder")
 def compare(
     problem_id: str,
     out: str | Path,

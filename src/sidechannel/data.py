@@ -383,6 +383,38 @@ class DatasetFile:
         rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
         return _take(self._rows(rows), inverse)
 
+    def validate(self, block_rows: int = 65536) -> None:
+        """Check every row's values against the problem before training on them:
+        grid cells in {0, 1} (always true of bit-packed grids), side values finite,
+        targets one of the classes 0..num_classes-1 (classification) or finite and in
+        the target range (regression). The whole file is read, `block_rows` rows at a
+        time, so memory stays bounded however large it is. The first bad row is a
+        one-line `UserError`."""
+        p = self.problem
+        lo, hi = p.target_range
+        slack = 1e-6 * max(1.0, hi - lo)  # float32 rounding of values on the bounds
+        for start in range(0, self._n, block_rows):
+            try:
+                main, side, target = (d[start : start + block_rows] for d in (self._main, self._side, self._target))
+            except OSError as err:
+                raise UserError(f"{self.path}: cannot read rows ({_reason(err)}); the file is corrupted") from None
+            if not self._packed and main.size and main.max() > 1:
+                row = start + int(np.argwhere(main.reshape(len(main), -1) > 1)[0, 0])
+                raise UserError(f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)")
+            bad = ~np.isfinite(side).all(axis=1)
+            if bad.any():
+                row = start + int(np.argmax(bad))
+                raise UserError(f"{self.path}: side channel of row {row} is not finite ({side[row - start].tolist()})")
+            if p.task == "classification":
+                bad = (target < 0) | (target >= p.num_classes)
+                allowed = f"one of the classes 0..{p.num_classes - 1} of {p.id}"
+            else:
+                bad = ~np.isfinite(target) | (target < lo - slack) | (target > hi + slack)
+                allowed = f"in {p.id}'s target range [{lo:g}, {hi:g}]"
+            if bad.any():
+                row = start + int(np.argmax(bad))
+                raise UserError(f"{self.path}: target of row {row} is {target[row - start].item()!r}, not {allowed}")
+
     def load(self) -> Batch:
         """All rows in memory (for small files)."""
         return self.read(0, self._n)
@@ -448,11 +480,13 @@ def _reason(err: Exception) -> str:
     return str(err).split("\n")[0].strip() or type(err).__name__
 
 
-def open_dataset(path: str | Path, problem_id: str | None = None) -> DatasetFile:
+def open_dataset(path: str | Path, problem_id: str | None = None, *, validate: bool = False) -> DatasetFile:
     """Open a dataset file for lazy reading, checking its layout and metadata.
 
     With `problem_id`, the file must hold that problem (a version-less id such as
-    "2d-block" matches any version). Every mistake is a one-line `UserError`."""
+    "2d-block" matches any version). With `validate`, every row's values are checked
+    too (`DatasetFile.validate`; the trainer asks for it). Every mistake is a one-line
+    `UserError`."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such file")
@@ -464,10 +498,13 @@ def open_dataset(path: str | Path, problem_id: str | None = None) -> DatasetFile
     try:
         problem = _problem_of(path, f, problem_id)
         _check_layout(path, f, problem)
+        ds = DatasetFile(path, f, problem)
+        if validate:
+            ds.validate()
     except BaseException:
         f.close()
         raise
-    return DatasetFile(path, f, problem)
+    return ds
 
 
 def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:

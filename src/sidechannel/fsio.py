@@ -273,3 +273,22 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
                 if [p.name for p in folder.iterdir()] in ([], [LOCK_NAME]):
                     lock_path.unlink(missing_ok=True)
                     folder.rmdir()
+
+
+def locks_folder(arg: str, what: str = "folder") -> Callable:
+    """Decorator: hold `folder_lock` on the folder passed as argument `arg` for the call."""
+    import functools
+    import inspect
+
+    def wrap(func: Callable) -> Callable:
+        sig = inspect.signature(func)
+
+        @functools.wraps(func)
+        def locked(*args, **kwargs):
+            folder = sig.bind(*args, **kwargs).arguments[arg]
+            with folder_lock(folder, what):
+                return func(*args, **kwargs)
+
+        return locked
+
+    return wrap

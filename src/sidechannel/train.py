@@ -19,6 +19,7 @@ A run folder holds:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -33,8 +34,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from sidechannel import __version__
+from sidechannel import __version__, checkpoints
 from sidechannel.errors import UserError
+from sidechannel.fsio import atomic_write, folder_lock
 from sidechannel.problems import Batch, Problem, get_problem
 
 
@@ -144,15 +146,18 @@ def load_examples(cfg: TrainConfig, problem: Problem) -> tuple[Examples, Example
     if cfg.data is None:
         if cfg.test_data is not None:
             raise UserError("test_data given without data; give both files or neither")
+        from sidechannel.data import check_memory
+
+        check_memory(problem, cfg.train_size + cfg.test_size, "train_size + test_size")
         # Separate streams so the test pool does not depend on the train size.
         train = problem.generate(cfg.train_size, _rng(cfg.seed, 1))
         test = problem.generate(cfg.test_size, _rng(cfg.seed, 2))
         return Examples(train), Examples(test)
     from sidechannel.data import open_dataset
 
-    train_file = open_dataset(cfg.data, problem.id)
+    train_file = open_dataset(cfg.data, problem.id, validate=True)  # every value checked before training
     if cfg.test_data is not None:
-        return Examples(train_file), Examples(open_dataset(cfg.test_data, problem.id))
+        return Examples(train_file), Examples(open_dataset(cfg.test_data, problem.id, validate=True))
     n = len(train_file)
     if n <= cfg.test_size:
         raise UserError(f"{cfg.data} holds {n} examples, not more than test_size={cfg.test_size}")
@@ -217,14 +222,16 @@ def evaluate(model, examples: Examples, idx: np.ndarray, norm: Normalizer, task:
 
 
 def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    """Replace `path` by what `write(f)` writes into a file object, safely
+    (sidechannel.fsio.atomic_write: no partial file, a full disk is one line)."""
+    atomic_write(path, write)
 
 
 def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: dict) -> None:
+    """Write the checkpoint with its checksum; the one it replaces is kept as
+    checkpoint.prev.pt (sidechannel.checkpoints)."""
     state = {
-        "format": 1,
+        "format": 2,
         "config": asdict(cfg),
         "step": step,
         "model": model.state_dict(),
@@ -232,17 +239,13 @@ def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: 
         "extra": extra,
         "version": __version__,
     }
-    _atomic_write(path, lambda tmp: torch.save(state, tmp))
+    checkpoints.save(path, state)
 
 
 def load_checkpoint(path: Path) -> dict:
-    """Load without executing code (weights_only); a bad file is a UserError."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise UserError(f"no checkpoint at {path}") from None
-    except Exception as err:  # a truncated or foreign file
-        raise UserError(f"{path} is not a readable sidechannel checkpoint ({type(err).__name__}: {err})") from None
+    """Load without executing code (weights_only) and verify the checksum; a bad file
+    is a one-line UserError naming the last good alternative, if any."""
+    return checkpoints.load(path)
 
 
 def config_from_dict(data: dict) -> TrainConfig:
@@ -291,16 +294,28 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
     """Run `cfg`, writing the run folder `out`; returns the summary.
 
     Under torchrun (WORLD_SIZE > 1) the process group is initialized here and each rank
-    trains on its share of every global mini-batch; rank 0 writes the files."""
+    trains on its share of every global mini-batch; rank 0 writes the files and holds
+    the run folder's lock (one writer per folder; a second process is refused)."""
     out = Path(out)
     own_group = False
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
         own_group = True
+    finished = False
     try:
-        return _train(cfg, out, resume=resume, progress=progress)
+        with folder_lock(out) if _dist_info()[0] == 0 else contextlib.nullcontext():
+            summary = _train(cfg, out, resume=resume, progress=progress)
+        finished = True
+        return summary
     finally:
         if own_group:
+            # Rank 0 finishes alone (final checkpoint, test predictions) long after the
+            # others. A rank that tore down its group and exited meanwhile, with its
+            # peer's connections still open, died now and then with SIGABRT; so every
+            # rank waits here for all, and all tear down together. After a failure
+            # there is no waiting: the peers may be gone.
+            if finished:
+                dist.barrier()
             dist.destroy_process_group()
 
 

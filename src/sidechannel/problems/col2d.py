@@ -11,6 +11,7 @@ cell. Coordinates as in `geometry`: cell (i, j) is [i, i+1) x [j, j+1), axis 0 i
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -25,10 +26,14 @@ _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both probl
 _SIZE = 100
 
 
-def _check_range(name: str, value: tuple, low: float, *, integer: bool = False) -> None:
+MAX_DISKS = 1000  # a generator chunk holds (rows, disks) centres and radii: bounded memory
+
+
+def _check_range(name: str, value: tuple, low: float, *, integer: bool = False, high: float = math.inf) -> None:
     kind = "integers" if integer else "numbers"
-    if len(value) != 2 or not low <= value[0] <= value[1]:
-        raise UserError(f"{name} must be (min, max) {kind} with {low} <= min <= max, got {value}")
+    if len(value) != 2 or not low <= value[0] <= value[1] <= high:
+        bound = "" if high == math.inf else f" <= {high}"
+        raise UserError(f"{name} must be (min, max) {kind} with {low} <= min <= max{bound}, got {value}")
 
 
 def sample_disks(n: int, rng: np.random.Generator, count: tuple[int, int], radius: tuple[float, float]):
@@ -174,7 +179,7 @@ class Col2DF(_Col2D):
     """Number of lobes of the path."""
 
     def __post_init__(self):
-        _check_range("num_disks", self.num_disks, 1, integer=True)
+        _check_range("num_disks", self.num_disks, 1, integer=True, high=MAX_DISKS)
         _check_range("radius", self.radius, 0.0)
         if not 0 <= self.path_wobble < self.path_radius or self.path_radius + self.path_wobble > _SIZE / 2:
             raise UserError(
@@ -328,7 +333,7 @@ class Col2DV(_Col2D):
     """Start outside every disk (targets then > 0)."""
 
     def __post_init__(self):
-        _check_range("num_disks", self.num_disks, 0, integer=True)
+        _check_range("num_disks", self.num_disks, 0, integer=True, high=MAX_DISKS)
         _check_range("radius", self.radius, 0.0)
         _check_range("speed", self.speed, 0.0)
         if self.speed[1] <= 0:

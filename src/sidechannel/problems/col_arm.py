@@ -39,6 +39,7 @@ from sidechannel.robots import tx90l
 STEPS = 4726  # path length of the paper
 VOXEL = 0.06  # m: 52 x 52 x 34 voxels cover 3.12 m x 3.12 m x 2.04 m
 GRID = (52, 52, 34)
+MAX_CYLINDERS = 100  # people per example: bounded memory and rejection-sampling time
 ORIGIN = np.array([-1.56, -1.56, 0.0])  # corner of voxel (0, 0, 0); the J1 axis is the box centre
 BLOCK = 16  # steps per bounding box in the collision search
 
@@ -448,8 +449,8 @@ class ColArm(Problem):
 
     def __post_init__(self):
         lo, hi = self.num_cylinders
-        if not 0 <= lo <= hi:
-            raise UserError(f"num_cylinders must be (min, max) with 0 <= min <= max, got {self.num_cylinders}")
+        if not 0 <= lo <= hi <= MAX_CYLINDERS:
+            raise UserError(f"num_cylinders must be (min, max) with 0 <= min <= max <= {MAX_CYLINDERS}, got {self.num_cylinders}")
         if self.require_collision and hi == 0:
             raise UserError("require_collision needs at least one cylinder (num_cylinders max >= 1)")
         half = -ORIGIN[0]

@@ -128,9 +128,12 @@ class _LineCollision2D(_LineCollision):
         return start, goal, bad
 
 
+MAX_BOXES = 1000  # a generator chunk holds (rows, boxes, 2 * dims) corners: bounded memory
+
+
 def _check_boxes(count: int, size: tuple[int, int], shape: tuple[int, ...]) -> None:
-    if count < 0:
-        raise UserError(f"num_boxes must be >= 0, got {count}")
+    if not 0 <= count <= MAX_BOXES:
+        raise UserError(f"num_boxes must be in [0, {MAX_BOXES}], got {count}")
     if not 1 <= size[0] <= size[1] <= min(shape):
         raise UserError(f"box_size must be (min, max) with 1 <= min <= max <= {min(shape)}, got {size}")
 

@@ -39,6 +39,8 @@ REACHED, SETTLED, BUDGET = 1, 0, 2  # outcomes of one simulation; only REACHED i
 _TOL = 1e-9  # cells: contact distance, and the least length of an event step
 _EPS = 1e-12  # direction cosines below this are zero (tangent, or no pull left)
 _WALL = 1000.0  # the walls are huge triangles outside the square
+MAX_TRIANGLES = 1000  # a generator chunk holds (rows, triangles, 3, 2) vertices: bounded memory
+MAX_EVENTS = 1_000_000  # contact events per simulation: bounded time
 
 
 def _walls(size: float) -> np.ndarray:
@@ -351,14 +353,14 @@ class Simulation(Problem):
     """Contact events simulated before giving up (counted as not reached)."""
 
     def __post_init__(self):
-        if self.num_triangles < 0:
-            raise UserError(f"num_triangles must be >= 0, got {self.num_triangles}")
+        if not 0 <= self.num_triangles <= MAX_TRIANGLES:
+            raise UserError(f"num_triangles must be in [0, {MAX_TRIANGLES}], got {self.num_triangles}")
         if not 0 < self.radius[0] <= self.radius[1]:
             raise UserError(f"radius must be (min, max) with 0 < min <= max, got {self.radius}")
         if not 0 <= self.jitter < 60:
             raise UserError(f"jitter must be in [0, 60) degrees, got {self.jitter}")
-        if self.max_events < 1:
-            raise UserError(f"max_events must be >= 1, got {self.max_events}")
+        if not 1 <= self.max_events <= MAX_EVENTS:
+            raise UserError(f"max_events must be in [1, {MAX_EVENTS}], got {self.max_events}")
 
     def side_range(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(4, dtype=np.float32), np.full(4, self.grid_shape[0], dtype=np.float32)
