@@ -97,7 +97,7 @@ def available_memory() -> int | None:
     return None
 
 
-def check_memory(problem: Problem, n: int, what: str) -> None:
+def check_memory(problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`") -> None:
     """Refuse up front to hold `n` examples of `problem` in memory when they need more
     than half of the available memory (a generator also makes temporaries of a few
     times its output)."""
@@ -106,8 +106,7 @@ def check_memory(problem: Problem, n: int, what: str) -> None:
     if free is not None and need > free // 2:
         raise UserError(
             f"{what}: {n:,} examples of {problem.id} need {need / 2**30:,.1f} GiB in memory "
-            f"({example_bytes(problem):,} bytes each), more than half of the {free / 2**30:,.1f} GiB available; "
-            f"use fewer examples or a dataset file written with `sidechannel generate`"
+            f"({example_bytes(problem):,} bytes each), more than half of the {free / 2**30:,.1f} GiB available; {hint}"
         )
 
 
@@ -159,11 +158,15 @@ def write_dataset(
     for name, value, low in (("n", n, 1), ("chunk", chunk, 1), ("workers", workers, 1), ("seed", seed, 0)):
         if not isinstance(value, (int, np.integer)) or value < low:
             raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
-    sizes = [min(chunk, n - start) for start in range(0, n, chunk)]
-    seeds = np.random.SeedSequence(seed).spawn(len(sizes))
+    # Lazily: child i of SeedSequence(seed), exactly what .spawn() would give, without
+    # a list of n / chunk seeds up front.
+    count = math.ceil(n / chunk)
+    sizes = (min(chunk, n - start) for start in range(0, n, chunk))
+    seeds = (np.random.SeedSequence(seed, spawn_key=(i,)) for i in range(count))
+    workers = min(workers, count)  # more would idle
 
     check_file_target(path)
-    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)")
+    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers")
 
     def fill(f: h5py.File, check) -> None:
         _create(f, problem, n, chunk, {"seed": seed})

@@ -11,8 +11,12 @@ import numpy as np
 import typer
 
 from sidechannel.cli import app
+from sidechannel.cli.checks import SEED_MAX, in_range
 from sidechannel.errors import UserError
 
+N_MAX = 10**12  # examples in one file (the free disk space is checked too)
+CHUNK_MAX = 2**20  # examples per chunk; 2 x workers chunks are in memory at once
+WORKERS_MAX = 256
 _PARAM_HELP = "Generator parameter key=value, e.g. num_boxes=4 or box_size=2,5 (repeatable; see the problem's spec)."
 
 
@@ -26,17 +30,23 @@ def _problem(problem: str, params: Optional[list[str]]):
 @app.command()
 def generate(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1 (or 2d-block for the latest version).")],
-    n: Annotated[int, typer.Option("--n", help="Number of examples.", min=1)],
+    n: Annotated[int, typer.Option("--n", help=f"Number of examples (1 to {N_MAX:,}).")],
     out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).")],
-    seed: Annotated[int, typer.Option(help="Seed; the file depends only on problem, parameters, seed and chunk.", min=0)] = 0,
-    workers: Annotated[int, typer.Option(help="Generator processes.", min=1)] = 2,
-    chunk: Annotated[int, typer.Option(help="Examples per generator chunk (each chunk has its own derived seed).", min=1)] = 4096,
+    seed: Annotated[int, typer.Option(help="Seed (>= 0); the file depends only on problem, parameters, seed and chunk.")] = 0,
+    workers: Annotated[int, typer.Option(help=f"Generator processes (1 to {WORKERS_MAX}).")] = 2,
+    chunk: Annotated[int, typer.Option(help=f"Examples per generator chunk, 1 to {CHUNK_MAX:,} (each chunk has its own derived seed).")] = 4096,
     param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Write N labelled examples of PROBLEM to a dataset file."""
     from sidechannel.data import write_dataset
+    from sidechannel.fsio import check_file_target
 
+    in_range("--n", n, 1, N_MAX)
+    in_range("--seed", seed, 0, SEED_MAX)
+    in_range("--workers", workers, 1, WORKERS_MAX)
+    in_range("--chunk", chunk, 1, CHUNK_MAX)
+    check_file_target(out)
     p = _problem(problem, param)
     start = time.perf_counter()
     write_dataset(out, p, n, seed, chunk=chunk, workers=workers, progress=progress)
@@ -51,8 +61,8 @@ def generate(
 @app.command()
 def show(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1.")],
-    n: Annotated[int, typer.Option("--n", help="Number of samples.", min=1, max=64)] = 6,
-    seed: Annotated[int, typer.Option(help="Seed of the samples.", min=0)] = 0,
+    n: Annotated[int, typer.Option("--n", help="Number of samples (1 to 64).")] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of the samples (>= 0).")] = 0,
     out: Annotated[Optional[Path], typer.Option(help="PNG to write (default: PROBLEM_ID.png here).")] = None,
     data: Annotated[Optional[Path], typer.Option(help="Show the first rows of this dataset file instead of new samples.")] = None,
     param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
@@ -60,6 +70,12 @@ def show(
     """Save a PNG of a few samples: grid, segment or path, and label (paper Figs. 6, 8)."""
     from matplotlib.figure import Figure
 
+    from sidechannel.fsio import atomic_write, check_file_target
+
+    in_range("--n", n, 1, 64)
+    in_range("--seed", seed, 0, SEED_MAX)
+    if out is not None:
+        check_file_target(out)
     if data is not None:
         from sidechannel.data import open_dataset
 
@@ -73,7 +89,7 @@ def show(
         p = _problem(problem, param)
         batch = p.generate(n, np.random.default_rng(seed))
         subtitle = f"seed {seed}"
-    out = out or Path(f"{p.id}.png")
+    out = check_file_target(out or Path(f"{p.id}.png"))
     cols = min(len(batch), 3)
     rows = math.ceil(len(batch) / cols)
     fig = Figure(figsize=(3.3 * cols, 3.5 * rows + 0.4), layout="constrained")
@@ -81,6 +97,5 @@ def show(
         ax = fig.add_subplot(rows, cols, i + 1, **p.axes_kwargs())
         p.draw(ax, batch, i)
     fig.suptitle(f"{p.name} ({p.id}), {subtitle}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
     typer.echo(f"wrote {out}")

@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from sidechannel.cli import app, console
+from sidechannel.cli.checks import in_range
 from sidechannel.errors import UserError
 
 
@@ -46,8 +47,14 @@ def models(
     """Print parameters, forward+backward FLOPs and activation memory per example."""
     import torch
 
+    from sidechannel.fsio import check_file_target
     from sidechannel.models import build_model, list_models
     from sidechannel.models.summary import model_size
+
+    in_range("--side", side, 1, 10**6)
+    in_range("--out-dim", out_dim, 1, 10**6)
+    if json_out is not None:
+        check_file_target(json_out)
 
     if problem is not None:
         from sidechannel.problems import get_problem
