@@ -250,9 +250,9 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
     `UserError`; the kernel drops the lock when the holder exits or is killed, so a
     lock file left behind by a dead process is no obstacle. A folder this call
     created and that holds nothing but the lock file afterwards (the run was refused
-    before writing) is removed again."""
+    before writing) is removed again, with the parents this call created."""
     folder = check_folder_target(folder)
-    created = not folder.exists()
+    created = [p for p in (folder, *folder.parents) if not p.exists()]  # innermost first
     lock_path = folder / LOCK_NAME
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -272,7 +272,8 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
             with contextlib.suppress(OSError):
                 if [p.name for p in folder.iterdir()] in ([], [LOCK_NAME]):
                     lock_path.unlink(missing_ok=True)
-                    folder.rmdir()
+                    for p in created:  # fails (and stops) at the first folder not empty
+                        p.rmdir()
 
 
 def locks_folder(arg: str, what: str = "folder") -> Callable:

@@ -1,37 +1,31 @@
 """Turn a config dataclass into command-line options, so the dataclass stays the one
-place where a training option, its type, its default and its help text are written."""
+place where a training option, its type, its default and its help text are written.
+
+The help text is each field's attribute docstring (the string under the field), read
+by `docstring_parser` (the library tyro uses for the same job); the options are
+typer's. A new field becomes a new option with no code here."""
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import inspect
-import textwrap
 import typing
-from typing import Annotated, Any, Callable, Optional
+from typing import Annotated, Any, Callable, Literal, Optional
 
+import docstring_parser
 import typer
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The string literal under each field of a dataclass (its attribute docstring)."""
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    docs = {}
-    for node, after in zip(body, body[1:]):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(after, ast.Expr)
-            and isinstance(after.value, ast.Constant)
-            and isinstance(after.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(after.value.value.split())
-    return docs
+    """The attribute docstring of each field of a dataclass, whitespace collapsed."""
+    return {p.arg_name: " ".join((p.description or "").split()) for p in docstring_parser.parse_from_object(cls).params}
 
 
 def _cli_type(hint: Any) -> Any:
     """A CLI-friendly annotation for a dataclass field type."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        return hint  # typer makes it a choice
     if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
         inner = [a for a in args if a is not type(None)]
         return Optional[_cli_type(inner[0])]
