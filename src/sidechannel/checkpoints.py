@@ -87,7 +87,7 @@ def read(path: str | Path) -> dict:
     except FileNotFoundError:
         raise UserError(f"no checkpoint at {path}") from None
     except pickle.UnpicklingError as err:
-        if "weights only" not in str(err).lower():  # garbage rather than a refused object
+        if "global" not in str(err).lower():  # garbage, not an object that would run code
             raise UserError(f"{path} is not a readable sidechannel checkpoint (UnpicklingError: {_first_line(err)})") from None
         raise UserError(
             f"{path} holds objects other than tensors and plain data; refused without running any of it "
