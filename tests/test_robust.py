@@ -65,7 +65,7 @@ def test_a_device_or_folder_is_never_replaced(tmp_path):
     with pytest.raises(UserError, match="is not a regular file"):
         write_dataset(fifo, BLOCK, 10, 0, workers=1, progress=False)
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)
-    with pytest.raises(UserError, match="is a folder; give a file name"):
+    with pytest.raises(UserError, match="is a folder; give a file path"):
         write_dataset(tmp_path, BLOCK, 10, 0, workers=1, progress=False)
     # A run folder that is a file, and a checkpoint path that is a folder.
     (tmp_path / "file").write_text("keep")
@@ -152,8 +152,8 @@ def test_a_read_only_folder_is_one_line(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert not list(tmp_path.iterdir())
     # ... and for real by sysfs, which refuses new files even to root.
-    if Path("/sys/kernel").is_dir() and not os.access("/sys/kernel", os.W_OK | os.X_OK) or _sysfs_refuses():
-        with pytest.raises(UserError, match=r"^cannot write /sys/kernel/d\.h5: "):
+    if Path("/sys/kernel").is_dir() and _sysfs_refuses():
+        with pytest.raises(UserError, match=r"^cannot write /sys/kernel/d\.h5: (Permission denied \(errno 13\)|Read-only file system \(errno 30\))$"):
             write_dataset("/sys/kernel/d.h5", BLOCK, 10, 0, workers=1, progress=False)
 
 

@@ -51,7 +51,7 @@ def check_file_target(path: str | Path) -> Path:
     except OSError as err:
         raise os_error(path, err) from None
     if stat.S_ISDIR(st.st_mode):
-        raise UserError(f"{path} is a folder; give a file name such as {path / 'data.h5'}")
+        raise UserError(f"{path} is a folder; give a file path")
     if not stat.S_ISREG(st.st_mode):
         raise UserError(f"{path} exists and is not a regular file (a device, pipe or socket); refusing to replace it")
     return path.resolve() if path.is_symlink() else path
@@ -69,10 +69,11 @@ def check_folder_target(path: str | Path) -> Path:
 def check_free_space(folder: str | Path, need: int, path: str | Path) -> None:
     """Refuse up front when the file system of `folder` has less than `need` bytes free."""
     try:
-        free = shutil.disk_usage(folder).free
+        usage = shutil.disk_usage(folder)
     except OSError:
         return  # no answer (e.g. an unusual file system): the write itself will tell
-    if free < need:
+    free = usage.free
+    if usage.total and free < need:  # a pseudo file system (sysfs, procfs) reports total 0
         raise UserError(f"cannot write {path}: it needs up to {need / 1e6:,.1f} MB and {folder} has {free / 1e6:,.1f} MB free")
 
 
