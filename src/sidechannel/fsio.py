@@ -4,14 +4,15 @@ experiment from losing data to a full disk, a typo in a path or a second process
 
 - `check_file_target` / `check_folder_target`: an existing output path must be of the
   right kind; a device, pipe or socket is refused, never replaced.
-- `atomic_write`: write into a temporary file beside the target, flush it to disk, and
-  rename it into place; on any failure (a full or read-only disk included) the
-  temporary file is removed and the OS error becomes one line naming the path.
-- `atomic_h5`: the same for HDF5. The HDF5 library is not safe against failed writes
-  (a full disk made it raise from destructors, then crash with a segfault), so it never
-  sees one: it writes through a Python file object that records the first OS error and
-  then discards writes, the writer stops at the next check, the file is closed normally
-  and the error is reported.
+- `atomic_write`: write into a temporary file beside the target, flush it to disk
+  (fsync), and rename it into place; on any failure (a full or read-only disk
+  included) the temporary file is removed and the OS error becomes one line naming
+  the path. Writers never see a failed write: they write into a `RecordingFile`,
+  which keeps the first OS error and drops later writes, and the error is reported
+  once the writer is done (or stopped by `check()`). HDF5 is not safe against failed
+  writes (on a full disk it raised from destructors, then crashed with a segfault) and
+  torch.save turned one into a cryptic RuntimeError; through `RecordingFile` both
+  finish normally. `atomic_h5` is the same for an HDF5 file.
 - `folder_lock`: one writer per folder, by an OS-level lock (`flock` on POSIX,
   `msvcrt.locking` on Windows) that the kernel releases when the process dies, however it dies.
 """
