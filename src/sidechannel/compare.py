@@ -29,8 +29,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.errors import UserError
-from sidechannel.models import list_models, parse_arch, resolve_spec
 from sidechannel.data import dataset_rows, resolve_problem
+from sidechannel.fsio import locks_folder
+from sidechannel.models import list_models, parse_arch, resolve_spec
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
@@ -555,6 +556,7 @@ def _results(runs: list[PlannedRun], outcomes: dict[Path, dict]) -> list[dict]:
     return out
 
 
+@locks_folder("out", "comparison folder")
 def compare(
     problem_id: str,
     out: str | Path,

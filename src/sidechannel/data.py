@@ -40,6 +40,8 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import fields
@@ -50,6 +52,7 @@ import numpy as np
 
 from sidechannel import __version__
 from sidechannel.errors import UserError
+from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 from sidechannel.problems.imported import ImportedProblem, from_arrays
@@ -73,6 +76,43 @@ def _block_rows(problem: Problem, chunk: int) -> int:
 
 def _target_dtype(problem: Problem) -> np.dtype:
     return np.dtype(np.int64) if problem.task == "classification" else np.dtype(np.float32)
+
+
+def _file_bound(problem: Problem, n: int) -> int:
+    """An upper bound on a dataset file's size: uncompressed packed rows (gzip at
+    level 1 does not grow them by more than a little) plus 1 MB for metadata."""
+    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    return int(n * row * 1.01) + 2**20
+
+
+def example_bytes(problem: Problem) -> int:
+    """Bytes of one example in memory, unpacked (grid as uint8, side, target)."""
+    return _cells(problem) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new allocations (Linux /proc/meminfo), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`") -> None:
+    """Refuse up front to hold `n` examples of `problem` in memory when they need more
+    than half of the available memory (a generator also makes temporaries of a few
+    times its output)."""
+    need = n * example_bytes(problem)
+    free = available_memory()
+    if free is not None and need > free // 2:
+        raise UserError(
+            f"{what}: {n:,} examples of {problem.id} need {need / 2**30:,.1f} GiB in memory "
+            f"({example_bytes(problem):,} bytes each), more than half of the {free / 2**30:,.1f} GiB available; {hint}"
+        )
 
 
 def _pack(main: np.ndarray) -> np.ndarray:
@@ -106,27 +146,6 @@ def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> 
     )
 
 
-def _atomic_h5(path: Path, fill) -> None:
-    """Write an HDF5 file with `fill(f)` into a temporary file beside `path`, mark it
-    complete, and rename it into place; on any failure leave nothing behind."""
-    if path.is_dir():
-        raise UserError(f"{path} is a folder; give a file name such as {path / 'data.h5'}")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        f = h5py.File(tmp, "w")
-    except OSError as err:
-        raise UserError(f"cannot write {path} ({_reason(err)})") from None
-    try:
-        with f:
-            fill(f)
-            f.attrs["complete"] = True  # last: a file without it was cut short
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_dataset(
     path: str | Path,
     problem: Problem,
@@ -144,10 +163,17 @@ def write_dataset(
     for name, value, low in (("n", n, 1), ("chunk", chunk, 1), ("workers", workers, 1), ("seed", seed, 0)):
         if not isinstance(value, (int, np.integer)) or value < low:
             raise UserError(f"{name} must be an integer >= {low}, got {value!r}")
-    sizes = [min(chunk, n - start) for start in range(0, n, chunk)]
-    seeds = np.random.SeedSequence(seed).spawn(len(sizes))
+    # Lazily: child i of SeedSequence(seed), exactly what .spawn() would give, without
+    # a list of n / chunk seeds up front.
+    count = math.ceil(n / chunk)
+    sizes = (min(chunk, n - start) for start in range(0, n, chunk))
+    seeds = (np.random.SeedSequence(seed, spawn_key=(i,)) for i in range(count))
+    workers = min(workers, count)  # more would idle
 
-    def fill(f: h5py.File) -> None:
+    check_file_target(path)
+    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers")
+
+    def fill(f: h5py.File, check) -> None:
         _create(f, problem, n, chunk, {"seed": seed})
         with (
             _Chunks(problem, seeds, sizes, workers) as chunks,
@@ -159,11 +185,37 @@ def write_dataset(
                 f["main"][start:stop] = main
                 f["side"][start:stop] = side
                 f["target"][start:stop] = target
+                check()
                 start = stop
                 advance(len(target))
 
-    _atomic_h5(path, fill)
+    atomic_h5(path, fill, need=_file_bound(problem, n))
     return path
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when its parent dies, however it dies
+    (`kill -9` included), instead of generating on for nobody. On Linux the kernel
+    sends SIGKILL at the parent's death (PR_SET_PDEATHSIG); everywhere a daemon
+    thread also checks once a second that the parent is still the one that started
+    the worker (a dead parent's children are adopted by another process)."""
+    if sys.platform == "linux":
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 class _Chunks:
@@ -184,7 +236,9 @@ class _Chunks:
     def __enter__(self) -> _Chunks:
         if self.workers > 1:
             method = "fork" if sys.platform == "linux" else "spawn"
-            self.pool = cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method))
+            self.pool = cf.ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context(method), initializer=_die_with_parent, initargs=(os.getpid(),)
+            )
             for _ in range(2 * self.workers):
                 self._submit()
         return self
@@ -249,13 +303,13 @@ def save_batch(path: str | Path, problem: Problem, batch: Batch, **attrs) -> Pat
 def _write_batch(path: Path, problem: Problem, batch: Batch, attrs: dict) -> Path:
     _check_batch(problem, batch)
 
-    def fill(f: h5py.File) -> None:
+    def fill(f: h5py.File, check) -> None:
         _create(f, problem, len(batch), DEFAULT_CHUNK, attrs)
         f["main"][:] = _pack(batch.main)
         f["side"][:] = batch.side
         f["target"][:] = batch.target
 
-    _atomic_h5(path, fill)
+    atomic_h5(path, fill, need=_file_bound(problem, len(batch)))
     return path
 
 
@@ -340,6 +394,38 @@ class DatasetFile:
         rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
         return _take(self._rows(rows), inverse)
 
+    def validate(self, block_rows: int = 65536) -> None:
+        """Check every row's values against the problem before training on them:
+        grid cells in {0, 1} (always true of bit-packed grids), side values finite,
+        targets one of the classes 0..num_classes-1 (classification) or finite and in
+        the target range (regression). The whole file is read, `block_rows` rows at a
+        time, so memory stays bounded however large it is. The first bad row is a
+        one-line `UserError`."""
+        p = self.problem
+        lo, hi = p.target_range
+        slack = 1e-6 * max(1.0, hi - lo)  # float32 rounding of values on the bounds
+        for start in range(0, self._n, block_rows):
+            try:
+                main, side, target = (d[start : start + block_rows] for d in (self._main, self._side, self._target))
+            except OSError as err:
+                raise UserError(f"{self.path}: cannot read rows ({_reason(err)}); the file is corrupted") from None
+            if not self._packed and main.size and main.max() > 1:
+                row = start + int(np.argwhere(main.reshape(len(main), -1) > 1)[0, 0])
+                raise UserError(f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)")
+            bad = ~np.isfinite(side).all(axis=1)
+            if bad.any():
+                row = start + int(np.argmax(bad))
+                raise UserError(f"{self.path}: side channel of row {row} is not finite ({side[row - start].tolist()})")
+            if p.task == "classification":
+                bad = (target < 0) | (target >= p.num_classes)
+                allowed = f"one of the classes 0..{p.num_classes - 1} of {p.id}"
+            else:
+                bad = ~np.isfinite(target) | (target < lo - slack) | (target > hi + slack)
+                allowed = f"in {p.id}'s target range [{lo:g}, {hi:g}]"
+            if bad.any():
+                row = start + int(np.argmax(bad))
+                raise UserError(f"{self.path}: target of row {row} is {target[row - start].item()!r}, not {allowed}")
+
     def load(self) -> Batch:
         """All rows in memory (for small files)."""
         return self.read(0, self._n)
@@ -405,11 +491,13 @@ def _reason(err: Exception) -> str:
     return str(err).split("\n")[0].strip() or type(err).__name__
 
 
-def open_dataset(path: str | Path, problem_id: str | None = None) -> DatasetFile:
+def open_dataset(path: str | Path, problem_id: str | None = None, *, validate: bool = False) -> DatasetFile:
     """Open a dataset file for lazy reading, checking its layout and metadata.
 
     With `problem_id`, the file must hold that problem (a version-less id such as
-    "2d-block" matches any version). Every mistake is a one-line `UserError`."""
+    "2d-block" matches any version). With `validate`, every row's values are checked
+    too (`DatasetFile.validate`; the trainer asks for it). Every mistake is a one-line
+    `UserError`."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such file")
@@ -421,10 +509,13 @@ def open_dataset(path: str | Path, problem_id: str | None = None) -> DatasetFile
     try:
         problem = _problem_of(path, f, problem_id)
         _check_layout(path, f, problem)
+        ds = DatasetFile(path, f, problem)
+        if validate:
+            ds.validate()
     except BaseException:
         f.close()
         raise
-    return DatasetFile(path, f, problem)
+    return ds
 
 
 def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
