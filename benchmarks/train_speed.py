@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -96,7 +97,7 @@ def plain_loop(run: Run):
 
 def measure(problem_id: str, arch: str, reps: int, tmp: Path, peaks: dict) -> dict:
     problem = get_problem(problem_id)
-    batch = PRESETS["cpu"].budget(problem.id)["batch_size"]
+    batch = PRESETS["cpu"].budget(problem.id).batch_size
     runs = {"trainer fp32": trainer(problem_id, arch, batch, "fp32", tmp), "trainer auto": trainer(problem_id, arch, batch, "auto", tmp)}
     steps = {name: trainer_step(r) for name, r in runs.items()}
     steps["plain fp32"] = plain_loop(runs["trainer fp32"])
@@ -150,7 +151,7 @@ def main() -> None:
             problem = get_problem(pid)
             archs = args.archs.split(",") if args.archs else [a for a in default_archs(problem, PRESETS["cpu"]) if a not in ("activation:hidden=10", "activation:hidden=2000")]
             for arch in archs:
-                row = measure(pid, arch, max(1, round(REPS[pid.rsplit("-v", 1)[0]] * args.reps)), Path(tmp), peaks)
+                row = measure(pid, arch, max(1, round(REPS[re.sub(r"-v\d+$", "", pid)] * args.reps)), Path(tmp), peaks)
                 rows.append(row)
                 print(
                     f"{row['problem']:14s} {arch:24s} b{row['batch']:<4d} fp32 {row['trainer fp32 cpu ms']:8.1f}  "
