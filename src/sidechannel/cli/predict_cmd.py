@@ -44,7 +44,8 @@ def predict(
 ) -> None:
     """Predict every row of a dataset file; write `prediction` (n,) and, for
     classification, `probabilities` (n, C) to an HDF5 file."""
-    from sidechannel.data import _atomic_h5, open_dataset
+    from sidechannel.data import open_dataset
+    from sidechannel.fsio import atomic_h5
     from sidechannel.predict import Predictor
 
     _out_file(out)
@@ -54,7 +55,7 @@ def predict(
         n = len(ds)
         t0 = time.perf_counter()
 
-        def fill(f) -> None:
+        def fill(f, check) -> None:
             classification = problem.task == "classification"
             pred = f.create_dataset("prediction", shape=(n,), dtype=np.int64 if classification else np.float32)
             prob = f.create_dataset("probabilities", shape=(n, problem.out_dim), dtype=np.float32) if classification else None
@@ -62,10 +63,11 @@ def predict(
                 pred[start:stop] = p.value
                 if prob is not None:
                     prob[start:stop] = p.probabilities
+                check()  # stop at the first failed write (a full disk)
             f.attrs.update(format="sidechannel-predictions", problem_id=problem.id, arch=predictor.arch, run=str(run),
                            data=str(data), precision=precision, n=n)
 
-        _atomic_h5(out, fill)
+        atomic_h5(out, fill)
     seconds = time.perf_counter() - t0
     typer.echo(f"wrote {n:,} predictions of {predictor.arch} on {problem.id} to {out} in {seconds:.1f} s ({n / max(seconds, 1e-9):,.0f} examples/s)")
 
