@@ -105,7 +105,8 @@ def _summary_and_metrics(folder: Path, problem_id: str, arch: str) -> tuple[dict
 
 def write_recipe_report(out: Path, problem, archs: list[str]) -> Path:
     task = get_task(problem.task)
-    best_paper = min(problem.paper_errors.values()) if problem.paper_errors else None
+    cells = [v for v in problem.paper_errors.values() if v is not None]  # None: the paper's "T!" cells
+    best_paper = min(cells) if cells else None
     scale = 100 if task.classification else 1
     fig, ax = plt.subplots(figsize=(8, 4.8))
     lines = [
