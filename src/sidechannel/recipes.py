@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +29,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from sidechannel.compare import compare  # noqa: E402
 from sidechannel.runs import run_name  # noqa: E402
@@ -51,12 +53,8 @@ def recipe_overrides(name: str, problem, steps: int) -> dict:
 def measured_steps(problem_id: str, arch: str, batch_size: int, overrides: dict, seconds: float, threads: int | None) -> int:
     """Steps that fit in `seconds` for this architecture and recipe: the step time of 5
     steps after 2 of warm-up, with 15% left for evaluations."""
-    import torch
-
     if threads:
         torch.set_num_threads(threads)
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(problem=problem_id, arch=arch, batch_size=batch_size, train_size=4 * batch_size, test_size=50, device="cpu", **{**overrides, "online": False, "augment": False})
         run = Run(cfg, Path(tmp) / "probe", resume=False)

@@ -57,7 +57,7 @@ from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
 from sidechannel.precision import MEMORY_FORMATS, PRECISIONS, autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
 from sidechannel.problems import Batch, Problem
-from sidechannel.tasks import Task, get_task
+from sidechannel.tasks import get_task
 
 SCHEDULES = ("constant", "cosine")
 
