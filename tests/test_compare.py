@@ -12,7 +12,7 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel.compare import compare
 from sidechannel.errors import UserError
-from sidechannel.report import write_report, write_table2
+from sidechannel.report import steps_got, write_report, write_table2
 
 SMALL = {"steps": 150, "train_size": 3000, "test_size": 300, "eval_every": 25, "eval_subset": 200, "time_limit": None}
 
@@ -228,6 +228,14 @@ def test_report_header_states_the_budget(tmp_path):
     assert "40 steps of batch 100, 1,000 training examples, test pool 200, at most 100 s per run" in report
     assert "| Toy lookup |" in write_table2([tmp_path], tmp_path / "t2.md").read_text()
     assert "40 x 100, 1,000 ex, ≤100 s" in (tmp_path / "t2.md").read_text()
+
+
+def test_the_budget_says_when_the_time_cap_stopped_runs_early():
+    config = {"steps": 1500}
+    assert steps_got(config, [{"steps": 1500.0}, {"steps": 1500.0}]) == "1,500"
+    assert steps_got(config, [{"steps": 335.0}, {"steps": 245.0}, {"steps": 1500.0}]) == "245-1,500 of 1,500"
+    assert steps_got(config, [{"steps": 245.0}, {"steps": 245.0}]) == "245 of 1,500"
+    assert steps_got(config, [{"steps": None}]) == "1,500"  # a failed run has no steps
 
 
 def test_an_output_path_that_is_a_file_is_refused(tmp_path):

@@ -156,12 +156,22 @@ def _cell(key: str, r: dict) -> str:
     return str(v).replace("|", "/")
 
 
+def steps_got(config: dict, rows: list[dict]) -> str:
+    """The step budget, or, where the time cap stopped runs before it, the steps they
+    reached: "1,500", or "245-335 of 1,500"."""
+    got = [round(r["steps"]) for r in rows if r.get("steps") is not None]
+    if not got or min(got) >= config["steps"]:
+        return f"{config['steps']:,}"
+    lo, hi = min(got), max(got)
+    return f"{lo:,} of {config['steps']:,}" if lo == hi else f"{lo:,}-{hi:,} of {config['steps']:,}"
+
+
 def budget_text(meta: dict, rows: list[dict]) -> str:
     """The budget a comparison's runs got, in words (for the report and Table II)."""
     c = meta["config"]
     precision = sorted({p for r in rows for p in r.get("precision", [])})
     return (
-        f"preset `{meta['preset']['name']}`: {c['steps']:,} steps of batch {c['batch_size']}, "
+        f"preset `{meta['preset']['name']}`: {steps_got(c, rows)} steps of batch {c['batch_size']}, "
         + _data_sentence(c)
         + (f", at most {c['time_limit']:g} s per run" if c.get("time_limit") else "")
         + (f", precision {'/'.join(precision)}" if precision else "")
@@ -298,7 +308,7 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         c = meta["config"]
         precision = sorted({p for r in table for p in r.get("precision", [])})
         cells.append(
-            f"{meta['preset']['name']}: {c['steps']:,} x {c['batch_size']}, {c['train_size']:,} ex"
+            f"{meta['preset']['name']}: {steps_got(c, table)} x {c['batch_size']}, {c['train_size']:,} ex"
             + (f", ≤{c['time_limit']:g} s" if c.get("time_limit") else "")
             + (f", {'/'.join(precision)}" if precision else "")
         )
