@@ -232,10 +232,15 @@ def test_report_header_states_the_budget(tmp_path):
 
 def test_the_budget_says_when_the_time_cap_stopped_runs_early():
     config = {"steps": 1500}
-    assert steps_got(config, [{"steps": 1500.0}, {"steps": 1500.0}]) == "1,500"
-    assert steps_got(config, [{"steps": 335.0}, {"steps": 245.0}, {"steps": 1500.0}]) == "245-1,500 of 1,500"
-    assert steps_got(config, [{"steps": 245.0}, {"steps": 245.0}]) == "245 of 1,500"
-    assert steps_got(config, [{"steps": None}]) == "1,500"  # a failed run has no steps
+
+    def rows(*per_arch):  # one row per architecture, its per-seed steps as aggregate() keeps them
+        return [{"values": {"steps": list(seeds)}} for seeds in per_arch]
+
+    assert steps_got(config, rows([1500.0], [1500.0])) == "1,500"
+    assert steps_got(config, rows([335.0], [245.0], [1500.0])) == "245-1,500 of 1,500"
+    assert steps_got(config, rows([245.0], [245.0])) == "245 of 1,500"
+    assert steps_got(config, rows([245.0, 1500.0])) == "245-1,500 of 1,500"  # not the mean over seeds, 872
+    assert steps_got(config, rows([None])) == "1,500"  # a failed run has no steps
 
 
 def test_an_output_path_that_is_a_file_is_refused(tmp_path):

@@ -158,8 +158,9 @@ def _cell(key: str, r: dict) -> str:
 
 def steps_got(config: dict, rows: list[dict]) -> str:
     """The step budget, or, where the time cap stopped runs before it, the steps they
-    reached: "1,500", or "245-335 of 1,500"."""
-    got = [round(r["steps"]) for r in rows if r.get("steps") is not None]
+    reached: "1,500", or "245-335 of 1,500". Read per run (each row's per-seed values),
+    since a mean over seeds would hide one seed stopped early."""
+    got = [round(v) for r in rows for v in r["values"]["steps"] if v is not None]
     if not got or min(got) >= config["steps"]:
         return f"{config['steps']:,}"
     lo, hi = min(got), max(got)
