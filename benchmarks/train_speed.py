@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from sidechannel.compare import PRESETS, default_archs
-from sidechannel.data import STREAM_TRAIN_SET
+from sidechannel.streams import STREAM_TRAIN_SET
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
 from sidechannel.problems import get_problem

@@ -157,7 +157,7 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
     archs = ["baseline", "stack"]
     serial = compare("toy-lookup-v1", tmp_path / "serial", archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
     parallel = compare("toy-lookup-v1", tmp_path / "parallel", archs=archs, overrides=TINY, progress=False, jobs=2, threads=1, device="cpu")
-    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_test_error"])  # noqa: E731
+    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_val_error"], s["val_error"])  # noqa: E731
     assert [key(s) for s in parallel] == [key(s) for s in serial]
 
     # Interrupt the stack run after its second evaluation (as a Ctrl-C would), then resume.
@@ -190,7 +190,7 @@ def test_ray_executor_gives_the_local_executors_table(tmp_path):
         remote = compare("2d-block", tmp_path / "ray", archs=archs, overrides=budget, progress=False, jobs=2, executor="ray", device="cpu")
     finally:
         ray.shutdown()
-    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_test_error"], s["params"])  # noqa: E731
+    key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_val_error"], s["val_error"], s["params"])  # noqa: E731
     assert [key(s) for s in remote] == [key(s) for s in local]
     rows = lambda p: [(r["arch"], r["test_error"], r["status"]) for r in json.loads((p / "table.json").read_text())["rows"]]  # noqa: E731
     assert rows(tmp_path / "ray") == rows(tmp_path / "local")

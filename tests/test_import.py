@@ -244,7 +244,7 @@ def imported(tmp_path, monkeypatch, capsys):
 def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsys, imported):
     (data, target), (test, test_target) = imported
     common = ["--arch", "mixin", "--steps", "4", "--eval-every", "2", "--no-progress"]
-    code, stdout, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-size", "50", *common,
+    code, stdout, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-size", "50", "--val-size", "50", *common,
                             "--out", str(tmp_path / "a"))
     assert code == 0, err
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
@@ -254,7 +254,7 @@ def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsy
     # The held-out pool is the file's last test_size rows.
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "predictions.npz")["target"], target[-50:])
     # --test-data: the whole test file is the pool.
-    code, _, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-data", str(test), *common,
+    code, _, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-data", str(test), "--val-size", "50", *common,
                        "--out", str(tmp_path / "b"))
     assert code == 0, err
     np.testing.assert_array_equal(np.load(tmp_path / "b" / "predictions.npz")["target"], test_target)
@@ -387,13 +387,13 @@ for key, args in [
     ("problems", ["problems"]),
     ("architectures", ["architectures"]),
     ("train", ["train", "--problem", "plug-fuller", "--arch", "plug-linear:scale=0.5", "--steps", "3", "--train-size", "200",
-               "--test-size", "50", "--eval-every", "3", "--no-progress", "--out", {str(tmp_path / "run")!r}]),
+               "--test-size", "50", "--val-size", "50", "--eval-every", "3", "--no-progress", "--out", {str(tmp_path / "run")!r}]),
     ("train builtin arch", ["train", "--problem", "plug-fuller", "--arch", "stack", "--steps", "2", "--train-size", "100",
-               "--test-size", "20", "--eval-every", "2", "--no-progress", "--out", {str(tmp_path / "run2")!r}]),
+               "--test-size", "20", "--val-size", "20", "--eval-every", "2", "--no-progress", "--out", {str(tmp_path / "run2")!r}]),
     ("compare", ["compare", "plug-fuller", "--arch", "plug-linear", "--steps", "2", "--no-progress", "--threads", "1",
                  "--out", {str(tmp_path / "cmp")!r}]),
     ("builtin", ["train", "--problem", "2d-block", "--arch", "baseline", "--steps", "1", "--train-size", "50",
-                 "--test-size", "20", "--eval-every", "1", "--no-progress", "--out", {str(tmp_path / "run3")!r}]),
+                 "--test-size", "20", "--val-size", "20", "--eval-every", "1", "--no-progress", "--out", {str(tmp_path / "run3")!r}]),
 ]:
     res = r.invoke(app, args)
     out[key] = [res.exit_code, res.output, repr(res.exception)]

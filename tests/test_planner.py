@@ -52,11 +52,17 @@ def test_paths_are_exactly_valid_and_as_complete_as_exact_checks(pid):
 
 
 def test_a_perfect_model_needs_exact_checks_only_on_the_path():
-    scene = pl.scenes(get_problem("2d-block"), 1, seed=4)[0]
-    oracle = lambda grid, a, b: scene.exact(a, b)  # noqa: E731
-    res = pl.plan(scene, "learned", predict=oracle, seed=0, nodes=40)
-    assert res.success and res.wrong_free == 0 and res.wrong_blocked == 0
-    assert res.exact_checks == len(res.path) - 1  # each path edge once, nothing else
+    """When the first roadmap connects, a perfect model checks each path edge once and
+    nothing else (a failed round checks its blocked edges too, so those scenes are skipped)."""
+    checked = 0
+    for scene in pl.scenes(get_problem("2d-block"), 8, seed=4):
+        oracle = lambda grid, a, b, scene=scene: scene.exact(a, b)  # noqa: E731
+        res = pl.plan(scene, "learned", predict=oracle, seed=0, nodes=40)
+        assert res.success and res.wrong_free == 0 and res.wrong_blocked == 0
+        if res.rounds == 1:
+            assert res.exact_checks == len(res.path) - 1
+            checked += 1
+    assert checked >= 3
 
 
 def test_hand_made_wall_with_a_gap():

@@ -18,9 +18,9 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import Predictor
 from sidechannel.data import save_batch
 from sidechannel.errors import UserError
-from sidechannel.predict import error_interval
+from sidechannel.stats import error_interval
 from sidechannel.problems import get_problem
-from sidechannel.data import STREAM_TEST_SET, seeded
+from sidechannel.streams import STREAM_TEST_SET, seeded
 from sidechannel.train import TrainConfig, train
 
 TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=600, test_size=300, batch_size=32, steps=40,
@@ -106,13 +106,13 @@ def test_not_a_finished_run(tmp_path, runs):
 def test_error_interval_against_hand_counts():
     # 10 errors in 100: Wilson's 95% interval is 5.52% .. 17.44% (textbook value).
     pred, target = np.zeros(100, dtype=np.int64), np.r_[np.ones(10), np.zeros(90)].astype(np.int64)
-    err, lo, hi = error_interval("classification", pred, target)
+    err, lo, hi = error_interval(True, pred, target)
     assert err == 0.1 and lo == pytest.approx(0.0552, abs=1e-4) and hi == pytest.approx(0.1744, abs=1e-4)
     # No errors: the interval still has width (3.7% for n = 100), unlike p +- z sqrt(p(1-p)/n).
-    assert error_interval("classification", target * 0, target * 0)[2] == pytest.approx(0.0370, abs=1e-4)
+    assert error_interval(True, target * 0, target * 0)[2] == pytest.approx(0.0370, abs=1e-4)
     # Regression: errors +-1 and +-3 in equal numbers: MSE 5, squared errors' sd 4 (ddof 1 ~).
     e = np.tile([1.0, -1.0, 3.0, -3.0], 25)
-    rmse, lo, hi = error_interval("regression", e.astype(np.float32), np.zeros(100, dtype=np.float32))
+    rmse, lo, hi = error_interval(False, e.astype(np.float32), np.zeros(100, dtype=np.float32))
     se = np.std(e**2, ddof=1) / 10
     assert rmse == pytest.approx(math.sqrt(5)) and lo == pytest.approx(math.sqrt(5 - 1.96 * se), rel=1e-3)
     assert hi == pytest.approx(math.sqrt(5 + 1.96 * se), rel=1e-3)

@@ -22,12 +22,21 @@ def test_a_recipe_comparison_writes_its_report(tmp_path):
     path = recipe_comparison("2d-block", tmp_path / "r", archs=["mixin"], seconds=2, batch_size=32, spec="C3/4-M2-F16",
                               train_size=2000, test_size=300, isolate=False)
     text = path.read_text()
-    assert text.count("| paper | mixin |") == 1 and text.count("| fast | mixin |") == 1
+    assert text.count("| paper | mixin | 0 |") == 1 and text.count("| fast | mixin | 0 |") == 1
     assert (tmp_path / "r" / "recipes.png").stat().st_size > 0
     fast = json.loads((tmp_path / "r" / "fast" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
     assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine"
-    plan = json.loads((tmp_path / "r" / "plan.json").read_text())
-    assert fast["steps"] <= plan["fast mixin"]
+    paper = json.loads((tmp_path / "r" / "paper" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
+    # Both arms run the whole budget: the paper arm's clock stops it, the fast arm's steps fill it.
+    assert paper["status"] == "time limit" and paper["cpu_seconds"] >= 2
+    assert fast["steps"] == fast_steps(tmp_path / "r") or fast["status"] == "time limit"
+
+
+def fast_steps(out):
+    from sidechannel.recipes import step_budget
+
+    plan = json.loads((out / "plan.json").read_text())
+    return step_budget(plan["seconds"], plan["costs"]["fast mixin"])
 
 
 def test_bad_recipe_arguments_are_one_line():

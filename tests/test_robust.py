@@ -380,7 +380,7 @@ def test_grid_values_other_than_0_and_1_are_refused(tmp_path):
 
 
 def test_generated_data_that_cannot_fit_in_memory_is_refused_up_front(tmp_path):
-    with pytest.raises(UserError, match=r"^train_size \+ test_size: 1,000,000,005,000 examples of 2d-block-v1 need .* GiB in memory"):
+    with pytest.raises(UserError, match=r"^train_size \+ val_size \+ test_size: 1,000,000,007,000 examples of 2d-block-v1 need .* GiB in memory"):
         train(TrainConfig(train_size=10**12, device="cpu"), tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
     with pytest.raises(UserError, match=r"^generator chunks in flight .*use a smaller chunk or fewer workers$"):

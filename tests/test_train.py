@@ -48,7 +48,7 @@ def test_a_run_learns_and_reports(tmp_path):
     rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(25, 601, 25))
     # The smoothed error is the moving average of the last `smooth` raw errors.
-    assert rows[-1]["smoothed_error"] == pytest.approx(np.mean([r["test_error"] for r in rows[-4:]]))
+    assert rows[-1]["smoothed_error"] == pytest.approx(np.mean([r["val_error"] for r in rows[-4:]]))
     preds = np.load(tmp_path / "run" / "predictions.npz")
     assert CLASSIFICATION.error(preds["prediction"], preds["target"]) == pytest.approx(summary["test_error"])
     assert json.loads((tmp_path / "run" / "config.json").read_text())["spec"] == "C3/4-F16"

@@ -44,15 +44,16 @@ class Budget:
     steps: int
     batch_size: int
     train_size: int
-    test_size: int
+    test_size: int  # the validation set is as large (val_size)
     eval_every: int
     eval_subset: int
     smooth: int
     time_limit: float | None  # seconds of training per run, a safety net on slow machines
 
     def config_fields(self) -> dict:
-        """The TrainConfig fields of this budget (checkpoints about ten per run)."""
-        return {**asdict(self), "checkpoint_every": max(self.eval_every, self.steps // 10)}
+        """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
+        set as large as the test set)."""
+        return {**asdict(self), "val_size": self.test_size, "checkpoint_every": max(self.eval_every, self.steps // 10)}
 
 
 @dataclass(frozen=True)
@@ -134,9 +135,9 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
 EXECUTORS = ("local", "ray")
 
 # The fields a comparison sets; a run folder already there must agree on them.
-_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "test_size",
-                   "eval_every", "eval_subset", "smooth", "time_limit")
-_POSITIVE_INTS = ("steps", "batch_size", "train_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
+_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "val_size", "test_size",
+                   "eval_every", "eval_subset", "smooth", "time_limit", "clock")
+_POSITIVE_INTS = ("steps", "batch_size", "train_size", "val_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
 
 
 def cpu_cores() -> int:
@@ -249,10 +250,14 @@ def plan(
     p = PRESETS[preset]
     overrides = dict(overrides or {})
     # A data file decides the problem (its own, if self-describing); its last rows are the
-    # test pool unless a test file is given: the preset's number, at most a fifth of it.
+    # test set unless a test file is given, and the rows before them the validation set:
+    # each the preset's number, at most a fifth of the file.
     problem = resolve_problem(problem_id, None, data, overrides.get("test_data"))
-    if data is not None and overrides.get("test_data") is None and "test_size" not in overrides:
-        overrides["test_size"] = max(1, min(p.budget(problem.id).test_size, dataset_rows(data) // 5))
+    if data is not None:
+        fifth = max(1, min(p.budget(problem.id).test_size, dataset_rows(data) // 5))
+        if overrides.get("test_data") is None and "test_size" not in overrides:
+            overrides["test_size"] = fifth
+        overrides.setdefault("val_size", fifth)
     seeds = parse_seeds(list(seeds))
     if not seeds:
         raise UserError("--seeds: give at least one seed")

@@ -56,6 +56,7 @@ from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 from sidechannel.problems.imported import ImportedProblem, from_arrays
+from sidechannel.streams import STREAM_ONLINE, STREAM_ORDER, STREAM_TRAIN_EVAL, seeded
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
@@ -598,15 +599,6 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
 # What the trainer reads from: a fixed set of examples (in memory or a dataset file) for
 # evaluation, and a source of training mini-batches that answers `batch(step)`. Every
 # batch is a pure function of (seed, step), which is what makes a resumed run exact.
-
-
-def seeded(seed: int, *key: int) -> np.random.Generator:
-    """The generator of one named random stream of a run: (seed, *key) -> independent streams."""
-    return np.random.default_rng(np.random.SeedSequence([seed, *key]))
-
-
-# Stream keys of a run's random draws; one place so that no two uses share a stream.
-STREAM_TRAIN_SET, STREAM_TEST_SET, STREAM_ORDER, STREAM_EVAL, STREAM_TRAIN_EVAL, STREAM_ONLINE, STREAM_AUGMENT = range(1, 8)
 
 
 class Examples:

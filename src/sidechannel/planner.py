@@ -45,6 +45,7 @@ from sidechannel.problems import Batch, Problem
 from sidechannel.problems.geometry import LATTICE, segments_hit_grid
 from sidechannel.problems.line_collision import Block2D, Block3D, Indep2D
 from sidechannel.problems.simulation import REACHED, Simulation, trajectory
+from sidechannel.streams import STREAM_PLANNER, STREAM_PLANNER_SCENES, seeded
 
 CHECKERS = ("exact", "learned", "lazy")
 
@@ -86,7 +87,7 @@ def scenes(problem: Problem, n: int, seed: int) -> list[Scene]:
     """`n` planning queries drawn by the problem's own generator (grid, start, goal)."""
     if type(problem) not in (Block2D, Indep2D, Block3D, Simulation):
         raise UserError(f"plan supports 2d-block, 2d-indep, 3d-block and simulation runs, not {problem.id}")
-    batch: Batch = problem.generate(n, np.random.default_rng(np.random.SeedSequence([seed, 7])))
+    batch: Batch = problem.generate(n, seeded(seed, STREAM_PLANNER_SCENES))
     dims = problem.side_dim // 2
     tris = getattr(batch, "triangles", None)
     return [
@@ -188,7 +189,7 @@ def plan(scene: Scene, checker: str, *, predict: Callable[[np.ndarray, np.ndarra
     if checker == "learned" and predict is None:
         raise ValueError("the learned checker needs predict")
     t0 = time.perf_counter()
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    rng = seeded(seed, STREAM_PLANNER)
     pts = np.stack([scene.start, scene.goal])
     result = None
     known: dict[tuple[int, int], bool] = {}  # (from, to) -> exact, kept across rounds

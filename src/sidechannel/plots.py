@@ -19,6 +19,7 @@ import torch  # noqa: E402
 
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.data import config_problem, open_dataset  # noqa: E402
+from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
 from sidechannel.runs import is_paper_arch, load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
 
 
@@ -71,7 +72,7 @@ def _examples(problem, cfg, n: int, seed: int):
     """Examples to draw: a run on a dataset file shows its first held-out rows (the test
     file's, or the first of the data file's last test_size rows); otherwise new ones."""
     if cfg.data is None:
-        return problem.generate(n, np.random.default_rng(np.random.SeedSequence([seed, 99])))
+        return problem.generate(n, seeded(seed, STREAM_FIGURES))
     with open_dataset(cfg.test_data or cfg.data) as ds:
         start = 0 if cfg.test_data else max(0, len(ds) - cfg.test_size)
         return ds.read(start, start + n)

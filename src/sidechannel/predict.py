@@ -15,7 +15,6 @@ and switched off.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -155,23 +154,3 @@ class Predictor:
         if self.problem.task == "regression":
             return Prediction(out, None)
         return Prediction(out.argmax(axis=1).astype(np.int64), out)
-
-
-def error_interval(task: str, pred: np.ndarray, target: np.ndarray, z: float = 1.959964) -> tuple[float, float, float]:
-    """(error, low, high): the error of `sidechannel.train.error` with a 95% interval.
-
-    Classification: error rate with the Wilson score interval. Regression: RMSE, with the
-    normal interval of the mean squared error (its standard error from the squared
-    errors' spread) taken through the square root."""
-    n = len(target)
-    if n == 0:
-        raise UserError("no examples to evaluate")
-    if task == "classification":
-        p = float(np.mean(pred != target))
-        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-        half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-        return p, max(centre - half, 0.0), min(centre + half, 1.0)
-    sq = (pred.astype(np.float64) - target.astype(np.float64)) ** 2
-    mse = float(sq.mean())
-    se = float(sq.std(ddof=1) / math.sqrt(n)) if n > 1 else float("inf")
-    return math.sqrt(mse), math.sqrt(max(mse - z * se, 0.0)), math.sqrt(mse + z * se)

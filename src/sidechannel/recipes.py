@@ -1,19 +1,27 @@
-"""Training recipes compared under one wall-clock budget (beyond the paper).
+"""Training recipes compared under one time budget (beyond the paper).
 
 The paper trained every network on a fixed data set with constant-rate Adam (Section
 III-F). Our generators are far faster than training, and most problems have exact
 symmetries, so a second recipe is possible:
 
-    paper   a fixed training set, constant Adam, fp32 (the paper's recipe)
+    paper   a fixed training set (the paper preset's 1,000,000 examples), constant Adam, fp32
     fast    fresh examples every step (online), a random symmetry per example (augment,
             where the problem has a group), 2% linear warm-up then cosine decay, and the
             precision `auto` (bf16 autocast where the hardware has it)
 
-`recipe_comparison` trains the same architectures under each recipe for the same wall
-time, and writes recipes.md (final errors, full-test 95% intervals, the time each run
-first reached the paper's best Table II cell for the problem) and recipes.png (learning
-curves against time). The step count of the cosine schedule must be known in advance:
-it is the budget divided by the step time measured on a few steps first.
+`recipe_comparison` trains the same architectures under each recipe, for each seed, for
+the same time budget, and writes recipes.md (validation and test errors, Wilson intervals,
+a paired McNemar test of the two recipes on the same test examples, whether the paper's
+best Table II cell is beaten or only reached, and the time each run's smoothed validation
+error first reached it) and recipes.png (validation curves against time).
+
+Like for like: both arms run the whole budget. The budget is counted on a clock (`cpu`:
+CPU seconds of the run's process, all its threads, so that other load on the machine
+does not change what a run gets; or `wall`), and it stops both arms. The paper arm's
+constant rate needs no step count; the fast arm's cosine schedule does, so it is the
+budget divided by the cost of a step measured in a probe of the fast arm's own kind
+(online generation and augmentation included, with its prefetch thread) plus its share
+of an evaluation. The probes are measured once and kept in plan.json, so a re-run resumes.
 """
 
 from __future__ import annotations
@@ -31,14 +39,18 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from sidechannel.compare import compare  # noqa: E402
-from sidechannel.runs import run_name  # noqa: E402
+from sidechannel.compare import check_run_options, execute, parse_seeds, plan  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
+from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
+from sidechannel.stats import error_interval, format_p, paired_test  # noqa: E402
 from sidechannel.tasks import get_task  # noqa: E402
-from sidechannel.train import Run, TrainConfig  # noqa: E402
+from sidechannel.train import CLOCKS, RunState, Run, TrainConfig  # noqa: E402
 
 RECIPES = ("paper", "fast")
+EVALUATIONS = 60  # per run, about
+PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
 
 def recipe_overrides(name: str, problem, steps: int) -> dict:
@@ -50,103 +62,198 @@ def recipe_overrides(name: str, problem, steps: int) -> dict:
     raise UserError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
 
 
-def measured_steps(problem_id: str, arch: str, batch_size: int, overrides: dict, seconds: float, threads: int | None) -> int:
-    """Steps that fit in `seconds` for this architecture and recipe: the step time of 5
-    steps after 2 of warm-up, with 15% left for evaluations."""
+def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = 8) -> dict:
+    """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
+    fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
+    draws and augments its batches, in its prefetch thread, as the real run does)."""
     if threads:
         torch.set_num_threads(threads)
+    now = time.process_time if clock == "cpu" else time.perf_counter
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(problem=problem_id, arch=arch, batch_size=batch_size, train_size=4 * batch_size, test_size=50, device="cpu", **{**overrides, "online": False, "augment": False})
+        small = {"train_size": 4 * fields["batch_size"], "val_size": fields["eval_subset"], "test_size": 10}
+        cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
         run = Run(cfg, Path(tmp) / "probe", resume=False)
-        for s in range(2):
-            run.train_step(s)
-        t0 = time.perf_counter()
-        for s in range(2, 7):
-            run.train_step(s)
-        per_step = (time.perf_counter() - t0) / 5
-        run.train_source.close()
-    return max(10, int(0.85 * seconds / per_step))
+        try:
+            for s in range(2):
+                run.train_step(s)
+            t0 = now()
+            for s in range(2, 2 + steps):
+                run.train_step(s)
+            step = (now() - t0) / steps
+            t0 = now()
+            run.evaluate(RunState(step=2 + steps), 0.0)
+            evaluation = now() - t0
+        finally:
+            run.train_source.close()
+    return {"step": step, "evaluation": evaluation}
 
 
-def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], seconds: float, batch_size: int = 100,
-                      spec: str | None = None, train_size: int = 100_000, test_size: int = 5_000, threads: int | None = 1,
+def step_budget(seconds: float, costs: dict) -> int:
+    """Steps that fill `seconds` with training and about EVALUATIONS evaluations."""
+    return max(10, int((seconds - EVALUATIONS * costs["evaluation"]) / costs["step"]))
+
+
+def _folder(out: Path, recipe: str, arch: str) -> Path:
+    return out / recipe / arch.replace(":", "_")
+
+
+def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], seconds: float, seeds: list[int] = (0,),
+                      clock: str = "cpu", batch_size: int = 100, spec: str | None = None, train_size: int = PAPER_TRAIN_SIZE,
+                      val_size: int = 5_000, test_size: int = 5_000, threads: int | None = 1, jobs: int = 1,
                       progress: bool = False, isolate: bool = True) -> Path:
-    """Train `archs` on `problem_id` under each recipe for `seconds` each; returns recipes.md."""
-    if seconds <= 0 or not math.isfinite(seconds):
+    """Train `archs` on `problem_id` under each recipe and seed for `seconds` each; returns recipes.md."""
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise UserError(f"the budget must be a positive number of seconds, got {seconds}")
+    if clock not in CLOCKS:
+        raise UserError(f"--clock {clock!r}: known clocks are {', '.join(CLOCKS)}")
+    if not archs:
+        raise UserError("give at least one --arch")
+    for arch in archs:
+        parse_arch(arch)
+    seeds = parse_seeds(list(seeds))
+    check_run_options(preset="quick", jobs=jobs, threads=threads, executor="local", device="cpu")
     problem = get_problem(problem_id)
     out = Path(out)
-    plan = out / "plan.json"  # the measured step budgets, fixed once so a re-run resumes
-    steps = json.loads(plan.read_text()) if plan.exists() else {}
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder")
+    common = {"batch_size": batch_size, "val_size": val_size, "test_size": test_size, "eval_subset": min(500, val_size),
+              "smooth": 10, "time_limit": float(seconds), "clock": clock, "device": "cpu", **({"spec": spec} if spec else {})}
+    plan_file = out / "plan.json"  # the measured costs, fixed once so that a re-run resumes
+    saved = json.loads(plan_file.read_text()) if plan_file.exists() else {}
+    if saved and (saved.get("seconds"), saved.get("clock")) != (seconds, clock):
+        raise UserError(f"{out} was planned for {saved.get('seconds')} s on the {saved.get('clock')} clock; use another --out")
+    costs = saved.get("costs", {})
     for recipe in RECIPES:
         for arch in archs:
             key = f"{recipe} {arch}"
-            if key not in steps:
-                probe = {**recipe_overrides(recipe, problem, 1000), **({"spec": spec} if spec else {})}
-                steps[key] = measured_steps(problem.id, arch, batch_size, probe, seconds, threads)
-    out.mkdir(parents=True, exist_ok=True)
-    plan.write_text(json.dumps(steps, indent=2) + "\n")
+            if key not in costs:
+                probe = {**common, **recipe_overrides(recipe, problem, 1000), "time_limit": None}
+                costs[key] = probe_costs(problem.id, arch, probe, threads, clock)
+    planned = []
     for recipe in RECIPES:
         for arch in archs:
-            n = steps[f"{recipe} {arch}"]
-            overrides = {**recipe_overrides(recipe, problem, n), "steps": n, "time_limit": seconds, "batch_size": batch_size,
-                         "eval_every": max(10, n // 60), "train_size": train_size, "test_size": test_size, **({"spec": spec} if spec else {})}
-            compare(problem.id, out / recipe / arch.replace(":", "_"), preset="quick", archs=[arch], overrides=overrides, threads=threads, progress=progress, isolate=isolate)
-    return write_recipe_report(out, problem, archs)
+            n = step_budget(seconds, costs[f"{recipe} {arch}"])
+            fields = {**common, **recipe_overrides(recipe, problem, n), "eval_every": max(10, n // EVALUATIONS)}
+            if recipe == "paper":
+                # Constant rate: no schedule to fit, so the clock alone ends the run.
+                fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
+            else:
+                fields.update(steps=n, checkpoint_every=max(10, n // 10))
+            planned.append(plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu"))
+    out.mkdir(parents=True, exist_ok=True)
+    plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "costs": costs}, indent=2) + "\n")
+    for (meta, runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
+        folder = _folder(out, recipe, arch)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
+    execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
+    return write_recipe_report(out, problem, archs, seeds)
 
 
-def _summary_and_metrics(folder: Path, problem_id: str, arch: str) -> tuple[dict, list[dict]]:
-    run = folder / run_name(problem_id, arch, 0)
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line]
-    return json.loads((run / "summary.json").read_text()), rows
+def _runs(out: Path, problem_id: str, recipe: str, arch: str, seeds: list[int]) -> list[tuple[int, Path]]:
+    return [(seed, _folder(out, recipe, arch) / run_name(problem_id, arch, seed)) for seed in seeds]
 
 
-def write_recipe_report(out: Path, problem, archs: list[str]) -> Path:
+def verdict(intervals: list[tuple[float, float]], target: float) -> str:
+    """"beats" when every seed's interval lies below the paper's cell, "reaches" when every
+    seed's interval reaches down to it (or below), else "misses"."""
+    if all(high < target for _, high in intervals):
+        return "beats"
+    if all(low <= target for low, _ in intervals):
+        return "reaches"
+    return "misses"
+
+
+def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] = (0,)) -> Path:
     task = get_task(problem.task)
     cells = [v for v in problem.paper_errors.values() if v is not None]  # None: the paper's "T!" cells
     best_paper = min(cells) if cells else None
     scale = 100 if task.classification else 1
-    fig, ax = plt.subplots(figsize=(8, 4.8))
+    budget = json.loads((out / "plan.json").read_text())
+    clock = budget["clock"]
+    meta = json.loads((_folder(out, RECIPES[0], archs[0]) / "compare.json").read_text())
     lines = [
         f"# Training recipes on {problem.name} ({problem.id})", "",
-        "Same architectures, same wall-clock budget per run; `paper`: fixed training set, constant Adam, fp32; "
-        "`fast`: fresh examples every step, random symmetry per example (where the problem has a group), "
-        "warm-up + cosine, bf16 autocast where the hardware has it. Error on the full test set, with its 95% "
-        f"interval for error rates. Paper's best Table II cell: {task.format(best_paper)}.", "",
-        "| recipe | arch | steps | examples seen | wall s | full-test error | 95% interval | train error | first reached paper's best (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"Same architectures, same budget per run: {budget['seconds']:g} s on the {clock} clock "
+        + ("(CPU seconds of the run's process, all threads)" if clock == "cpu" else "(wall seconds)")
+        + f"; seeds {', '.join(map(str, seeds))}. `paper`: a fixed training set of {meta['config']['train_size']:,}, constant Adam, fp32. "
+        "`fast`: fresh examples every step, a random symmetry per example (where the problem has a group), "
+        "warm-up + cosine, bf16 autocast where the hardware has it. Validation: the curve and the full validation set "
+        "at the end; test: the full test set, once per run, with its 95% Wilson interval"
+        + ("" if task.classification else " (RMSE: the MSE's normal interval through the square root)")
+        + f". Paper's best Table II cell: {task.format(best_paper)}.",
+        f"Machine: {meta['machine']}; torch {meta['torch']}.", "",
+        f"| recipe | arch | seed | steps | examples seen | {clock} s | wall s | validation | test | 95% interval | train | first reached paper's best ({clock} s, smoothed validation) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    fig, ax = plt.subplots(figsize=(8, 4.8))
     colors = plt.get_cmap("tab10").colors
+    summary_rows, paired_lines, data = [], [], {}
     for i, arch in enumerate(archs):
         for recipe, ls in zip(RECIPES, ("-", "--")):
-            summary, rows = _summary_and_metrics(out / recipe / arch.replace(":", "_"), problem.id, arch)
-            err = summary["test_error"]
-            n = summary.get("test_size") or _test_size(out / recipe / arch.replace(":", "_"), problem.id, arch)
-            if task.classification:
-                half = 1.96 * math.sqrt(max(err * (1 - err), 1e-12) / n)
-                interval = f"[{task.format(max(0.0, err - half))}, {task.format(min(1.0, err + half))}]"
-            else:
-                interval = "-"
-            reached = next((r["time"] for r in rows if best_paper is not None and r["smoothed_error"] <= best_paper), None)
-            lines.append(f"| {recipe} | {arch} | {summary['steps']} | {summary['examples_seen']:,} | {summary['seconds']:.0f} | "
-                         f"{task.format(err)} | {interval} | {task.format(summary['train_error'])} | {'-' if reached is None else f'{reached:.0f}'} |")
-            ax.plot([r["time"] for r in rows], np.array([r["smoothed_error"] for r in rows]) * scale, ls=ls, color=colors[i % 10], label=f"{arch} ({recipe})")
+            tests, vals, intervals = [], [], []
+            for seed, run in _runs(out, problem.id, recipe, arch, seeds):
+                summary = read_summary(run)
+                if summary is None:
+                    lines.append(f"| {recipe} | {arch} | {seed} | unfinished | | | | | | | | |")
+                    continue
+                rows = read_metrics(run)
+                pred, target = read_predictions(run)
+                data[(recipe, arch, seed)] = (pred, target)
+                err, lo, hi = error_interval(task.classification, pred, target)
+                tests.append(err)
+                vals.append(summary["val_error"])
+                intervals.append((lo, hi))
+                reached = next((r for r in rows if best_paper is not None and r["smoothed_error"] <= best_paper), None)
+                used = summary["cpu_seconds"] if clock == "cpu" else summary["seconds"]
+                first = "-" if reached is None else f"{reached['cpu_time' if clock == 'cpu' else 'time']:.0f}"
+                lines.append(f"| {recipe} | {arch} | {seed} | {summary['steps']:,} | {summary['examples_seen']:,} | {used:.0f} | "
+                             f"{summary['seconds']:.0f} | {task.format(summary['val_error'])} | {task.format(err)} | "
+                             f"[{task.format(lo)}, {task.format(hi)}] | {task.format(summary['train_error'])} | {first} |")
+                t_key = "cpu_time" if clock == "cpu" else "time"
+                ax.plot([r[t_key] for r in rows], np.array([r["smoothed_error"] for r in rows]) * scale, ls=ls, lw=1,
+                        color=colors[i % 10], label=f"{arch} ({recipe})" if seed == seeds[0] else None)
+            if tests:
+                summary_rows.append((recipe, arch, tests, vals, intervals))
+        for seed in seeds:
+            a, b = data.get(("fast", arch, seed)), data.get(("paper", arch, seed))
+            if a is not None and b is not None and len(a[1]) == len(b[1]) and (a[1] == b[1]).all():
+                t = paired_test(task.classification, a[0], b[0], a[1])
+                paired_lines.append(f"| {arch} | {seed} | {t.only_a_worse:,} | {t.only_b_worse:,} | {format_p(t.p)} |")
+    lines += ["", "Over the seeds (mean ± sample standard deviation; the verdict against the paper's best cell reads every seed's "
+              "interval: beats = all below it, reaches = all reach it):", "",
+              "| recipe | arch | seeds | validation | test | against the paper's best cell |", "|---|---|---|---|---|---|"]
+    for recipe, arch, tests, vals, intervals in summary_rows:
+        v = verdict(intervals, best_paper) if best_paper is not None else "-"
+        lines.append(f"| {recipe} | {arch} | {len(tests)} | {_mean_std(vals, task)} | {_mean_std(tests, task)} | {v} |")
+    if paired_lines:
+        worse = "wrong" if task.classification else "larger squared error"
+        name = "exact McNemar" if task.classification else "Wilcoxon signed-rank on squared errors"
+        lines += ["", f"Fast against paper, same seed, same test examples ({name}, two-sided):", "",
+                  f"| arch | seed | only fast {worse} | only paper {worse} | p |", "|---|---|---|---|---|"] + paired_lines
     if best_paper is not None:
         ax.axhline(best_paper * scale, color="k", lw=0.8, ls=":", label="paper's best cell")
-    ax.set_xlabel("wall time (s)")
-    ax.set_ylabel(f"smoothed test {task.error_name}" + (" (%)" if task.classification else ""))
+    ax.set_xlabel(f"{clock} time (s)")
+    ax.set_ylabel(f"smoothed validation {task.error_name}" + (" (%)" if task.classification else ""))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{problem.name}: paper recipe (solid) vs fast recipe (dashed)")
     fig.tight_layout()
     fig.savefig(out / "recipes.png", dpi=110)
     plt.close(fig)
-    lines += ["", "![learning curves against time](recipes.png)", ""]
+    lines += ["", "![validation curves against time](recipes.png)", ""]
     path = out / "recipes.md"
     path.write_text("\n".join(lines))
+    (out / "recipes.json").write_text(json.dumps(
+        {"budget": budget, "seeds": list(seeds), "paper_best": best_paper,
+         "rows": [{"recipe": r, "arch": a, "test": t, "val": v, "intervals": iv,
+                   "verdict": verdict(iv, best_paper) if best_paper is not None else None}
+                  for r, a, t, v, iv in summary_rows]}, indent=2) + "\n")
     return path
 
 
-def _test_size(folder: Path, problem_id: str, arch: str) -> int:
-    cfg = json.loads((folder / run_name(problem_id, arch, 0) / "config.json").read_text())
-    return int(cfg["test_size"])
+def _mean_std(values: list[float], task) -> str:
+    if len(values) < 2:
+        return task.format(values[0]) if values else "-"
+    return f"{task.format(float(np.mean(values)))} ± {task.format(float(np.std(values, ddof=1)))}"
+

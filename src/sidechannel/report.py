@@ -1,9 +1,17 @@
 """The comparison report: Table II for one problem, ours beside the paper's, with the
 measured costs, as report.md, table.csv and table.json, plus the figures (Figs. 9-14).
 
+Which number is which: the curve, its smoothed value, time-to-error and the choice of
+the best architecture read the validation set; the test set is evaluated once per run,
+on its final weights, and only reported. Each architecture is compared with the best one
+on the same test examples by a paired test (exact McNemar for error rates, Wilcoxon
+signed-rank on squared errors for RMSE), per seed; error rates carry Wilson intervals.
+
 With several seeds every cell is the mean ± the standard deviation over the seeds
 (sample standard deviation, n - 1), and the seeds' own values are kept beside it.
-A run that failed is a row marked failed, with its message.
+A run that failed is a row marked failed, with its message. Run folders written before
+the validation split (version 0.1) have no validation error: their best architecture is
+chosen on the test error, and the report says so.
 """
 
 from __future__ import annotations
@@ -17,12 +25,14 @@ from sidechannel.models import arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
 from sidechannel.data import config_problem
-from sidechannel.runs import read_failure, read_summary, run_dirs
+from sidechannel.runs import read_failure, read_predictions, read_summary, run_dirs
+from sidechannel.stats import error_interval, format_p, paired_test
 
 COLUMNS = [
     ("arch", "architecture"),
-    ("smoothed_test_error", "test error (smoothed)"),
-    ("test_error", "full test set"),
+    ("smoothed_val_error", "validation (smoothed)"),
+    ("val_error", "validation"),
+    ("test_error", "test (once)"),
     ("train_error", "train error"),
     ("gap", "gap (test - train)"),
     ("paper_error", "paper (Table II)"),
@@ -34,7 +44,7 @@ COLUMNS = [
     ("steps", "steps"),
     ("status", "status"),
 ]
-ERRORS = ("smoothed_test_error", "test_error", "train_error", "gap")
+ERRORS = ("smoothed_val_error", "val_error", "test_error", "train_error", "gap")
 NUMBERS = ERRORS + ("params", "seconds", "seconds_per_step", "examples_per_second", "peak_memory_mb", "steps")
 
 
@@ -77,6 +87,9 @@ def run_records(folder: Path) -> list[dict]:
         summary = read_summary(run)
         if summary is not None:
             summary = dict(summary, gap=summary["test_error"] - summary["train_error"])
+            if "smoothed_test_error" in summary:  # before the validation split: the curve was the test pool's
+                summary.setdefault("smoothed_val_error", None)
+                summary.setdefault("val_error", None)
             records.append({**p, "state": "done", "summary": summary})
         elif (failure := read_failure(run)) is not None:
             records.append({**p, "state": "failed", "error": failure["error"]})
@@ -117,6 +130,17 @@ def aggregate(arch: str, records: list[dict], task: str, paper: dict) -> dict:
     row["status"] = "; ".join(parts)
     row["precision"] = sorted({r["summary"]["precision"] for r in done if "precision" in r["summary"]})
     return row
+
+
+def choose_best(rows: list[dict]) -> tuple[dict | None, str]:
+    """The row with the lowest mean validation error, and the set it was chosen on
+    ("validation"; "test" only for runs made before the validation split)."""
+    scored = [r for r in rows if r.get("test_error") is not None]
+    if not scored:
+        return None, "validation"
+    if all(r.get("val_error") is not None for r in scored):
+        return min(scored, key=lambda r: r["val_error"]), "validation"
+    return min(scored, key=lambda r: r["test_error"]), "test"
 
 
 def table_rows(folder: Path) -> tuple[dict, list[dict], list[dict]]:
@@ -191,7 +215,10 @@ def write_report(folder: Path) -> Path:
     folder = Path(folder)
     meta, table, records = table_rows(folder)
     problem = config_problem(meta["config"])
-    (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table, "runs": records}, indent=2) + "\n")
+    best, basis = choose_best(table)
+    paired = paired_rows(folder, table, records, problem.task == "classification", best) if best is not None else []
+    choice = {"best": None if best is None else best["arch"], "chosen_on": basis}
+    (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n")
     with open(folder / "table.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([key for key, _ in COLUMNS] + [f"{k}_std" for k in ERRORS] + ["seeds"])
@@ -214,9 +241,9 @@ def write_report(folder: Path) -> Path:
                 figures.append(plot_maps(folder / first["run"], figure))
             elif figure.exists():  # committed results keep the figure, not the weights
                 figures.append(figure)
-    if problem.task == "regression" and done:
-        best = min(done, key=lambda rec: rec["summary"]["test_error"])
-        figures.append(plot_regression(folder / best["run"], folder / f"regression__{best['run']}.png"))
+    if problem.task == "regression" and best is not None:
+        run = next(rec for rec in done if rec["arch"] == best["arch"])  # its first seed
+        figures.append(plot_regression(folder / run["run"], folder / f"regression__{run['run']}.png"))
 
     lo, hi = problem.target_range
     unit = "error rate" if problem.task == "classification" else f"RMSE (targets in [{lo:g}, {hi:g}])"
@@ -239,10 +266,13 @@ def write_report(folder: Path) -> Path:
         ("The paper's column is its Table II cell for the architecture family (for the activation map, its best width). "
          if problem.paper_errors
          else f"No paper cell exists: {problem.id} is not one of the paper's problems, so its Table II has nothing to compare with. ")
-        + "Time to error is wall time until the smoothed test error first reached each level; "
+        + "Validation: the curve and its smoothed last value, and the full validation set at the end; it chooses "
+        "the best architecture. Test: the full test set, evaluated once per run on its final weights. "
+        "Time to error is wall time until the smoothed validation error first reached each level; "
         "peak memory is " + (done[0]["summary"]["memory_kind"] if done else "-") + ".",
         "",
     ]
+    lines += paired_section(paired, problem.task == "classification", best, basis)
     if len(seeds) > 1:
         lines += ["Full-test-set error of each seed:", "", "| architecture | " + " | ".join(f"seed {s}" for s in seeds) + " |",
                   "|" + "---|" * (len(seeds) + 1)]
@@ -260,6 +290,53 @@ def write_report(folder: Path) -> Path:
     return path
 
 
+def paired_rows(folder: Path, table: list[dict], records: list[dict], classification: bool, best: dict) -> list[dict]:
+    """Per architecture and seed: its test error with the 95% interval, and the paired test
+    against the best architecture's run of the same seed (same test examples)."""
+    done = {(rec["arch"], rec["seed"]): rec for rec in records if rec["state"] == "done"}
+    out = []
+    for r in table:
+        for seed in r["seeds"]:
+            rec = done.get((r["arch"], seed))
+            if rec is None or not (folder / rec["run"] / "predictions.npz").exists():
+                continue
+            pred, target = read_predictions(folder / rec["run"])
+            err, lo, hi = error_interval(classification, pred, target)
+            row = {"arch": r["arch"], "seed": seed, "test_error": err, "low": lo, "high": hi, "n": len(target), "test": None}
+            ref = done.get((best["arch"], seed))
+            if r["arch"] != best["arch"] and ref is not None and (folder / ref["run"] / "predictions.npz").exists():
+                ref_pred, ref_target = read_predictions(folder / ref["run"])
+                if len(ref_target) == len(target) and (ref_target == target).all():
+                    t = paired_test(classification, pred, ref_pred, target)
+                    row["test"] = {"only_this_worse": t.only_a_worse, "only_best_worse": t.only_b_worse, "p": t.p, "name": t.test}
+            out.append(row)
+    return out
+
+
+def paired_section(rows: list[dict], classification: bool, best: dict | None, basis: str) -> list[str]:
+    """report.md's section of intervals and paired tests (`paired_rows`)."""
+    if best is None or not rows:
+        return []
+    fmt = (lambda v: f"{100 * v:.1f}%") if classification else (lambda v: f"{v:.3g}")
+    worse = "wrong" if classification else "larger squared error"
+    name = "exact McNemar" if classification else "Wilcoxon signed-rank on squared errors"
+    lines = [
+        f"Best architecture, chosen on the {basis} error: **{best['arch']}**"
+        + (" (these runs predate the validation split, so the choice read the test set)." if basis == "test" else "."),
+        f"Each architecture against it on the same test examples ({name}, two-sided); "
+        f"95% interval {'Wilson' if classification else 'of the MSE through the square root'}:",
+        "",
+        f"| architecture | seed | test error | 95% interval | examples only it gets {worse} | only the best gets {worse} | p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        t = r["test"]
+        paired = ["-", "-", "(best)" if r["arch"] == best["arch"] else "-"] if t is None else [
+            f"{t['only_this_worse']:,}", f"{t['only_best_worse']:,}", format_p(t["p"])]
+        lines.append(f"| {r['arch']} | {r['seed']} | {fmt(r['test_error'])} | [{fmt(r['low'])}, {fmt(r['high'])}] | " + " | ".join(paired) + " |")
+    return lines + [""]
+
+
 def has_activation_map(arch: str) -> bool:
     """Whether the architecture's models expose `activation_map(side)`."""
     return hasattr(model_class(arch_family(arch)), "activation_map")
@@ -271,8 +348,8 @@ FAMILIES = (("activation", "Act"), ("mixin", "Mix-In"), ("stack", "Stack"), ("ke
 def write_table2(folders: list[Path], path: Path) -> Path:
     """Table II over several comparison folders: ours (paper) per problem and family.
 
-    For each family the best architecture (lowest mean full-test-set error) counts, as
-    the paper's "Act" column does for widths."""
+    For each family the architecture with the lowest mean validation error counts, as the
+    paper's "Act" column does for widths; its cell is its test error."""
     header = ["problem"] + [label for _, label in FAMILIES] + ["range", "budget"]
     metas = [json.loads((Path(f) / "compare.json").read_text()) for f in folders]
     seeds = sorted({tuple(m.get("seeds", [m["config"]["seed"]])) for m in metas})
@@ -280,7 +357,8 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         "# Table II, reproduced",
         "",
         "Each cell: ours (paper). Classification: test error rate; regression: RMSE. "
-        "Ours is the full-test-set error of the family's best architecture"
+        "Ours is the full-test-set error (evaluated once per run) of the family's architecture with the lowest "
+        "validation error"
         + (", mean ± standard deviation over seeds " + "; ".join(", ".join(map(str, s)) for s in seeds) if any(len(s) > 1 for s in seeds) else "")
         + ". Budget: steps x batch, training examples, time cap per run, precision.",
         "",
@@ -290,17 +368,18 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         "|" + "---|" * len(header),
     ]
     notes = []
+    on_test = False
     for folder in folders:
         meta, table, records = table_rows(folder)
         problem = config_problem(meta["config"])
         cells = [problem.name]
         for fam, _ in FAMILIES:
             rows = [r for r in table if arch_family(r["arch"]) == fam]
-            scored = [r for r in rows if r["test_error"] is not None]
             paper = fmt_error(problem.paper_errors[fam], problem.task) if fam in problem.paper_errors else "-"
-            if scored:
-                best = min(scored, key=lambda r: r["test_error"])
-                ours = fmt_mean_std(best["test_error"], best["std"]["test_error"], problem.task)
+            best, basis = choose_best(rows)
+            if best is not None:
+                ours = fmt_mean_std(best["test_error"], best["std"]["test_error"], problem.task) + ("" if basis == "validation" else " †")
+                on_test |= basis == "test"
             else:
                 ours = "failed" if any(r["errors"] for r in rows) else "-"
             cells.append(f"{ours} ({paper})")
@@ -315,6 +394,8 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         )
         lines.append("| " + " | ".join(cells) + " |")
         notes += [f"- {problem.name}, `{rec['run']}`: {rec['error']}" for rec in records if rec["state"] == "failed"]
+    if on_test:
+        lines += ["", "† chosen on the test error: these runs were made before the validation split (version 0.1)."]
     if notes:
         lines += ["", "Failed runs:", ""] + notes
     path.write_text("\n".join(lines) + "\n")

@@ -1,21 +1,25 @@
 """Training and evaluation as in the paper (Sections III-F and V-A), and beyond it.
 
 Mini-batch Adam on a problem's examples; every `eval_every` steps the error on a random
-subset of a held-out test pool, smoothed by a moving average whose window is much
-shorter than the run; at the end the error on the whole test set and on an equal-size
-subset of the training set (the overfitting gap). Beyond the paper, all off by default
+subset of a held-out validation set, smoothed by a moving average whose window is much
+shorter than the run (the paper measured this curve on its test pool; we keep the test
+set for one evaluation, so that nothing chosen from the curve has seen it); at the end
+the error on the whole validation set, on the whole test set (its only use), and on an
+equal-size subset of the training set (the overfitting gap). Beyond the paper, all off by default
 so that the reproduction is the paper's recipe: bf16 autocast where the hardware has it
 (`precision`, default `auto`), fresh examples every step (`online`), random symmetries
 of the problem (`augment`), a warm-up + cosine learning-rate schedule and AdamW.
 
-Everything random is a pure function of (seed, step): the data order of step t (or its
-fresh examples), its augmentation, the eval subset of step t, the model initialization.
+Everything random is a pure function of (seed, step), each draw from its own stream
+(sidechannel.streams): the training, validation and test sets, the data order of step t
+(or its fresh examples), its augmentation, the eval subset of step t, the model
+initialization.
 A run can therefore stop at any checkpoint and resume to exactly the weights of an
 uninterrupted run (on the CPU).
 
 A run folder holds:
     config.json     the TrainConfig
-    metrics.jsonl   one line per evaluation
+    metrics.jsonl   one line per evaluation (validation error, smoothed; wall and CPU time)
     checkpoint.pt   model, optimizer, step and config (tensors and plain data only)
     summary.json    final errors and measured costs, written when the run ends
     predictions.npz the full test set's targets and predictions
@@ -39,27 +43,17 @@ import torch
 import torch.distributed as dist
 
 from sidechannel import __version__, checkpoints
-from sidechannel.data import (
-    STREAM_AUGMENT,
-    STREAM_EVAL,
-    STREAM_TEST_SET,
-    STREAM_TRAIN_SET,
-    EpochBatches,
-    Examples,
-    OnlineBatches,
-    check_memory,
-    config_problem,
-    open_dataset,
-    seeded,
-)
+from sidechannel.data import EpochBatches, Examples, OnlineBatches, check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
 from sidechannel.precision import MEMORY_FORMATS, PRECISIONS, autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
 from sidechannel.problems import Batch, Problem
+from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded
 from sidechannel.tasks import get_task
 
 SCHEDULES = ("constant", "cosine")
+CLOCKS = ("wall", "cpu")
 
 
 @dataclass
@@ -78,8 +72,10 @@ class TrainConfig:
     """Test dataset file; default: the last `test_size` rows of `data`, or generated."""
     train_size: int = 100_000
     """Examples in the training set when generating (unused with `online`)."""
+    val_size: int = 2_000
+    """Examples in the validation set (its own stream, or the `data` rows before the test rows): the curve, time-to-error and every choice read it."""
     test_size: int = 5_000
-    """Examples in the held-out test pool."""
+    """Examples in the held-out test set, evaluated once, on the final weights."""
     problem_params: dict[str, Any] = field(default_factory=dict)
     """Generator parameters of the problem, when generating (key=value, repeatable)."""
     batch_size: int = 100
@@ -92,12 +88,14 @@ class TrainConfig:
     """Budget in passes over the training set; overrides `steps` when given."""
     time_limit: float | None = None
     """Budget in seconds of training; the run stops at whichever budget comes first."""
+    clock: str = "wall"
+    """What `time_limit` counts: `wall` seconds, or `cpu` seconds of this process (all its threads; independent of other load)."""
     eval_every: int = 50
     """Steps between evaluations on a test subset."""
     eval_subset: int = 500
-    """Test examples drawn at random for each evaluation (Section V-A)."""
+    """Validation examples drawn at random for each evaluation (Section V-A's test subset)."""
     smooth: int = 10
-    """Evaluations in the moving average of the test error."""
+    """Evaluations in the moving average of the validation error."""
     checkpoint_every: int = 500
     """Steps between checkpoints (one is always written at the end)."""
     seed: int = 0
@@ -130,7 +128,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Check every value on its own (before any work): one UserError naming the first bad one."""
-        positive_ints = ("train_size", "test_size", "batch_size", "steps", "eval_every", "eval_subset", "smooth", "checkpoint_every")
+        positive_ints = ("train_size", "val_size", "test_size", "batch_size", "steps", "eval_every", "eval_subset", "smooth", "checkpoint_every")
         for name in positive_ints:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -146,7 +144,7 @@ class TrainConfig:
             raise UserError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
         if any(not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) for v in self.error_levels):
             raise UserError(f"error_levels must be finite numbers >= 0, got {list(self.error_levels)}")
-        for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES)):
+        for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES), ("clock", CLOCKS)):
             if getattr(self, name) not in allowed:
                 raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.online and (self.data is not None or self.test_data is not None):
@@ -312,15 +310,18 @@ def lr_at(cfg: TrainConfig, step: int, total: int) -> float:
 @dataclass
 class RunState:
     """What a checkpoint carries besides the weights: the step, the evaluation history
-    and the clocks (wall time of the run, time spent in training steps)."""
+    and the clocks (wall time of the run, time spent in training steps, CPU time of the
+    process in the run)."""
 
     step: int = 0
     history: list[dict] = field(default_factory=list)
     elapsed: float = 0.0
     train_seconds: float = 0.0
+    cpu_elapsed: float = 0.0
 
     def save(self, path: Path, cfg: TrainConfig, model, opt, scaler) -> None:
-        extra = {"history": self.history, "clock": {"elapsed": self.elapsed, "train_seconds": self.train_seconds}}
+        clock = {"elapsed": self.elapsed, "train_seconds": self.train_seconds, "cpu_elapsed": self.cpu_elapsed}
+        extra = {"history": self.history, "clock": clock}
         if scaler.is_enabled():
             extra["scaler"] = scaler.state_dict()
         save_checkpoint(path, cfg, self.step, model, opt, extra)
@@ -332,7 +333,8 @@ class RunState:
         extra = ckpt["extra"]
         if "scaler" in extra:
             scaler.load_state_dict(extra["scaler"])
-        return cls(ckpt["step"], extra["history"], extra["clock"]["elapsed"], extra["clock"]["train_seconds"])
+        clock = extra["clock"]
+        return cls(ckpt["step"], extra["history"], clock["elapsed"], clock["train_seconds"], clock.get("cpu_elapsed", 0.0))
 
 
 class Run:
@@ -368,7 +370,7 @@ class Run:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
 
-        self.train_source, self.test_set = self._data()
+        self.train_source, self.val_set, self.test_set = self._data()
         self.norm = Normalizer(problem, self.device, self.layout)
         self.criterion = self.task.loss()
         self.total = cfg.total_steps(self.train_source.epoch_size)
@@ -388,24 +390,34 @@ class Run:
             raise UserError(f"cannot resume {self.out}: its checkpoint is of another config (differs in {', '.join(diff)})")
         return ckpt
 
-    def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples]:
-        """The training batches and the test pool named by the config."""
+    def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples, Examples]:
+        """The training batches, the validation set and the test set named by the config.
+
+        Generated: each set from its own stream, so none depends on another's size. A data
+        file: its rows in order are training, then `val_size` validation rows, then
+        `test_size` test rows (or the test file, and the validation rows last)."""
         cfg, problem = self.cfg, self.problem
         if cfg.data is None:
-            check_memory(problem, (0 if cfg.online else cfg.train_size) + cfg.test_size, "train_size + test_size")
-            # Separate streams so the test pool does not depend on the train size.
+            check_memory(problem, (0 if cfg.online else cfg.train_size) + cfg.val_size + cfg.test_size, "train_size + val_size + test_size")
+            val = Examples(problem.generate(cfg.val_size, seeded(cfg.seed, STREAM_VAL_SET)))
             test = Examples(problem.generate(cfg.test_size, seeded(cfg.seed, STREAM_TEST_SET)))
             if cfg.online:
-                return OnlineBatches(problem, cfg.seed, cfg.batch_size), test
-            return EpochBatches(Examples(problem.generate(cfg.train_size, seeded(cfg.seed, STREAM_TRAIN_SET))), cfg.seed, cfg.batch_size), test
+                return OnlineBatches(problem, cfg.seed, cfg.batch_size), val, test
+            train = Examples(problem.generate(cfg.train_size, seeded(cfg.seed, STREAM_TRAIN_SET)))
+            return EpochBatches(train, cfg.seed, cfg.batch_size), val, test
         train_file = open_dataset(cfg.data, problem.id, validate=True)  # every value checked before training
-        if cfg.test_data is not None:
-            return EpochBatches(Examples(train_file), cfg.seed, cfg.batch_size), Examples(open_dataset(cfg.test_data, problem.id, validate=True))
         n = len(train_file)
-        if n <= cfg.test_size:
-            raise UserError(f"{cfg.data} holds {n} examples, not more than test_size={cfg.test_size}")
-        cut = n - cfg.test_size
-        return EpochBatches(Examples(train_file, np.arange(cut)), cfg.seed, cfg.batch_size), Examples(train_file, np.arange(cut, n))
+        held = cfg.val_size + (0 if cfg.test_data is not None else cfg.test_size)
+        if n <= held:
+            what = f"val_size={cfg.val_size}" + ("" if cfg.test_data is not None else f" + test_size={cfg.test_size}")
+            raise UserError(f"{cfg.data} holds {n} examples, not more than the {what} held out; give a smaller --val-size or --test-size")
+        cut = n - held
+        val = Examples(train_file, np.arange(cut, cut + cfg.val_size))
+        if cfg.test_data is not None:
+            test = Examples(open_dataset(cfg.test_data, problem.id, validate=True))
+        else:
+            test = Examples(train_file, np.arange(cut + cfg.val_size, n))
+        return EpochBatches(Examples(train_file, np.arange(cut)), cfg.seed, cfg.batch_size), val, test
 
     def train_step(self, step: int) -> torch.Tensor:
         """One optimizer step on step `step`'s mini-batch (this rank's share); the loss, detached."""
@@ -436,17 +448,18 @@ class Run:
         return predict(self.model, examples, idx, self.norm, self.precision)
 
     def evaluate(self, state: RunState, loss: float) -> dict:
-        """The error on this step's random test subset, and the metrics row of the log."""
+        """The error on this step's random validation subset, and the metrics row of the log."""
         cfg = self.cfg
-        sub = seeded(cfg.seed, STREAM_EVAL, state.step).choice(len(self.test_set), min(cfg.eval_subset, len(self.test_set)), replace=False)
-        err = self.task.error(self.predict(self.test_set, sub), self.test_set.get(sub).target)
-        recent = [h["test_error"] for h in state.history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
+        sub = seeded(cfg.seed, STREAM_EVAL, state.step).choice(len(self.val_set), min(cfg.eval_subset, len(self.val_set)), replace=False)
+        err = self.task.error(self.predict(self.val_set, sub), self.val_set.get(sub).target)
+        recent = [h["val_error"] for h in state.history[-(cfg.smooth - 1) :]] + [err] if cfg.smooth > 1 else [err]
         return {
             "step": state.step,
             "examples": state.step * cfg.batch_size,
             "time": state.elapsed,
+            "cpu_time": state.cpu_elapsed,
             "loss": loss,
-            "test_error": err,
+            "val_error": err,
             "smoothed_error": float(np.mean(recent)),
         }
 
@@ -503,9 +516,10 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
     log = _Log(run, enabled=writer, progress=progress)
     losses, stop, status = _LossMeter(run.device), _StopFlag(), "done"
     t_start = time.perf_counter() - state.elapsed
+    c_start = time.process_time() - state.cpu_elapsed
     try:
         while state.step < run.total:
-            if stop.requested or _out_of_time(cfg, t_start, run.world):
+            if stop.requested or _out_of_time(cfg, t_start, c_start, run.world):
                 status = "interrupted" if stop.requested else "time limit"
                 break
             t_step = time.perf_counter()
@@ -513,6 +527,7 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
             state.step += 1
             state.train_seconds += time.perf_counter() - t_step
             state.elapsed = time.perf_counter() - t_start
+            state.cpu_elapsed = time.process_time() - c_start
             if writer and (state.step % cfg.eval_every == 0 or state.step == run.total):
                 log.evaluation(state, losses.mean())
             log.progress(state.step)
@@ -523,6 +538,7 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
         log.close()
         run.train_source.close()
     state.elapsed = time.perf_counter() - t_start
+    state.cpu_elapsed = time.process_time() - c_start
     if writer:
         log.checkpoint(state)
     if status == "interrupted":
@@ -556,7 +572,7 @@ class _Log:
         with open(self.run.out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
         if self.board is not None:
-            for key in ("loss", "test_error", "smoothed_error"):
+            for key in ("loss", "val_error", "smoothed_error"):
                 self.board.add_scalar(key, row[key], state.step)
         self.bar.update(state.step, row)
 
@@ -578,19 +594,23 @@ class _Log:
             self.board = None
 
 
-def _out_of_time(cfg: TrainConfig, t_start: float, world: int) -> bool:
-    """Whether the time budget is spent; under DDP rank 0 decides for every rank."""
+def _out_of_time(cfg: TrainConfig, t_start: float, c_start: float, world: int) -> bool:
+    """Whether the time budget (on the config's clock) is spent; under DDP rank 0 decides for every rank."""
     if cfg.time_limit is None:
         return False
-    flag = torch.tensor([float(time.perf_counter() - t_start >= cfg.time_limit)])
+    used = time.perf_counter() - t_start if cfg.clock == "wall" else time.process_time() - c_start
+    flag = torch.tensor([float(used >= cfg.time_limit)])
     if world > 1:
         dist.broadcast(flag, src=0)
     return bool(flag.item())
 
 
 def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> dict:
-    """Final errors on the whole test set and a training subset, predictions.npz and summary.json."""
+    """Final errors on the whole validation set, the whole test set (its one evaluation) and
+    a training subset; predictions.npz (the test set's) and summary.json."""
     cfg, problem, task, out = run.cfg, run.problem, run.task, run.out
+    all_val = np.arange(len(run.val_set))
+    val_err = task.error(run.predict(run.val_set, all_val), run.val_set.get(all_val).target)
     all_test = np.arange(len(run.test_set))
     pred, truth = run.predict(run.test_set, all_test), run.test_set.get(all_test).target
     train_part = Examples(run.train_source.sample(len(run.test_set), state.step))
@@ -608,11 +628,15 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> di
         "status": status,
         "steps": state.step,
         "examples_seen": state.step * cfg.batch_size,
-        "smoothed_test_error": state.history[-1]["smoothed_error"] if state.history else None,
+        "smoothed_val_error": state.history[-1]["smoothed_error"] if state.history else None,
+        "val_error": val_err,
         "test_error": task.error(pred, truth),
+        "val_size": len(run.val_set),
+        "test_size": len(run.test_set),
         "train_error": train_err,
         "params": run.params,
         "seconds": state.elapsed,
+        "cpu_seconds": state.cpu_elapsed,
         "train_seconds": state.train_seconds,
         "seconds_per_step": state.train_seconds / max(state.step, 1),
         "examples_per_second": state.step * cfg.batch_size / max(state.train_seconds, 1e-9),

@@ -83,7 +83,8 @@ def evaluate(
     """The run's error on a dataset file, with a 95% interval (error rate with Wilson's
     interval, or RMSE in problem units)."""
     from sidechannel.data import open_dataset
-    from sidechannel.predict import Predictor, error_interval
+    from sidechannel.predict import Predictor
+    from sidechannel.stats import error_interval
 
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
@@ -102,7 +103,7 @@ def evaluate(
     def row(name: str, mask: np.ndarray) -> None:
         if not mask.any():
             return
-        err, lo, hi = error_interval(problem.task, pred[mask], target[mask])
+        err, lo, hi = error_interval(classification, pred[mask], target[mask])
         fmt = (lambda v: f"{100 * v:.2f}%") if classification else (lambda v: f"{v:.4g}")
         table.add_row(name, f"{int(mask.sum()):,}", metric, fmt(err), f"{fmt(lo)} .. {fmt(hi)}")
 

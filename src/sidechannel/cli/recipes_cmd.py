@@ -1,4 +1,4 @@
-"""`sidechannel recipes`: the paper's training recipe against the fast one, same wall time."""
+"""`sidechannel recipes`: the paper's training recipe against the fast one, same time budget."""
 
 from __future__ import annotations
 
@@ -15,14 +15,20 @@ from sidechannel.errors import UserError
 def recipes(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block.")],
     arch: Annotated[list[str], typer.Option(help="Architecture (repeatable), e.g. --arch kernel --arch activation-deconv.")],
-    seconds: Annotated[float, typer.Option(help="Wall-clock budget of every run, in seconds.")] = 300.0,
+    seconds: Annotated[float, typer.Option(help="Budget of every run, in seconds on --clock.")] = 300.0,
+    clock: Annotated[str, typer.Option(help="What the budget counts: cpu (CPU seconds of the run's process; load-independent) or wall.")] = "cpu",
+    seeds: Annotated[str, typer.Option(help="Seeds, e.g. 0,1,2: every recipe and architecture once per seed.")] = "0",
+    jobs: Annotated[int, typer.Option(help="Runs at once.")] = 1,
+    train_size: Annotated[int, typer.Option(help="The paper recipe's fixed training set (the paper preset's 1,000,000).")] = 1_000_000,
+    val_size: Annotated[int, typer.Option(help="Validation examples (the curve, time to the paper's cell).")] = 5_000,
     batch_size: Annotated[int, typer.Option(help="Mini-batch size of every run.")] = 100,
     spec: Annotated[Optional[str], typer.Option(help="Network instead of the problem's Table I one.")] = None,
-    test_size: Annotated[int, typer.Option(help="Held-out test examples.")] = 5_000,
+    test_size: Annotated[int, typer.Option(help="Held-out test examples, evaluated once per run.")] = 5_000,
     threads: Annotated[int, typer.Option(help="Torch CPU threads per run.")] = 1,
     out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/recipes__{problem}. Running again resumes it.")] = None,
 ) -> None:
-    """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same wall time; write recipes.md."""
+    """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
+    from sidechannel.compare import parse_seeds
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem
     from sidechannel.recipes import recipe_comparison
@@ -30,10 +36,12 @@ def recipes(
     p = get_problem(problem)
     for a in arch:
         parse_arch(a)
-    for name, value in (("batch_size", batch_size), ("test_size", test_size), ("threads", threads)):
+    for name, value in (("batch_size", batch_size), ("test_size", test_size), ("val_size", val_size), ("train_size", train_size),
+                        ("threads", threads), ("jobs", jobs)):
         if value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    path = recipe_comparison(p.id, out or Path("runs") / f"recipes__{p.id}", archs=arch, seconds=seconds, batch_size=batch_size,
-                             spec=spec, test_size=test_size, threads=threads)
+    path = recipe_comparison(p.id, out or Path("runs") / f"recipes__{p.id}", archs=arch, seconds=seconds, seeds=parse_seeds(seeds),
+                             clock=clock, batch_size=batch_size, spec=spec, train_size=train_size, val_size=val_size,
+                             test_size=test_size, threads=threads, jobs=jobs, progress=True)
     typer.echo(path.read_text())
     typer.echo(f"report: {path}")
