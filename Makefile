@@ -12,7 +12,7 @@ $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e '.[dev,onnx,ray]'  # the export tests need onnx; a comparison test runs on a local Ray instance
+	$(BIN)/pip install -q -e '.[dev,onnx,ray,tune]'  # the export tests need onnx; comparison and tuning tests run on a local Ray instance
 	touch $@
 
 # The main job: every architecture on 2D Block under the quick budget, then the report
@@ -20,8 +20,9 @@ $(BIN)/sidechannel: pyproject.toml
 demo: $(BIN)/sidechannel
 	$(BIN)/sidechannel compare 2d-block --preset quick
 
+# Two test processes (the CI machine has two cores); the Ray tests go to one of them.
 test: $(BIN)/sidechannel
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 --dist loadgroup
 
 # Speed and memory measurements (minutes; not part of the tests).
 bench: $(BIN)/sidechannel

@@ -178,6 +178,7 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
     assert key(again[0]) == key(serial[1])
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_executor_gives_the_local_executors_table(tmp_path):
     ray = pytest.importorskip("ray")
     archs = ["baseline", "mixin"]

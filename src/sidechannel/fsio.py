@@ -278,6 +278,42 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
                         p.rmdir()
 
 
+@contextlib.contextmanager
+def waiting_lock(path: str | Path, timeout: float = 120.0) -> Iterator[Path]:
+    """Hold an exclusive lock on the file `path` (created if missing) for a short critical
+    section shared by several processes, waiting up to `timeout` seconds for it."""
+    import time
+
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise os_error(path, err, "create") from None
+    try:
+        deadline = time.monotonic() + timeout
+        while not _try_lock(fd):
+            if time.monotonic() > deadline:
+                raise UserError(f"{path} stayed locked by another sidechannel process for {timeout:g} s")
+            time.sleep(0.05)
+        yield path
+    finally:
+        os.close(fd)
+
+
+def lock_is_held(folder: str | Path) -> bool:
+    """Whether a live process holds `folder_lock` on `folder` (False when there is no lock
+    file, or its holder is gone: the kernel dropped the lock when it died)."""
+    lock_path = Path(folder) / LOCK_NAME
+    try:
+        fd = os.open(lock_path, os.O_RDWR)
+    except OSError:
+        return False
+    try:
+        return not _try_lock(fd)
+    finally:
+        os.close(fd)
+
+
 def locks_folder(arg: str, what: str = "folder") -> Callable:
     """Decorator: hold `folder_lock` on the folder passed as argument `arg` for the call."""
     import functools

@@ -36,7 +36,7 @@ import resource
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -370,7 +370,8 @@ class Run:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
 
-        self.train_source, self.val_set, self.test_set = self._data()
+        self.train_source, self.val_set = self._data()
+        self._test_set: Examples | None = None
         self.norm = Normalizer(problem, self.device, self.layout)
         self.criterion = self.task.loss()
         self.total = cfg.total_steps(self.train_source.epoch_size)
@@ -390,8 +391,9 @@ class Run:
             raise UserError(f"cannot resume {self.out}: its checkpoint is of another config (differs in {', '.join(diff)})")
         return ckpt
 
-    def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples, Examples]:
-        """The training batches, the validation set and the test set named by the config.
+    def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples]:
+        """The training batches and the validation set named by the config (the test set
+        is `test_set`, made when first asked for: training never touches it).
 
         Generated: each set from its own stream, so none depends on another's size. A data
         file: its rows in order are training, then `val_size` validation rows, then
@@ -400,24 +402,35 @@ class Run:
         if cfg.data is None:
             check_memory(problem, (0 if cfg.online else cfg.train_size) + cfg.val_size + cfg.test_size, "train_size + val_size + test_size")
             val = Examples(problem.generate(cfg.val_size, seeded(cfg.seed, STREAM_VAL_SET)))
-            test = Examples(problem.generate(cfg.test_size, seeded(cfg.seed, STREAM_TEST_SET)))
             if cfg.online:
-                return OnlineBatches(problem, cfg.seed, cfg.batch_size), val, test
+                return OnlineBatches(problem, cfg.seed, cfg.batch_size), val
             train = Examples(problem.generate(cfg.train_size, seeded(cfg.seed, STREAM_TRAIN_SET)))
-            return EpochBatches(train, cfg.seed, cfg.batch_size), val, test
-        train_file = open_dataset(cfg.data, problem.id, validate=True)  # every value checked before training
-        n = len(train_file)
+            return EpochBatches(train, cfg.seed, cfg.batch_size), val
+        self._train_file = open_dataset(cfg.data, problem.id, validate=True)  # every value checked before training
+        n = len(self._train_file)
         held = cfg.val_size + (0 if cfg.test_data is not None else cfg.test_size)
         if n <= held:
             what = f"val_size={cfg.val_size}" + ("" if cfg.test_data is not None else f" + test_size={cfg.test_size}")
             raise UserError(f"{cfg.data} holds {n} examples, not more than the {what} held out; give a smaller --val-size or --test-size")
-        cut = n - held
-        val = Examples(train_file, np.arange(cut, cut + cfg.val_size))
         if cfg.test_data is not None:
-            test = Examples(open_dataset(cfg.test_data, problem.id, validate=True))
-        else:
-            test = Examples(train_file, np.arange(cut + cfg.val_size, n))
-        return EpochBatches(Examples(train_file, np.arange(cut)), cfg.seed, cfg.batch_size), val, test
+            open_dataset(cfg.test_data, problem.id, validate=True).close()  # checked now, read at the end
+        cut = n - held
+        val = Examples(self._train_file, np.arange(cut, cut + cfg.val_size))
+        return EpochBatches(Examples(self._train_file, np.arange(cut)), cfg.seed, cfg.batch_size), val
+
+    @property
+    def test_set(self) -> Examples:
+        """The held-out test set: its own stream, the test file, or the data file's last rows."""
+        if self._test_set is None:
+            cfg = self.cfg
+            if cfg.data is None:
+                self._test_set = Examples(self.problem.generate(cfg.test_size, seeded(cfg.seed, STREAM_TEST_SET)))
+            elif cfg.test_data is not None:
+                self._test_set = Examples(open_dataset(cfg.test_data, self.problem.id))
+            else:
+                n = len(self._train_file)
+                self._test_set = Examples(self._train_file, np.arange(n - cfg.test_size, n))
+        return self._test_set
 
     def train_step(self, step: int) -> torch.Tensor:
         """One optimizer step on step `step`'s mini-batch (this rank's share); the loss, detached."""
@@ -481,8 +494,13 @@ class _LossMeter:
         return value
 
 
-def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True) -> dict:
+def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True,
+          on_evaluation: Callable[[dict], None] | None = None, test: bool = True) -> dict:
     """Run `cfg`, writing the run folder `out`; returns the summary.
+
+    on_evaluation(row) sees every metrics row as it is logged (a tuner's pruner; an
+    exception it raises ends the run, its checkpoint kept). test=False leaves the test set
+    untouched (summary test_error None): `evaluate_test` evaluates it once, later.
 
     Under torchrun (WORLD_SIZE > 1) the process group is initialized here and each rank
     trains on its share of every global mini-batch; rank 0 writes the files and holds
@@ -495,7 +513,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
     finished = False
     try:
         with folder_lock(out) if _dist_info()[0] == 0 else contextlib.nullcontext():
-            summary = _train(cfg, out, resume=resume, progress=progress)
+            summary = _train(cfg, out, resume=resume, progress=progress, on_evaluation=on_evaluation, test=test)
         finished = True
         return summary
     finally:
@@ -510,10 +528,10 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: 
             dist.destroy_process_group()
 
 
-def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict:
+def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool, on_evaluation=None, test: bool = True) -> dict:
     run = Run(cfg, out, resume=resume)
     cfg, state, writer = run.cfg, run.state, run.rank == 0
-    log = _Log(run, enabled=writer, progress=progress)
+    log = _Log(run, enabled=writer, progress=progress, on_evaluation=on_evaluation)
     losses, stop, status = _LossMeter(run.device), _StopFlag(), "done"
     t_start = time.perf_counter() - state.elapsed
     c_start = time.process_time() - state.cpu_elapsed
@@ -543,15 +561,15 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool) -> dict
         log.checkpoint(state)
     if status == "interrupted":
         raise UserError(f"interrupted at step {state.step}; checkpoint saved, continue with: sidechannel train ... --out {out} --resume")
-    return _finish(run, state, status, log.peak_memory()) if writer else {}
+    return _finish(run, state, status, log.peak_memory(), test=test) if writer else {}
 
 
 class _Log:
     """Where a run writes as it goes (rank 0): the folder, metrics.jsonl, TensorBoard,
     the progress bar and checkpoints. Creating it creates the run folder."""
 
-    def __init__(self, run: Run, *, enabled: bool, progress: bool):
-        self.run, self.enabled = run, enabled
+    def __init__(self, run: Run, *, enabled: bool, progress: bool, on_evaluation=None):
+        self.run, self.enabled, self.on_evaluation = run, enabled, on_evaluation
         if enabled:
             run.out.mkdir(parents=True, exist_ok=True)
             (run.out / "config.json").write_text(json.dumps(asdict(run.cfg), indent=2) + "\n")
@@ -575,6 +593,12 @@ class _Log:
             for key in ("loss", "val_error", "smoothed_error"):
                 self.board.add_scalar(key, row[key], state.step)
         self.bar.update(state.step, row)
+        if self.on_evaluation is not None:
+            try:
+                self.on_evaluation(row)
+            except BaseException:
+                self.checkpoint(state)  # the run stops here, resumable
+                raise
 
     def progress(self, step: int) -> None:
         self.bar.update(step)
@@ -605,17 +629,16 @@ def _out_of_time(cfg: TrainConfig, t_start: float, c_start: float, world: int) -
     return bool(flag.item())
 
 
-def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> dict:
-    """Final errors on the whole validation set, the whole test set (its one evaluation) and
-    a training subset; predictions.npz (the test set's) and summary.json."""
+def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test: bool = True) -> dict:
+    """Final errors on the whole validation set, the whole test set (its one evaluation;
+    skipped with test=False) and a training subset; predictions.npz (the test set's) and
+    summary.json."""
     cfg, problem, task, out = run.cfg, run.problem, run.task, run.out
     all_val = np.arange(len(run.val_set))
     val_err = task.error(run.predict(run.val_set, all_val), run.val_set.get(all_val).target)
-    all_test = np.arange(len(run.test_set))
-    pred, truth = run.predict(run.test_set, all_test), run.test_set.get(all_test).target
-    train_part = Examples(run.train_source.sample(len(run.test_set), state.step))
+    train_part = Examples(run.train_source.sample(cfg.test_size, state.step))
     train_err = task.error(run.predict(train_part, np.arange(len(train_part))), train_part.get(np.arange(len(train_part))).target)
-    np.savez_compressed(out / "predictions.npz", prediction=pred, target=truth)
+    test_err = _evaluate_test_set(run) if test else None
     reach = {}
     for level in run.levels:
         hit = next((h for h in state.history if h["smoothed_error"] <= level), None)
@@ -630,9 +653,9 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> di
         "examples_seen": state.step * cfg.batch_size,
         "smoothed_val_error": state.history[-1]["smoothed_error"] if state.history else None,
         "val_error": val_err,
-        "test_error": task.error(pred, truth),
+        "test_error": test_err,
         "val_size": len(run.val_set),
-        "test_size": len(run.test_set),
+        "test_size": len(run.test_set) if test else None,
         "train_error": train_err,
         "params": run.params,
         "seconds": state.elapsed,
@@ -652,6 +675,35 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float) -> di
         "version": __version__,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _evaluate_test_set(run: Run) -> float:
+    """The run's one evaluation of the test set: predictions.npz and the error."""
+    all_test = np.arange(len(run.test_set))
+    pred, truth = run.predict(run.test_set, all_test), run.test_set.get(all_test).target
+    np.savez_compressed(run.out / "predictions.npz", prediction=pred, target=truth)
+    return run.task.error(pred, truth)
+
+
+def evaluate_test(out: str | Path) -> dict:
+    """Evaluate the final weights of a run trained with test=False on its test set, once:
+    writes predictions.npz and the summary's test_error; returns the summary."""
+    out = Path(out)
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        raise UserError(f"{out} has no summary.json; is the run finished?")
+    summary = json.loads(summary_path.read_text())
+    if summary.get("test_error") is not None:
+        raise UserError(f"{out}: the test set was already evaluated (test_error {summary['test_error']:g}); it is evaluated once")
+    with folder_lock(out):
+        cfg = config_from_dict(load_checkpoint(out / "checkpoint.pt")["config"])
+        run = Run(cfg, out, resume=True)
+        try:
+            summary.update(test_error=_evaluate_test_set(run), test_size=len(run.test_set))
+        finally:
+            run.train_source.close()
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 

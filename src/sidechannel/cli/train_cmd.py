@@ -24,6 +24,8 @@ def _problem_params(problem, items: list[str] | None) -> dict:
 
 
 def train_command(
+    ctx: typer.Context,
+    config: Annotated[Optional[Path], typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values.")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder; default runs/{problem}__{arch}__{seed}__{time}.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -32,15 +34,21 @@ def train_command(
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.runs import run_name
     from sidechannel.data import resolve_problem
-    from sidechannel.train import train
+    from sidechannel.train import config_from_dict, train
 
+    saved = _read_config(config) if config is not None else {}
+    given = {name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"}
+    for key, value in saved.items():
+        if key not in given:
+            fields[key] = value
     # Without --problem: the --data file's problem, else the config's default one.
     problem = resolve_problem(fields["problem"] or (None if fields["data"] else TrainConfig.problem), None,
                               fields["data"], fields["test_data"])
     fields["problem"] = problem.id
-    fields["problem_params"] = _problem_params(problem, fields["problem_params"])
+    if "problem_params" in given or "problem_params" not in saved:
+        fields["problem_params"] = _problem_params(problem, fields["problem_params"])
     fields["error_levels"] = tuple(fields["error_levels"] or ())
-    cfg = TrainConfig(**fields)
+    cfg = config_from_dict(fields)
     if out is None:
         if resume:
             raise UserError("--resume needs --out, the run folder to continue")
@@ -48,6 +56,24 @@ def train_command(
     summary = train(cfg, out, resume=resume, progress=progress)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"run folder: {out}")
+
+
+def _read_config(path: Path) -> dict:
+    from sidechannel.train import config_from_dict
+
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"--config {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"--config {path}: not a JSON config ({' '.join(str(err).split())})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"--config {path}: a config is a JSON object of TrainConfig fields")
+    try:
+        config_from_dict(data)
+    except (UserError, TypeError) as err:
+        raise UserError(f"--config {path}: {err}") from None
+    return data
 
 
 def _train_parameters() -> list:

@@ -1,0 +1,143 @@
+"""Does `tune` find a configuration at least as good as `compare`'s best, for the same
+training budget, and how much does its pruner save? (issue 19's targets)
+
+For each problem (2D Block; the README's own-data example, "fuller"):
+    compare   the paper's set of architectures at default options, one run each
+    tune      as many trials as compare has runs, each with compare's step budget and
+              batch size (the default space with batch_size fixed, so steps mean the same
+              examples), median pruner
+    tune      the same study with no pruner (same seed), for the steps the pruner saves
+Each arm's best is chosen on validation and its test error read once; the two bests are
+compared on the same test examples (exact McNemar). Prints a table and writes
+benchmarks/results/tune_vs_compare.json; the study and comparison folders go to
+results/tune/ (reports, figures; the weights are not committed).
+
+    python benchmarks/tune_vs_compare.py [--out results/tune] [--only 2d-block|fuller]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+
+from sidechannel.compare import compare, machine_description
+from sidechannel.data import import_arrays
+from sidechannel.problems import get_problem
+from sidechannel.runs import read_predictions
+from sidechannel.stats import error_interval, mcnemar_exact
+from sidechannel.tune import counted, default_space_dict, tune
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cpu_flags() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return platform.processor()
+    model = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), "?")
+    flags = next((line.split(":", 1)[1].split() for line in out.splitlines() if line.startswith("Flags")), [])
+    return f"{model}; " + ", ".join(f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags)
+
+
+def fuller_file(folder: Path) -> Path:
+    """The README's own-data example (16x16 grids, is the grid fuller than the threshold?)."""
+    path = folder / "fuller.h5"
+    if path.exists():
+        return path
+    rng = np.random.default_rng(0)
+    n = 20_000
+    density = rng.uniform(0.2, 0.8, (n, 1, 1))
+    grids = rng.random((n, 16, 16)) < density
+    side = np.stack([rng.uniform(0.2, 0.8, n), rng.uniform(0.0, 16.0, n)], axis=1)
+    labels = (grids.mean(axis=(1, 2)) > side[:, 0]).astype(np.int64)
+    folder.mkdir(parents=True, exist_ok=True)
+    import_arrays(path, grids, side, labels, name="fuller", task="classification")
+    return path
+
+
+def space_with_batch(problem, data, batch: int) -> dict:
+    """The default space with the batch size fixed, so that a trial's steps are compare's."""
+    raw = default_space_dict(problem, data)
+    raw["train"]["batch_size"] = [batch]
+    return raw
+
+
+def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
+    t0 = time.perf_counter()
+    overrides = {"time_limit": None, **({"steps": steps} if steps else {})}
+    summaries = compare(problem_id, out, data=data, overrides=overrides, progress=False, threads=1)
+    table = json.loads((out / "table.json").read_text())
+    best = table["choice"]["best"]
+    run = next(r["run"] for r in table["runs"] if r["arch"] == best)
+    return {"best": best, "run": str(out / run), "steps": sum(s["steps"] for s in summaries), "runs": len(summaries),
+            "seconds": time.perf_counter() - t0, "val_error": next(r["val_error"] for r in table["rows"] if r["arch"] == best)}
+
+
+def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str) -> dict:
+    t0 = time.perf_counter()
+    tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False)
+    study = optuna.load_study(study_name=json.loads((out / "tune.json").read_text())["study"], storage=f"sqlite:///{out / 'study.db'}")
+    ts = [t for t in study.trials if counted(t)]
+    best = min((t for t in ts if t.state.name == "COMPLETE"), key=lambda t: t.value)
+    run = out / "trials" / f"{best.number:04d}" / "run"
+    steps_run = sum(int(t.user_attrs.get("steps") or t.last_step or 0) for t in ts)
+    return {"best": json.loads((run / "config.json").read_text())["arch"], "run": str(run), "steps": steps_run,
+            "pruned": sum(t.state.name == "PRUNED" for t in ts), "seconds": time.perf_counter() - t0, "val_error": best.value}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=str(ROOT / "results" / "tune"))
+    ap.add_argument("--only", choices=["2d-block", "fuller"])
+    args = ap.parse_args()
+    out = Path(args.out)
+    cases = []
+    if args.only in (None, "fuller"):
+        cases.append(("fuller", None, str(fuller_file(out / "fuller")), 500))
+    if args.only in (None, "2d-block"):
+        cases.append(("2d-block", "2d-block", None, None))
+    rows = []
+    for name, problem_id, data, steps in cases:
+        folder = out / name
+        c = compare_arm(problem_id, data, folder / "compare", steps)
+        problem = get_problem(problem_id) if data is None else None
+        if problem is None:
+            from sidechannel.data import resolve_problem
+            problem = resolve_problem(None, None, data)
+        per_trial = steps or 1500
+        space = space_with_batch(problem, data, 100)
+        arms = {"compare": c}
+        for pruner in ("median", "none"):
+            arms[f"tune ({pruner})"] = tune_arm(problem_id, data, folder / f"tune_{pruner}", c["runs"], per_trial, space, pruner)
+        ref_pred, target = read_predictions(Path(c["run"]))
+        for arm, r in arms.items():
+            pred, t = read_predictions(Path(r["run"]))
+            err, lo, hi = error_interval(True, pred, t)
+            test = mcnemar_exact(pred, ref_pred, target) if arm != "compare" and (t == target).all() else None
+            rows.append({"problem": name, "arm": arm, **r, "test_error": err, "low": lo, "high": hi,
+                         "vs_compare": None if test is None else {"only_this_wrong": test.only_a_worse, "only_compare_wrong": test.only_b_worse, "p": test.p}})
+    print(f"machine: {machine_description()} ({cpu_flags()})")
+    print(f"{'problem':10} {'arm':14} {'best':34} {'val':>7} {'test [95%]':>22} {'steps':>8} {'pruned':>6} {'s':>6}  vs compare (McNemar)")
+    for r in rows:
+        vs = "" if r["vs_compare"] is None else f"{r['vs_compare']['only_this_wrong']}/{r['vs_compare']['only_compare_wrong']} p={r['vs_compare']['p']:.3g}"
+        print(f"{r['problem']:10} {r['arm']:14} {r['best'][:34]:34} {100 * r['val_error']:6.2f}% "
+              f"{100 * r['test_error']:6.2f}% [{100 * r['low']:.2f}, {100 * r['high']:.2f}] {r['steps']:8,} {r.get('pruned', '-')!s:>6} {r['seconds']:6.0f}  {vs}")
+    for name in dict.fromkeys(r["problem"] for r in rows):
+        med, none = (next(r for r in rows if r["problem"] == name and r["arm"] == f"tune ({p})") for p in ("median", "none"))
+        print(f"{name}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
+              f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%")
+    path = ROOT / "benchmarks" / "results" / "tune_vs_compare.json"
+    path.write_text(json.dumps({"machine": machine_description(), "cpu": cpu_flags(), "rows": rows}, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

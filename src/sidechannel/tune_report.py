@@ -1,0 +1,145 @@
+"""The report of a tuning study (sidechannel.tune): report.md with the best trial, its
+test error (evaluated once), the command that trains it, the leading trials and the
+failed ones, and four figures drawn by optuna.visualization.matplotlib and matplotlib:
+the optimization history, the parameter importances (PED-ANOVA, no scikit-learn), a
+parallel-coordinate plot, and validation error against milliseconds per step with the
+Pareto front."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sidechannel.data import resolve_problem  # noqa: E402
+from sidechannel.runs import read_predictions  # noqa: E402
+from sidechannel.stats import error_interval  # noqa: E402
+from sidechannel.tasks import get_task  # noqa: E402
+
+
+def _save(ax, path: Path) -> Path | None:
+    fig = ax.figure if hasattr(ax, "figure") else np.ravel(ax)[0].figure
+    fig.set_size_inches(8, 4.8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _figures(setup, study, out: Path) -> tuple[list[Path], list[str]]:
+    """The figures that the study has enough trials for, and a note for each one it has not."""
+    import optuna
+    import optuna.visualization.matplotlib as vis
+
+    figures, notes = [], []
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the matplotlib backend is marked experimental
+        plots = [
+            ("history", lambda: vis.plot_optimization_history(study, target_name="validation error")),
+            ("importances", lambda: vis.plot_param_importances(study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
+                                                               target_name="validation error")),
+            ("parallel", lambda: vis.plot_parallel_coordinate(study, target_name="validation error")),
+        ]
+        for name, draw in plots:
+            if len(complete) < 2:
+                notes.append(f"{name}: needs two complete trials")
+                continue
+            try:
+                figures.append(_save(draw(), out / f"tune_{name}.png"))
+            except (ValueError, RuntimeError) as err:  # e.g. importances of a single-valued space
+                notes.append(f"{name}: not drawn ({' '.join(str(err).split())[:120]})")
+    if complete:
+        figures.append(_pareto(complete, out / "tune_pareto.png"))
+    return figures, notes
+
+
+def _pareto(trials, path: Path) -> Path:
+    ms = np.array([t.user_attrs.get("ms_per_step", np.nan) for t in trials])
+    err = np.array([t.value for t in trials])
+    order = np.argsort(ms)
+    front, best = [], np.inf
+    for i in order:
+        if err[i] < best:
+            front.append(i)
+            best = err[i]
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    ax.scatter(ms, err, s=18, color="0.6", label="trials")
+    ax.plot(ms[front], err[front], "o-", color="C3", label="Pareto front")
+    for i in front:
+        ax.annotate(trials[i].params.get("arch", ""), (ms[i], err[i]), fontsize=7, xytext=(4, 4), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per training step")
+    ax.set_ylabel("validation error")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("validation error against cost per step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_tune_report(setup, study, best) -> Path:
+    from sidechannel.train import config_from_dict
+    from sidechannel.tune import _trial_dir, counted, train_command
+
+    out = Path(setup.out)
+    problem = resolve_problem(setup.problem, None, setup.data)
+    task = get_task(problem.task)
+    trials = study.get_trials(deepcopy=False)
+    states = [t.state.name for t in trials if counted(t)]
+    interrupted = sum(bool(t.user_attrs.get("interrupted")) for t in trials)
+    steps_run = sum(int(t.user_attrs.get("steps") or (t.last_step or 0)) for t in trials if counted(t))
+    b = setup.base
+    lines = [
+        f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})", "",
+        f"{len(states)} trials counted: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned "
+        f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed" + (f"; {interrupted} interrupted and run again" if interrupted else "")
+        + f". Each trial: at most {b['steps']:,} steps, {b['train_size']:,} training examples"
+        + (f" from {setup.data}" if setup.data else "") + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
+        f"{steps_run:,} steps run in all. TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
+        "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.", "",
+    ]
+    figures, notes = _figures(setup, study, out)
+    if best is not None:
+        run = _trial_dir(setup, best.number) / "run"
+        summary = json.loads((run / "summary.json").read_text())
+        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        pred, target = read_predictions(run)
+        err, lo, hi = error_interval(task.classification, pred, target)
+        lines += [
+            f"Best trial: **{best.number}**, `{cfg.arch}`, validation error {task.format(best.value)}, "
+            f"test error {task.format(err)} [{task.format(lo)}, {task.format(hi)}] (95%, "
+            + ("Wilson" if task.classification else "MSE interval through the square root") + f"; {len(target):,} examples).", "",
+            "Train it again (or give `best.json` to `sidechannel train --config best.json`):", "",
+            "```sh", train_command(cfg), "```", "",
+        ]
+    else:
+        lines += ["No trial completed: no best trial, and the test set was not read.", ""]
+    ranked = sorted((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value)[:10]
+    if ranked:
+        lines += ["Leading trials (validation error):", "", "| trial | architecture | lr | batch | schedule | online | augment | validation | ms/step | parameters |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for t in ranked:
+            c = t.user_attrs.get("config", {})
+            lines.append(f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
+                         f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
+                         f"{t.user_attrs.get('params', 0):,} |")
+        lines.append("")
+    failed = [t for t in trials if t.state.name == "FAIL" and not t.user_attrs.get("interrupted")]
+    if failed:
+        lines += ["Failed trials:", ""] + [f"- trial {t.number}: {t.user_attrs.get('error', 'no message')}" for t in failed] + [""]
+    lines += [f"![{f.stem}]({f.name})" for f in figures] + ([""] + [f"- {n}" for n in notes] if notes else [])
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    (out / "tune_trials.json").write_text(json.dumps(
+        [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs}
+         for t in trials], indent=2, default=str) + "\n")
+    return path

@@ -1,0 +1,220 @@
+"""`sidechannel tune`: a study that improves, survives kill -9 and a second process, runs on
+Ray, never reads the test set before the end, and refuses bad spaces in one line."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+import toy_problem  # noqa: E402,F401  (registers the toy problems)
+from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.train import Run  # noqa: E402
+from sidechannel.data import Examples  # noqa: E402
+from sidechannel.problems import Batch  # noqa: E402
+from sidechannel.tune import counted, train_command, tune  # noqa: E402
+from sidechannel.train import TrainConfig  # noqa: E402
+
+SMALL = {"train_size": 3000, "val_size": 300, "test_size": 300, "eval_every": 25, "eval_subset": 200, "smooth": 3}
+TESTS = Path(__file__).parent
+
+
+def _study(out: Path, name: str = "toy-lookup-v1"):
+    return optuna.load_study(study_name=name, storage=f"sqlite:///{out / 'study.db'}")
+
+
+def test_a_small_study_improves_on_its_first_trial(tmp_path):
+    report = tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False)
+    trials = _study(tmp_path / "s").trials
+    assert len(trials) == 6 and all(counted(t) for t in trials)
+    values = [t.value for t in trials if t.state.name == "COMPLETE"]
+    assert trials[0].state.name == "COMPLETE" and min(values) < trials[0].value
+    text = report.read_text()
+    best = min((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value)
+    assert f"Best trial: **{best.number}**" in text and "sidechannel train --problem toy-lookup-v1" in text
+    cfg = json.loads((tmp_path / "s" / "best.json").read_text())
+    assert cfg == json.loads((tmp_path / "s" / "trials" / f"{best.number:04d}" / "run" / "config.json").read_text())
+    for name in ("history", "parallel", "pareto"):
+        assert (tmp_path / "s" / f"tune_{name}.png").stat().st_size > 5_000
+    # Run again with the same total: nothing more to do, nothing retrained.
+    tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False)
+    assert len(_study(tmp_path / "s").trials) == 6
+
+
+def test_the_test_set_is_never_read_before_the_end(tmp_path, monkeypatch):
+    """During the trials the test set's targets are NaN: had any trial (or the pruner, or the
+    choice) read them, a value would be NaN. The best trial's test error, read at the end
+    with the real targets, is finite; no other trial has one."""
+    real = Run.test_set.fget
+    phase = {"trials": True}
+
+    def poisoned(self):
+        ex = real(self)
+        if not phase["trials"]:
+            return ex
+        b = ex.get(np.arange(len(ex)))
+        return Examples(Batch(b.main, b.side, np.full(len(b.target), np.nan, dtype=np.float32)))
+
+    import sidechannel.tune as tune_module
+
+    finish = tune_module.finish
+
+    def finish_after_trials(*args, **kwargs):
+        phase["trials"] = False
+        return finish(*args, **kwargs)
+
+    monkeypatch.setattr(Run, "test_set", property(poisoned))
+    monkeypatch.setattr(tune_module, "finish", finish_after_trials)
+    tune("toy-distance", tmp_path / "s", trials=4, steps=60, overrides=SMALL, progress=False, isolate=False)
+    trials = _study(tmp_path / "s", "toy-distance-v1").trials
+    assert all(np.isfinite(t.value) for t in trials if t.value is not None)
+    summaries = {t.number: json.loads((tmp_path / "s" / "trials" / f"{t.number:04d}" / "run" / "summary.json").read_text())
+                 for t in trials if t.state.name == "COMPLETE"}
+    best = min((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value).number
+    assert np.isfinite(summaries[best]["test_error"])
+    assert all(s["test_error"] is None for n, s in summaries.items() if n != best)
+
+
+def _script(out: Path, trials: int, steps: int) -> str:
+    return textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {str(TESTS)!r})
+        import toy_problem
+        from sidechannel.tune import tune
+        tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False)
+    """)
+
+
+def _states_read_only(db: Path) -> list[str]:
+    """Trial states read with sqlite3 in read-only mode: polling through Optuna would create
+    its tables beside the process that is creating them."""
+    import sqlite3
+
+    if not db.exists():
+        return []
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as con:
+            return [row[0] for row in con.execute("SELECT state FROM trials")]
+    except sqlite3.OperationalError:  # no table yet, or locked for a moment
+        return []
+
+
+def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
+    out = tmp_path / "s"
+    proc = subprocess.Popen([sys.executable, "-c", _script(out, 5, 600)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:  # kill while the second (or a later) trial runs
+            time.sleep(0.2)
+            assert proc.poll() is None, proc.stderr.read().decode()
+            states = _states_read_only(out / "study.db")
+            if states.count("COMPLETE") + states.count("PRUNED") >= 1 and "RUNNING" in states:
+                break
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(30)
+    before = {t.number: (t.state.name, t.value) for t in _study(out).trials if t.state.name in ("COMPLETE", "PRUNED")}
+    running = [t.number for t in _study(out).trials if t.state.name == "RUNNING"]
+    assert before and running
+    tune("toy-lookup", out, trials=5, steps=600, overrides=SMALL, progress=False, isolate=False)
+    after = _study(out).trials
+    assert sum(counted(t) for t in after) == 5
+    assert {t.number: (t.state.name, t.value) for t in after if t.number in before} == before  # kept, not rerun
+    killed = [t for t in after if t.number in running]
+    assert all(t.state.name == "FAIL" and t.user_attrs["interrupted"] for t in killed)
+    reruns = [t for t in after if "rerun_of" in t.user_attrs]
+    assert sorted(t.user_attrs["rerun_of"] for t in reruns) == sorted(running)
+    assert all(r.params == next(t for t in killed if t.number == r.user_attrs["rerun_of"]).params for r in reruns)
+
+
+def test_two_processes_on_one_study_reach_the_total_exactly(tmp_path):
+    out = tmp_path / "s"
+    procs = [subprocess.Popen([sys.executable, "-c", _script(out, 6, 100)], stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err
+    trials = _study(out).trials
+    assert len(trials) == 6 and all(counted(t) for t in trials)
+    assert len({t.number for t in trials}) == 6
+
+
+@pytest.mark.xdist_group("ray")
+def test_ray_executor_on_a_local_instance_gives_a_valid_study(tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        report = tune("2d-block", tmp_path / "s", trials=3, steps=20, jobs=2, executor="ray", progress=False,
+                      overrides={**SMALL, "eval_every": 10, "eval_subset": 100, "train_size": 500}, threads=1)
+    finally:
+        ray.shutdown()
+    trials = _study(tmp_path / "s", "2d-block-v1").trials
+    assert len(trials) == 3 and all(counted(t) for t in trials)
+    assert "Best trial" in report.read_text()
+
+
+def test_every_trial_failing_is_recorded_and_reported(tmp_path):
+    space = tmp_path / "space.toml"
+    space.write_text('[arch.stack]\nat = [9]\n[train]\nlr = [0.001]\n')  # stack after a 9th pooling layer: none has one
+    report = tune("toy-lookup", tmp_path / "s", trials=2, steps=20, space=space, overrides=SMALL, progress=False, isolate=False)
+    trials = _study(tmp_path / "s").trials
+    assert [t.state.name for t in trials] == ["FAIL", "FAIL"] and all("stack" in t.user_attrs["error"] for t in trials)
+    text = report.read_text()
+    assert "No trial completed" in text and "Failed trials" in text
+
+
+def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[arch.nope]\n", "unknown architecture 'nope'"),
+    ("[arch.activation]\nwidth = [3]\n", "activation has no option width"),
+    ("[arch.mixin]\n[train]\nsteps = [5]\n", "cannot search steps"),
+    ("[arch.mixin]\n[train]\nlr = {low = 0.01, high = 0.001}\n", "needs low < high"),
+    ("[arch.mixin]\n[train]\nlr = {low = 0.0, high = 0.1, log = true}\n", "log scale needs low > 0"),
+    ("[arch.mixin]\n[train]\nbatch_size = [0]\n", "batch_size must be a whole number >= 1"),
+    ("[arch.mixin]\n[train]\nlr = []\n", "empty list"),
+    ("[arch.activation]\nhidden = ['many']\n", "hidden"),
+    ("arch = 3 4\n", "not a TOML file"),
+    ("[train]\nlr = [0.001]\n", "no architecture"),
+])
+def test_bad_space_files_are_one_line(tmp_path, text, message):
+    (tmp_path / "space.toml").write_text(text)
+    res = run_cli("tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s", cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_bad_storage_and_another_problems_study_are_one_line(tmp_path):
+    res = run_cli("tune", "--problem", "2d-block", "--trials", "2", "--storage", "nosuchdb://x", "--out", "s", cwd=tmp_path)
+    assert res.returncode == 2 and "cannot be opened" in res.stderr and not (tmp_path / "s").exists()
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    tune("toy-lookup", tmp_path / "a", trials=1, steps=20, storage=url, study="mine", overrides=SMALL, progress=False, isolate=False)
+    with pytest.raises(UserError, match="started with another problem"):
+        tune("toy-distance", tmp_path / "a", trials=1, steps=20, storage=url, study="mine", overrides=SMALL, progress=False, isolate=False)
+
+
+def test_train_command_and_best_json_round_trip(tmp_path):
+    cfg = TrainConfig(problem="2d-block-v1", arch="activation:hidden=57,depth=1", spec="C3/4-M2-F16", lr=0.0004, online=True,
+                      steps=30, train_size=500, val_size=100, test_size=100, eval_every=10, eval_subset=50)
+    line = train_command(cfg)
+    assert line.startswith("sidechannel train --problem 2d-block-v1 --arch activation:hidden=57,depth=1")
+    assert "--online" in line and "--lr 0.0004" in line
+    (tmp_path / "best.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    res = run_cli("train", "--config", "best.json", "--steps", "10", "--no-progress", "--out", "run", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved == json.loads(json.dumps({**dataclasses.asdict(cfg), "steps": 10}))  # the flag given beside the file wins
+    bad = run_cli("train", "--config", "nope.json", cwd=tmp_path)
+    assert bad.returncode == 2 and "no such file" in bad.stderr
