@@ -1,0 +1,102 @@
+site_name: sidechannel
+site_description: CNNs with side-channel inputs, a reproduction of Zhou & Hauser (ICRA 2017)
+repo_name: sidechannel
+docs_dir: docs
+site_dir: build/site
+strict: true
+
+# A broken link or anchor fails the build (`mkdocs build --strict`, run by `make test`).
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.indexes
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [src]
+          options:
+            # The docstrings are free-form prose and tables (spec tables, layouts), not
+            # Google/NumPy sections: render them as Markdown, parse no sections.
+            docstring_style: null
+            heading_level: 1
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_submodules: false
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+            signature_crossrefs: false
+            show_if_no_docstring: false
+            filters: ["!^_"]
+
+nav:
+  - Home: index.md
+  - Guides:
+      - Problems: guides/problems.md
+      - The TX90L robot: guides/robot.md
+      - Architectures: guides/architectures.md
+      - Training and recipes: guides/training.md
+      - Comparisons and Ray: guides/comparisons.md
+      - Tuning: guides/tuning.md
+      - Using a model: guides/using-a-model.md
+      - Your own data and plugins: guides/own-data.md
+      - Speed: guides/speed.md
+      - Dataset files: guides/dataset-files.md
+  - Results:
+      - results/index.md
+      - Table II on a CPU: results/table2.md
+      - 2D Block at a longer budget: results/long-runs.md
+      - The calibrated variants: results/paperbase.md
+      - Every architecture: results/beyond-the-paper.md
+      - Training recipes: results/recipes.md
+      - A learned checker in a planner: results/planner.md
+  - Development: development.md
+  - Reference:
+      # One page per public module, each a single `::: module` line. This list is the one
+      # place to update when modules move.
+      - sidechannel.models: reference/models.md
+      - sidechannel.problems: reference/problems.md
+      - sidechannel.robots: reference/robots.md
+      - sidechannel.train: reference/train.md
+      - sidechannel.compare: reference/compare.md
+      - sidechannel.report: reference/report.md
+      - sidechannel.recipes: reference/recipes.md
+      - sidechannel.tune: reference/tune.md
+      - sidechannel.predict: reference/predict.md
+      - sidechannel.export: reference/export.md
+      - sidechannel.planner: reference/planner.md
+      - sidechannel.data: reference/data.md
+      - sidechannel.runs: reference/runs.md
+      - sidechannel.stats: reference/stats.md
+      - sidechannel.streams: reference/streams.md
+      - sidechannel.tasks: reference/tasks.md
+      - sidechannel.precision: reference/precision.md
+      - sidechannel.plots: reference/plots.md
+      - sidechannel.plugins: reference/plugins.md
+      - sidechannel.checkpoints: reference/checkpoints.md
+      - sidechannel.fsio: reference/fsio.md
+      - sidechannel.errors: reference/errors.md
