@@ -6,13 +6,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: demo test bench clean
+.PHONY: demo test docs bench clean
 
 $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e '.[dev,onnx,ray,tune]'  # the export tests need onnx; comparison and tuning tests run on a local Ray instance
+	$(BIN)/pip install -q -e '.[dev,onnx,ray,tune,docs]'  # the export tests need onnx; comparison and tuning tests run on a local Ray instance; docs builds the site
 	touch $@
 
 # The main job: every architecture on 2D Block under the quick budget, then the report
@@ -21,8 +21,14 @@ demo: $(BIN)/sidechannel
 	$(BIN)/sidechannel compare 2d-block --preset quick
 
 # Two test processes (the CI machine has two cores); the Ray tests go to one of them.
+# Then the documentation site, strictly: a broken link or API reference fails the tests.
 test: $(BIN)/sidechannel
 	$(BIN)/pytest -q -n 2 --dist loadgroup
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
+
+# The documentation site (docs/, mkdocs.yml) at http://127.0.0.1:8000, rebuilt on every change.
+docs: $(BIN)/sidechannel
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
 
 # Speed and memory measurements (minutes; not part of the tests).
 bench: $(BIN)/sidechannel
