@@ -494,12 +494,22 @@ def _execute_ray(setup: Setup, trials: int, deadline, module: str, board) -> Non
                 pending.append(task.remote(asdict(setup), trials, deadline, setup.threads, module))
             done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             board.refresh()
-            if any(ray.get(ref) == 0 for ref in done):  # a task found nothing left to claim
-                ray.get(pending)
+            if any(_ran(ray, ref) == 0 for ref in done):  # a task found nothing left to claim
+                for ref in pending:
+                    _ran(ray, ref)
                 break
     finally:
         if own:
             ray.shutdown()
+
+
+def _ran(ray, ref) -> int:
+    """Trials a Ray task ran; a task whose worker died ran one, which the next claim finds
+    unheld and queues again."""
+    try:
+        return ray.get(ref)
+    except Exception:  # a lost worker, an out-of-memory kill: Ray's errors for a dead task
+        return 1
 
 
 class _Board:

@@ -61,6 +61,13 @@ def _figures(setup, study, out: Path) -> tuple[list[Path], list[str]]:
 
 
 def _pareto(trials, path: Path) -> Path:
+    with plt.style.context("default"):  # Optuna's plots set a style of their own
+        return _draw_pareto(trials, path)
+
+
+def _draw_pareto(trials, path: Path) -> Path:
+    from matplotlib.ticker import ScalarFormatter
+
     ms = np.array([t.user_attrs.get("ms_per_step", np.nan) for t in trials])
     err = np.array([t.value for t in trials])
     order = np.argsort(ms)
@@ -75,7 +82,9 @@ def _pareto(trials, path: Path) -> Path:
     for i in front:
         ax.annotate(trials[i].params.get("arch", ""), (ms[i], err[i]), fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.set_xscale("log")
-    ax.set_xlabel("ms per training step")
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(ScalarFormatter())
+    ax.set_xlabel("ms per training step (log scale)")
     ax.set_ylabel("validation error")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -102,8 +111,9 @@ def write_tune_report(setup, study, best) -> Path:
         f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})", "",
         f"{len(states)} trials counted: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned "
         f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed" + (f"; {interrupted} interrupted and run again" if interrupted else "")
-        + f". Each trial: at most {b['steps']:,} steps, {b['train_size']:,} training examples"
-        + (f" from {setup.data}" if setup.data else "") + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
+        + f". Each trial: at most {b['steps']:,} steps, "
+        + (f"the training rows of {setup.data}" if setup.data else f"{b['train_size']:,} training examples (or online ones)")
+        + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
         f"{steps_run:,} steps run in all. TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
         "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.", "",
     ]

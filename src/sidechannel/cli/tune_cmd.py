@@ -46,3 +46,5 @@ def tune(
     text = path.read_text()
     typer.echo(text.split("Leading trials")[0].rstrip())
     typer.echo(f"report: {path}")
+    if "No trial completed" in text:
+        raise typer.Exit(1)  # every trial failed: the report lists why
