@@ -28,7 +28,7 @@ import numpy as np
 import optuna
 
 from sidechannel.compare import compare, machine_description
-from sidechannel.data import import_arrays
+from sidechannel.datasets import import_arrays
 from sidechannel.problems import get_problem
 from sidechannel.runs import read_predictions
 from sidechannel.stats import error_interval, mcnemar_exact
@@ -110,7 +110,7 @@ def main() -> None:
         c = compare_arm(problem_id, data, folder / "compare", steps)
         problem = get_problem(problem_id) if data is None else None
         if problem is None:
-            from sidechannel.data import resolve_problem
+            from sidechannel.datasets import resolve_problem
             problem = resolve_problem(None, None, data)
         per_trial = steps or 1500
         space = space_with_batch(problem, data, 100)

@@ -16,7 +16,7 @@ import pytest
 
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import Predictor
-from sidechannel.data import save_batch
+from sidechannel.datasets import save_batch
 from sidechannel.errors import UserError
 from sidechannel.stats import error_interval
 from sidechannel.problems import get_problem

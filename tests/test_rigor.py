@@ -20,7 +20,7 @@ from scipy import stats as scipy_stats
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import streams
 from sidechannel.compare import compare
-from sidechannel.data import write_dataset
+from sidechannel.datasets import write_dataset
 from sidechannel.problems import get_problem
 from sidechannel.recipes import verdict
 from sidechannel.stats import mcnemar_exact, paired_squared, wilson

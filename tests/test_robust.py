@@ -30,7 +30,7 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import checkpoints, fsio
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
-from sidechannel.data import open_dataset, save_batch, write_dataset
+from sidechannel.datasets import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import TrainConfig, load_checkpoint, train

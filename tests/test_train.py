@@ -19,7 +19,7 @@ import torch
 import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel.errors import UserError
 from sidechannel.models import build_model
-from sidechannel.data import batch_indices
+from sidechannel.batches import batch_indices
 from sidechannel.tasks import CLASSIFICATION
 from sidechannel.train import TrainConfig, load_checkpoint, train
 

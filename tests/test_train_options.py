@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import toy_problem  # noqa: F401  (registers the toy problems)
-from sidechannel.data import OnlineBatches
+from sidechannel.batches import OnlineBatches
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import TrainConfig, lr_at, train

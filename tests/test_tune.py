@@ -21,7 +21,7 @@ optuna = pytest.importorskip("optuna")
 import toy_problem  # noqa: E402,F401  (registers the toy problems)
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.train import Run  # noqa: E402
-from sidechannel.data import Examples  # noqa: E402
+from sidechannel.batches import Examples  # noqa: E402
 from sidechannel.problems import Batch  # noqa: E402
 from sidechannel.tune import counted, train_command, tune  # noqa: E402
 from sidechannel.train import TrainConfig  # noqa: E402

@@ -29,7 +29,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.errors import UserError
-from sidechannel.data import dataset_rows, resolve_problem
+from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.fsio import locks_folder
 from sidechannel.models import list_models, parse_arch, resolve_spec
 from sidechannel.problems import Problem, get_problem

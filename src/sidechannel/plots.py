@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from sidechannel.errors import UserError  # noqa: E402
-from sidechannel.data import config_problem, open_dataset  # noqa: E402
+from sidechannel.datasets import config_problem, open_dataset  # noqa: E402
 from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
 from sidechannel.runs import is_paper_arch, load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
 

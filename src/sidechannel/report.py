@@ -24,7 +24,7 @@ from pathlib import Path
 from sidechannel.models import arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
-from sidechannel.data import config_problem
+from sidechannel.datasets import config_problem
 from sidechannel.runs import read_failure, read_predictions, read_summary, run_dirs
 from sidechannel.stats import error_interval, format_p, paired_test
 

@@ -20,7 +20,7 @@ import torch
 
 from sidechannel.errors import UserError
 from sidechannel.models import arch_family, build_model
-from sidechannel.data import config_problem
+from sidechannel.datasets import config_problem
 from sidechannel.train import Normalizer, config_from_dict, load_checkpoint
 
 # The paper's four architectures and its baseline (Table II's columns); the others are

@@ -43,7 +43,8 @@ import torch
 import torch.distributed as dist
 
 from sidechannel import __version__, checkpoints
-from sidechannel.data import EpochBatches, Examples, OnlineBatches, check_memory, config_problem, open_dataset
+from sidechannel.datasets import check_memory, config_problem, open_dataset
+from sidechannel.batches import EpochBatches, Examples, OnlineBatches
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from sidechannel.compare import PRESETS, check_run_options, cpu_cores, machine_description
-from sidechannel.data import dataset_rows, resolve_problem
+from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch

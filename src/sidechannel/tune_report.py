@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sidechannel.data import resolve_problem  # noqa: E402
+from sidechannel.datasets import resolve_problem  # noqa: E402
 from sidechannel.runs import read_predictions  # noqa: E402
 from sidechannel.stats import error_interval  # noqa: E402
 from sidechannel.tasks import get_task  # noqa: E402

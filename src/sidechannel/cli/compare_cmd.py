@@ -15,7 +15,7 @@ from sidechannel.cli import app
 from sidechannel.compare import PAPER_PROBLEMS, PRESETS, check_run_options, comparison_name, parse_problems, parse_seeds
 from sidechannel.compare import compare as run_compare
 from sidechannel.compare import reproduce as run_reproduce
-from sidechannel.data import resolve_problem
+from sidechannel.datasets import resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.report import write_report

@@ -39,7 +39,7 @@ def generate(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Write N labelled examples of PROBLEM to a dataset file."""
-    from sidechannel.data import write_dataset
+    from sidechannel.datasets import write_dataset
     from sidechannel.fsio import check_file_target
 
     in_range("--n", n, 1, N_MAX)
@@ -77,7 +77,7 @@ def show(
     if out is not None:
         check_file_target(out)
     if data is not None:
-        from sidechannel.data import open_dataset
+        from sidechannel.datasets import open_dataset
 
         if param:
             raise UserError("--param does not apply with --data: the file's metadata gives the parameters")
@@ -116,7 +116,7 @@ def import_(
     spec: Annotated[Optional[str], typer.Option(help="The problem's network in the paper's notation (default: derived from the grid shape, see sidechannel.problems.imported.default_spec).")] = None,
 ) -> None:
     """Write your own arrays as a self-describing dataset file, to train and compare on."""
-    from sidechannel.data import import_arrays, load_arrays
+    from sidechannel.datasets import import_arrays, load_arrays
 
     arrays = load_arrays(main, side, target, npz)
     p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range,

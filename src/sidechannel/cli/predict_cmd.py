@@ -44,7 +44,7 @@ def predict(
 ) -> None:
     """Predict every row of a dataset file; write `prediction` (n,) and, for
     classification, `probabilities` (n, C) to an HDF5 file."""
-    from sidechannel.data import open_dataset
+    from sidechannel.datasets import open_dataset
     from sidechannel.fsio import atomic_h5
     from sidechannel.predict import Predictor
 
@@ -82,7 +82,7 @@ def evaluate(
 ) -> None:
     """The run's error on a dataset file, with a 95% interval (error rate with Wilson's
     interval, or RMSE in problem units)."""
-    from sidechannel.data import open_dataset
+    from sidechannel.datasets import open_dataset
     from sidechannel.predict import Predictor
     from sidechannel.stats import error_interval
 

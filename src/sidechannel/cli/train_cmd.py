@@ -33,7 +33,7 @@ def train_command(
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.runs import run_name
-    from sidechannel.data import resolve_problem
+    from sidechannel.datasets import resolve_problem
     from sidechannel.train import config_from_dict, train
 
     saved = _read_config(config) if config is not None else {}

@@ -32,7 +32,7 @@ def tune(
     progress: Annotated[bool, typer.Option(help="Show the study's progress.")] = True,
 ) -> None:
     """Search the fusion families, their options and the training settings for the lowest validation error; report the best."""
-    from sidechannel.data import resolve_problem
+    from sidechannel.datasets import resolve_problem
     from sidechannel.tune import tune as run_tune
 
     if problem is None and data is None:

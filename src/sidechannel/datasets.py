@@ -56,7 +56,6 @@ from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 from sidechannel.problems.imported import ImportedProblem, from_arrays
-from sidechannel.streams import STREAM_ONLINE, STREAM_ORDER, STREAM_TRAIN_EVAL, seeded
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
@@ -393,7 +392,7 @@ class DatasetFile:
         if len(idx) and (idx.min() < 0 or idx.max() >= self._n):
             raise IndexError(f"row indices must be in [0, {self._n}), got {idx.min()}..{idx.max()}")
         rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
-        return _take(self._rows(rows), inverse)
+        return take_rows(self._rows(rows), inverse)
 
     def validate(self, block_rows: int = 65536) -> None:
         """Check every row's values against the problem before training on them:
@@ -461,22 +460,22 @@ class DatasetFile:
             parts = [self.read(s, s + block) for s in np.sort(starts[order[g : g + per_buffer]])]
             if carry is not None:
                 parts.append(carry)
-            buffer = _concat(parts, self.problem)
+            buffer = concat_batches(parts, self.problem)
             if shuffle:
-                buffer = _take(buffer, rng.permutation(len(buffer)))
+                buffer = take_rows(buffer, rng.permutation(len(buffer)))
             full = len(buffer) // batch_size * batch_size
             for s in range(0, full, batch_size):
-                yield _take(buffer, slice(s, s + batch_size))
-            carry = _take(buffer, slice(full, None)) if full < len(buffer) else None
+                yield take_rows(buffer, slice(s, s + batch_size))
+            carry = take_rows(buffer, slice(full, None)) if full < len(buffer) else None
         if carry is not None and not drop_last:
             yield carry
 
 
-def _take(batch: Batch, index) -> Batch:
+def take_rows(batch: Batch, index) -> Batch:
     return Batch(batch.main[index], batch.side[index], batch.target[index])
 
 
-def _concat(parts: list[Batch], problem: Problem) -> Batch:
+def concat_batches(parts: list[Batch], problem: Problem) -> Batch:
     if not parts:
         return Batch(
             np.zeros((0, *problem.grid_shape), np.uint8),
@@ -522,7 +521,7 @@ def open_dataset(path: str | Path, problem_id: str | None = None, *, validate: b
 def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
     attrs = f.attrs
     if "format_version" not in attrs:
-        raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.data)")
+        raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.datasets)")
     if int(attrs["format_version"]) > FORMAT_VERSION:
         raise UserError(
             f"{path}: format version {int(attrs['format_version'])} is newer than this sidechannel reads "
@@ -593,102 +592,6 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
             raise UserError(f"{path}: {name} has dtype {ds.dtype}, expected {dtype} for {problem.id}")
     if "n" in f.attrs and int(f.attrs["n"]) != n:
         raise UserError(f"{path}: metadata says n = {int(f.attrs['n'])} but the datasets hold {n} rows")
-
-
-# --------------------------------------------------------------------------- data sources
-# What the trainer reads from: a fixed set of examples (in memory or a dataset file) for
-# evaluation, and a source of training mini-batches that answers `batch(step)`. Every
-# batch is a pure function of (seed, step), which is what makes a resumed run exact.
-
-
-class Examples:
-    """A fixed set of examples readable by index: an in-memory Batch, or rows of a dataset file."""
-
-    def __init__(self, source: Batch | DatasetFile, rows: np.ndarray | None = None):
-        self.source = source
-        self.rows = np.arange(len(source)) if rows is None else rows
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def get(self, idx: np.ndarray) -> Batch:
-        rows = self.rows[idx]
-        if isinstance(self.source, Batch):
-            return _take(self.source, rows)
-        return self.source.read_indices(rows)
-
-
-def batch_indices(seed: int, step: int, n: int, batch_size: int) -> np.ndarray:
-    """Indices of step `step`'s mini-batch: epoch-wise permutations, a pure function of
-    (seed, step), so a resumed run sees the same batches."""
-    per_epoch = max(1, n // batch_size)
-    epoch, pos = divmod(step, per_epoch)
-    perm = seeded(seed, STREAM_ORDER, epoch).permutation(n)
-    return perm[pos * batch_size : (pos + 1) * batch_size]
-
-
-class EpochBatches:
-    """Mini-batches drawn from a fixed training set in epoch-wise permutations (the paper's way)."""
-
-    def __init__(self, examples: Examples, seed: int, batch_size: int):
-        self.examples, self.seed, self.batch_size = examples, seed, batch_size
-        self.epoch_size: int | None = len(examples)
-
-    def batch(self, step: int) -> Batch:
-        return self.examples.get(batch_indices(self.seed, step, len(self.examples), self.batch_size))
-
-    def sample(self, n: int, step: int) -> Batch:
-        """Up to n training examples for the train-error measurement."""
-        return self.examples.get(seeded(self.seed, STREAM_TRAIN_EVAL).choice(len(self.examples), min(n, len(self.examples)), replace=False))
-
-    def close(self) -> None:
-        pass
-
-
-class OnlineBatches:
-    """Fresh examples every step, drawn from the problem's generator with the stream
-    (seed, step), so no example is seen twice and a resumed run sees the same batches.
-
-    A background thread prepares the next `prefetch` batches while the model trains (the
-    numba generators release the GIL, torch does too), so generation is hidden behind the
-    step wherever it is faster than the step and overlaps with it where it is not."""
-
-    def __init__(self, problem: Problem, seed: int, batch_size: int, prefetch: int = 2):
-        self.problem, self.seed, self.batch_size, self.prefetch = problem, seed, batch_size, prefetch
-        self.epoch_size: int | None = None
-        self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="online-batches") if prefetch else None
-        self._pending: dict[int, cf.Future] = {}
-
-    def _make(self, step: int) -> Batch:
-        return self.problem.generate(self.batch_size, seeded(self.seed, STREAM_ONLINE, step))
-
-    def batch(self, step: int) -> Batch:
-        if self._pool is None:
-            return self._make(step)
-        for s in list(self._pending):  # a jump (resume, another step) drops stale work
-            if s < step or s >= step + self.prefetch + 1:
-                self._pending.pop(s).cancel()
-        for s in range(step, step + self.prefetch + 1):
-            if s not in self._pending:
-                self._pending[s] = self._pool.submit(self._make, s)
-        return self._pending.pop(step).result()
-
-    def sample(self, n: int, step: int) -> Batch:
-        """The examples of the last steps before `step`, the ones trained on most recently
-        (each once): an online run has no other training set to measure a gap on."""
-        first = max(0, step - math.ceil(n / self.batch_size))
-        recent = _concat([self._make(s) for s in range(first, step)], self.problem)
-        return _take(recent, slice(max(0, len(recent.target) - n), None))
-
-    def close(self) -> None:
-        if self._pool is not None:
-            for fut in self._pending.values():
-                fut.cancel()
-            self._pool.shutdown(wait=True)
-            self._pending.clear()
-
-
-# --- which problem a run trains on ------------------------------------------------------
 
 
 def resolve_problem(
