@@ -34,7 +34,9 @@ from sidechannel.predict import Predictor
 from sidechannel.problems import get_problem
 from sidechannel.problems.geometry import segments_hit
 from sidechannel.problems.simulation import REACHED
-from sidechannel.train import Normalizer, TrainConfig
+from sidechannel.config import TrainConfig
+
+from sidechannel.normalize import Normalizer
 
 PROBLEMS = ("2d-block-v1", "2d-indep-v1", "3d-block-v1", "simulation-v1")  # those whose exact label is one call
 OUT = Path(__file__).parent / "results" / "inference_speed.json"

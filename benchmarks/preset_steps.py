@@ -33,7 +33,7 @@ def step_ms(problem, arch: str, batch: int, steps: int) -> float:
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     main = (torch.rand(batch, *problem.main_shape) < 0.3).float()
     side = torch.rand(batch, problem.side_dim) * 2 - 1
-    classify = problem.task == "classification"
+    classify = problem.task.classification
     target = torch.randint(0, problem.out_dim, (batch,)) if classify else torch.rand(batch, 1)
     loss_fn = torch.nn.CrossEntropyLoss() if classify else torch.nn.MSELoss()
     times = []

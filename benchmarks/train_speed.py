@@ -37,7 +37,11 @@ from sidechannel.streams import STREAM_TRAIN_SET
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
 from sidechannel.problems import get_problem
-from sidechannel.train import Normalizer, Run, TrainConfig
+from sidechannel.config import TrainConfig
+
+from sidechannel.normalize import Normalizer
+
+from sidechannel.train import Run
 
 PROBLEMS = ("2d-block", "3d-block", "simulation", "col2d-v", "col-arm")
 REPS = {"2d-block": 12, "3d-block": 5, "simulation": 4, "col2d-v": 4, "col-arm": 3}

@@ -18,7 +18,9 @@ from sidechannel import Predictor
 from sidechannel.errors import UserError
 from sidechannel.export import export_run, run_onnx, run_torchscript
 from sidechannel.models import list_models
-from sidechannel.train import TrainConfig, train
+from sidechannel.config import TrainConfig
+
+from sidechannel.train import train
 
 TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=200, test_size=50, batch_size=16, steps=4,
                    eval_every=4, eval_subset=50, smooth=1, device="cpu")

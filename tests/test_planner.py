@@ -12,7 +12,10 @@ import pytest
 from sidechannel import planner as pl
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.train import TrainConfig, train
+from sidechannel.config import TrainConfig
+
+
+from sidechannel.train import train
 
 
 def _dense_collides(grid: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 4001) -> bool:

@@ -21,7 +21,9 @@ from sidechannel.errors import UserError
 from sidechannel.stats import error_interval
 from sidechannel.problems import get_problem
 from sidechannel.streams import STREAM_TEST_SET, seeded
-from sidechannel.train import TrainConfig, train
+from sidechannel.config import TrainConfig
+
+from sidechannel.train import train
 
 TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=600, test_size=300, batch_size=32, steps=40,
                    eval_every=20, eval_subset=100, smooth=2, device="cpu", precision="fp32")

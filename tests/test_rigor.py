@@ -25,7 +25,9 @@ from sidechannel.problems import get_problem
 from sidechannel.recipes import verdict
 from sidechannel.stats import mcnemar_exact, paired_squared, wilson
 from sidechannel.streams import seeded
-from sidechannel.train import Run, TrainConfig
+from sidechannel.config import TrainConfig
+
+from sidechannel.train import Run
 
 STREAM_IDS = [getattr(streams, name) for name in dir(streams) if name.startswith("STREAM_")]
 # Adversarial seeds: each collided with another run's stream under SeedSequence([seed, *key]),

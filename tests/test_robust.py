@@ -33,7 +33,11 @@ from sidechannel.cli.config_options import config_parameters, with_parameters
 from sidechannel.datasets import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.train import TrainConfig, load_checkpoint, train
+from sidechannel.config import TrainConfig
+
+from sidechannel.runs import load_checkpoint
+
+from sidechannel.train import train
 
 BLOCK = get_problem("2d-block-v1")
 TOY = TrainConfig(

@@ -21,7 +21,11 @@ from sidechannel.errors import UserError
 from sidechannel.models import build_model
 from sidechannel.batches import batch_indices
 from sidechannel.tasks import CLASSIFICATION
-from sidechannel.train import TrainConfig, load_checkpoint, train
+from sidechannel.config import TrainConfig
+
+from sidechannel.runs import load_checkpoint
+
+from sidechannel.train import train
 
 TESTS = Path(__file__).parent
 BASE = TrainConfig(
@@ -80,7 +84,7 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
     # then between runs that differ only in being interrupted.
     code = (
         "import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, %r); import toy_problem; "
-        "from sidechannel.train import train, config_from_dict; "
+        "from sidechannel.config import config_from_dict; from sidechannel.train import train; "
         "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], resume=sys.argv[3] == '1', progress=False)" % str(TESTS)
     )
     return subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run), "1" if resume else "0"])

@@ -14,7 +14,9 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel.batches import OnlineBatches
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.train import TrainConfig, lr_at, train
+from sidechannel.config import TrainConfig
+
+from sidechannel.train import lr_at, train
 
 BASE = TrainConfig(
     problem="toy-lookup-v1", arch="mixin", train_size=2000, test_size=300, batch_size=32,
@@ -63,7 +65,7 @@ def test_schedules_by_hand():
 
 
 def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
-    from sidechannel.train import load_checkpoint
+    from sidechannel.runs import load_checkpoint
 
     plain = train(replace(BASE, steps=40), tmp_path / "a", progress=False)
     decayed = train(replace(BASE, steps=40, weight_decay=50.0, lr=1e-2), tmp_path / "b", progress=False)

@@ -80,6 +80,8 @@ if ToyLookup.id not in list_problems():
 def ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> None:
     """Entry point of one rank in the DDP test (spawned, so it must be importable)."""
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    from sidechannel.train import config_from_dict, train
+    from sidechannel.config import config_from_dict
+
+    from sidechannel.train import train
 
     train(config_from_dict(cfg_dict), out, progress=False)

@@ -31,11 +31,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from sidechannel.errors import UserError
 from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.fsio import locks_folder
-from sidechannel.models import list_models, parse_arch, resolve_spec
+from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
-from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
-from sidechannel.train import TrainConfig, config_from_dict, pick_device, train
+from sidechannel.runs import clear_failure, has_checkpoint, has_config, last_row, last_step, read_config, read_summary, run_name, started_since, write_failure
+from sidechannel.config import TrainConfig, config_from_dict, pick_device
+from sidechannel.train import train
 
 @dataclass(frozen=True)
 class Budget:
@@ -117,7 +118,7 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
     """The paper's set for `problem` (activation at the preset's widths, stacking where the
     paper stacked); with `everything`, followed by every other registered architecture."""
     archs = []
-    for name in PAPER_ARCHS:
+    for name in PAPER_FAMILIES:
         if name == "activation":
             archs += [f"activation:hidden={w}" for w in preset.activation_widths]
         elif name == "stack" and getattr(problem, "paper_stack_at", 0):
@@ -125,7 +126,7 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
         else:
             archs.append(name)
     if everything:
-        archs += [name for name in list_models() if name not in PAPER_ARCHS]
+        archs += [name for name in list_models() if name not in PAPER_FAMILIES]
     return archs
 
 
@@ -302,7 +303,7 @@ def plan(
 
 def _check_existing(run: PlannedRun) -> None:
     """A run folder already there is resumed or reused only if it is of the same budget."""
-    if not (run.path / "config.json").exists():
+    if not has_config(run.path):
         return
     saved = read_config(run.path)
     wanted = asdict(run.config)
@@ -325,7 +326,7 @@ def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidec
     out_path = Path(out)
     clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
-    resume = (out_path / "checkpoint.pt").exists()
+    resume = has_checkpoint(out_path)
     return train(cfg, out_path, resume=resume, progress=False)
 
 
@@ -399,11 +400,8 @@ class _Board:
 
 
 def _last_error(run_dir: Path) -> float | None:
-    try:
-        lines = [line for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
-        return json.loads(lines[-1])["smoothed_error"] if lines else None
-    except (OSError, ValueError, KeyError):
-        return None
+    row = last_row(run_dir)
+    return None if row is None else row.get("smoothed_error")
 
 
 def execute(
@@ -534,8 +532,7 @@ def _execute_ray(pending, threads, board, outcomes) -> None:
                 for ref in waiting:
                     run = refs[ref]
                     # Ray does not say when a task starts; train writes config.json when it does.
-                    config = run.path / "config.json"
-                    if board.state[run.path] == "queued" and config.exists() and config.stat().st_mtime >= submitted:
+                    if board.state[run.path] == "queued" and started_since(run.path, submitted):
                         board.set(run, "running")
                 board.refresh()
         except KeyboardInterrupt:

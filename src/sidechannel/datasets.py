@@ -74,20 +74,16 @@ def _block_rows(problem: Problem, chunk: int) -> int:
     return max(1, min(rows, chunk, DEFAULT_CHUNK))
 
 
-def _target_dtype(problem: Problem) -> np.dtype:
-    return np.dtype(np.int64) if problem.task == "classification" else np.dtype(np.float32)
-
-
 def _file_bound(problem: Problem, n: int) -> int:
     """An upper bound on a dataset file's size: uncompressed packed rows (gzip at
     level 1 does not grow them by more than a little) plus 1 MB for metadata."""
-    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + problem.task.target_dtype.itemsize
     return int(n * row * 1.01) + 2**20
 
 
 def example_bytes(problem: Problem) -> int:
     """Bytes of one example in memory, unpacked (grid as uint8, side, target)."""
-    return _cells(problem) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    return _cells(problem) + 4 * problem.side_dim + problem.task.target_dtype.itemsize
 
 
 def available_memory() -> int | None:
@@ -131,7 +127,7 @@ def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> 
     main = f.create_dataset("main", shape=(n, packed), dtype=np.uint8, chunks=(rows, packed), **_COMPRESSION)
     main.attrs["packbits"] = 1
     f.create_dataset("side", shape=(n, problem.side_dim), dtype=np.float32, chunks=(rows, problem.side_dim), **_COMPRESSION)
-    f.create_dataset("target", shape=(n,), dtype=_target_dtype(problem), chunks=(rows,), **_COMPRESSION)
+    f.create_dataset("target", shape=(n,), dtype=problem.task.target_dtype, chunks=(rows,), **_COMPRESSION)
     f.attrs.update(
         {
             "format": "sidechannel-dataset",
@@ -318,7 +314,7 @@ def _check_batch(problem: Problem, batch: Batch) -> None:
     expect = {
         "main": ((n, *problem.grid_shape), np.dtype(np.uint8)),
         "side": ((n, problem.side_dim), np.dtype(np.float32)),
-        "target": ((n,), _target_dtype(problem)),
+        "target": ((n,), problem.task.target_dtype),
     }
     for name, (shape, dtype) in expect.items():
         array = getattr(batch, name)
@@ -416,7 +412,7 @@ class DatasetFile:
             if bad.any():
                 row = start + int(np.argmax(bad))
                 raise UserError(f"{self.path}: side channel of row {row} is not finite ({side[row - start].tolist()})")
-            if p.task == "classification":
+            if p.task.classification:
                 bad = (target < 0) | (target >= p.num_classes)
                 allowed = f"one of the classes 0..{p.num_classes - 1} of {p.id}"
             else:
@@ -480,7 +476,7 @@ def concat_batches(parts: list[Batch], problem: Problem) -> Batch:
         return Batch(
             np.zeros((0, *problem.grid_shape), np.uint8),
             np.zeros((0, problem.side_dim), np.float32),
-            np.zeros(0, _target_dtype(problem)),
+            np.zeros(0, problem.task.target_dtype),
         )
     if len(parts) == 1:
         return parts[0]
@@ -569,7 +565,7 @@ def _described_problem(path: Path, attrs, problem_id: str | None) -> ImportedPro
 
 
 def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
-    target_dtype = _target_dtype(problem)
+    target_dtype = problem.task.target_dtype
     grid = ", ".join(str(s) for s in problem.grid_shape)
     layout = f"main (n, {grid}) uint8, side (n, {problem.side_dim}) float32, target (n,) {target_dtype}"
     for name in ("main", "side", "target"):
@@ -649,13 +645,14 @@ def config_problem(cfg) -> Problem:
 
 def _check_fits(path, test: Problem, train: Problem) -> None:
     same = (test.id, test.grid_shape, test.side_dim, test.task) == (train.id, train.grid_shape, train.side_dim, train.task)
-    if not same or (train.task == "classification" and test.num_classes > train.num_classes):
-        raise UserError(
-            f"{path} holds {test.id} ({'x'.join(map(str, test.grid_shape))} grid, side {test.side_dim}, {test.task}"
-            f"{f', {test.num_classes} classes' if test.task == 'classification' else ''}), which does not fit the "
-            f"training problem {train.id} ({'x'.join(map(str, train.grid_shape))}, side {train.side_dim}, {train.task}"
-            f"{f', {train.num_classes} classes' if train.task == 'classification' else ''})"
-        )
+    if not same or (train.task.classification and test.num_classes > train.num_classes):
+        raise UserError(f"{path} holds {test.id} ({_shape_words(test)}), which does not fit the training problem {train.id} ({_shape_words(train)})")
+
+
+def _shape_words(p: Problem) -> str:
+    """E.g. '20x20 grid, side 4, classification, 2 classes' (classes only for classification)."""
+    classes = f", {p.num_classes} classes" if p.task.classification else ""
+    return f"{'x'.join(map(str, p.grid_shape))} grid, side {p.side_dim}, {p.task}{classes}"
 
 
 # --- importing the user's own arrays ----------------------------------------------------

@@ -38,7 +38,7 @@ ATOL = 1e-5  # the fp32 agreement an exported file must reach
 
 
 def output_name(predictor: Predictor) -> str:
-    return "value" if predictor.problem.task == "regression" else "probabilities"
+    return "probabilities" if predictor.problem.task.classification else "value"
 
 
 def _examples(predictor: Predictor, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -41,10 +41,9 @@ from typing import Callable
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems import Batch, Problem
-from sidechannel.problems.geometry import LATTICE, segments_hit_grid
-from sidechannel.problems.line_collision import Block2D, Block3D, Indep2D
-from sidechannel.problems.simulation import REACHED, Simulation, trajectory
+from sidechannel.problems import Batch, Problem, list_problems
+from sidechannel.problems.base import problem_class
+from sidechannel.problems.geometry import LATTICE
 from sidechannel.streams import STREAM_PLANNER, STREAM_PLANNER_SCENES, seeded
 
 CHECKERS = ("exact", "learned", "lazy")
@@ -62,16 +61,13 @@ class Scene:
 
     @property
     def directed(self) -> bool:
-        return isinstance(self.problem, Simulation)
+        return self.problem.directed
 
     def exact(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(m,) bool: edge a[i] -> b[i] is exactly valid; a, b (m, D)."""
         if len(a) == 0:
             return np.zeros(0, dtype=bool)
-        if self.triangles is not None:
-            tris = np.broadcast_to(self.triangles, (len(a), *self.triangles.shape))
-            return self.problem.simulate(tris, a, b) == REACHED
-        return ~segments_hit_grid(self.grid, a, b)
+        return self.problem.edges_valid(self.grid, self.triangles, a, b)
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, D) uniform points in free cells, on the 1/LATTICE lattice, never on a
@@ -83,10 +79,17 @@ class Scene:
         return (index * LATTICE + rng.integers(1, LATTICE, size=index.shape)) / LATTICE
 
 
+def _plannable() -> str:
+    """The plannable problems (their variants aside), in words: "2d-block, ... and simulation"."""
+    classes = [problem_class(pid) for pid in list_problems()]
+    names = [c.id.rsplit("-v", 1)[0] for c in classes if c.plannable and c.variant_of is None]
+    return ", ".join(names[:-1]) + f" and {names[-1]}" if len(names) > 1 else "".join(names)
+
+
 def scenes(problem: Problem, n: int, seed: int) -> list[Scene]:
     """`n` planning queries drawn by the problem's own generator (grid, start, goal)."""
-    if type(problem) not in (Block2D, Indep2D, Block3D, Simulation):
-        raise UserError(f"plan supports 2d-block, 2d-indep, 3d-block and simulation runs, not {problem.id}")
+    if not problem.plannable:
+        raise UserError(f"plan supports {_plannable()} runs, not {problem.id}")
     batch: Batch = problem.generate(n, seeded(seed, STREAM_PLANNER_SCENES))
     dims = problem.side_dim // 2
     tris = getattr(batch, "triangles", None)
@@ -273,10 +276,10 @@ def learned_edge_check(predictor, valid_class: int | None = None) -> Callable[[n
     scene's problem: the edge is an example (grid, side = (a, b)). Free is class 0
     (no collision) on the line problems, class 1 (reached) on Simulation."""
     problem = predictor.problem
-    if problem.task != "classification":
+    if not problem.task.classification:
         raise UserError(f"plan needs a classification run, not a {problem.task} one")
     if valid_class is None:
-        valid_class = 1 if isinstance(problem, Simulation) else 0
+        valid_class = problem.valid_class
 
     def predict(grid: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         main = np.broadcast_to(grid, (len(a), *grid.shape))
@@ -308,12 +311,8 @@ def draw(ax, scene: Scene, result: Plan, title: str = "") -> None:
         ax.plot(pts[2:, 0], pts[2:, 1], ".", color="0.3", ms=2)
         if result.success:
             path = result.points()
-            if scene.triangles is not None:
-                for a, b in zip(path[:-1], path[1:]):
-                    _, traj = trajectory(scene.triangles, a, b, size=float(w))
-                    ax.plot(traj[:, 0], traj[:, 1], color="tab:green", lw=2.2)
-            else:
-                ax.plot(path[:, 0], path[:, 1], color="tab:green", lw=2.2)
+            motion = np.concatenate([scene.problem.edge_motion(scene.triangles, a, b) for a, b in zip(path[:-1], path[1:])])
+            ax.plot(motion[:, 0], motion[:, 1], color="tab:green", lw=2.2)
         ax.plot(*scene.start, "o", color="tab:green", ms=8, mec="black")
         ax.plot(*scene.goal, "s", color="tab:green", ms=8, mec="black")
         ax.set_xlim(0, w)

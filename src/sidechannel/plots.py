@@ -20,7 +20,8 @@ import torch  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.datasets import config_problem, open_dataset  # noqa: E402
 from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
-from sidechannel.runs import is_paper_arch, load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
+from sidechannel.models import is_paper_arch  # noqa: E402
+from sidechannel.runs import load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
 
 
 def _arch(run_dir: Path) -> str:
@@ -29,7 +30,7 @@ def _arch(run_dir: Path) -> str:
 
 def _error_label(run_dir: Path) -> tuple[str, bool]:
     problem = config_problem(read_config(run_dir))
-    if problem.task == "classification":
+    if problem.task.classification:
         return "test error rate (smoothed)", True
     return f"test RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
 
@@ -126,7 +127,7 @@ def plot_regression(run_dir: Path, path: Path) -> Path:
     run_dir = Path(run_dir)
     pred, truth = (a.astype(float) for a in read_predictions(run_dir))
     cfg = read_config(run_dir)
-    if config_problem(cfg).task != "regression":
+    if config_problem(cfg).task.classification:
         raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
     err = np.sort(np.abs(pred - truth))
     q95 = float(np.quantile(err, 0.95))

@@ -25,6 +25,8 @@ import torch
 from sidechannel.errors import UserError
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+# The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
+INFERENCE_PRECISIONS = ("fp32", "bf16")
 MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -66,6 +68,12 @@ def resolve_precision(name: str, device: torch.device) -> str:
         raise UserError(f"precision fp16 needs a CUDA device (this run is on {device.type}); use bf16 or fp32")
     if name == "bf16" and not native_bf16(device):
         warnings.warn(f"bf16 is emulated on this {device.type} (no native bf16 support): expect it to be slower than fp32", stacklevel=2)
+    return name
+
+
+def check_inference_precision(name: str) -> str:
+    if name not in INFERENCE_PRECISIONS:
+        raise UserError(f"unknown precision {name!r}; choose one of {', '.join(INFERENCE_PRECISIONS)}")
     return name
 
 

@@ -24,12 +24,10 @@ from torch import nn
 
 from sidechannel.errors import UserError
 from sidechannel.problems import Problem
-from sidechannel.precision import autocast
-from sidechannel.runs import load_run
-from sidechannel.train import Normalizer, TrainConfig, pick_device
-
-PRECISIONS = ("fp32", "bf16")
-
+from sidechannel.precision import autocast, check_inference_precision
+from sidechannel.config import TrainConfig, pick_device
+from sidechannel.normalize import Normalizer
+from sidechannel.runs import finished_run, load_run
 
 class InferenceNet(nn.Module):
     """model(main, side) in problem units: main (B, *grid) 0/1 float, side (B, d) as the
@@ -39,7 +37,7 @@ class InferenceNet(nn.Module):
     def __init__(self, model: nn.Module, problem: Problem, norm: Normalizer):
         super().__init__()
         self.model = model
-        self.regression = problem.task == "regression"
+        self.regression = not problem.task.classification
         self.register_buffer("side_low", norm.side_low.detach().clone())
         self.register_buffer("side_scale", norm.side_scale.detach().clone())
         self.t_low, self.t_scale = float(norm.t_low), float(norm.t_scale)
@@ -62,20 +60,6 @@ class Prediction:
     probabilities: np.ndarray | None
 
 
-def finished_run(run: str | Path) -> Path:
-    """The run folder, if it holds a finished run (config, checkpoint and summary)."""
-    run = Path(run)
-    if not run.is_dir():
-        raise UserError(f"{run}: no such run folder")
-    missing = [name for name in ("config.json", "checkpoint.pt", "summary.json") if not (run / name).is_file()]
-    if missing:
-        raise UserError(
-            f"{run} is not a finished run (no {', '.join(missing)}); train it to the end "
-            f"(`sidechannel train --resume --out {run}`) or give a run folder written by `sidechannel train`"
-        )
-    return run
-
-
 class Predictor:
     """A trained model as a function of numpy arrays in problem units.
 
@@ -86,8 +70,7 @@ class Predictor:
 
     def __init__(self, model: nn.Module, problem: Problem, cfg: TrainConfig, norm: Normalizer, *,
                  precision: str = "fp32", batch_size: int = 1024):
-        if precision not in PRECISIONS:
-            raise UserError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+        check_inference_precision(precision)
         if batch_size < 1:
             raise UserError(f"batch_size must be >= 1, got {batch_size}")
         model.check_inputs = False  # checked here, in problem terms, before any compute
@@ -99,8 +82,7 @@ class Predictor:
     @classmethod
     def from_run(cls, run: str | Path, *, device: str = "auto", precision: str = "fp32", batch_size: int = 1024) -> Predictor:
         """Load a finished run folder of `sidechannel train` (device: auto, cpu, cuda:0, ...)."""
-        if precision not in PRECISIONS:
-            raise UserError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+        check_inference_precision(precision)
         run = finished_run(run)
         model, problem, cfg, norm = load_run(run, str(pick_device(device)))
         return cls(model, problem, cfg, norm, precision=precision, batch_size=batch_size)
@@ -137,7 +119,7 @@ class Predictor:
         """The InferenceNet's outputs as float32: (n, C) probabilities or (n,) values."""
         main, side = self.check(main, side)
         n = len(main)
-        shape = (n, self.problem.out_dim) if self.problem.task == "classification" else (n,)
+        shape = (n, self.problem.out_dim) if self.problem.task.classification else (n,)
         out = np.empty(shape, dtype=np.float32)
         with self._autocast():
             for start in range(0, n, self.batch_size):
@@ -151,6 +133,6 @@ class Predictor:
     def __call__(self, main, side) -> Prediction:
         """Predictions for main (n, *grid) and side (n, d) in problem units."""
         out = self.outputs(main, side)
-        if self.problem.task == "regression":
+        if not self.problem.task.classification:
             return Prediction(out, None)
         return Prediction(out.argmax(axis=1).astype(np.int64), out)

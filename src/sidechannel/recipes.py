@@ -44,9 +44,9 @@ from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
-from sidechannel.stats import error_interval, format_p, paired_test  # noqa: E402
-from sidechannel.tasks import get_task  # noqa: E402
-from sidechannel.train import CLOCKS, RunState, Run, TrainConfig  # noqa: E402
+from sidechannel.stats import format_p  # noqa: E402
+from sidechannel.config import CLOCKS, TrainConfig  # noqa: E402
+from sidechannel.train import Run, RunState  # noqa: E402
 
 RECIPES = ("paper", "fast")
 EVALUATIONS = 60  # per run, about
@@ -165,7 +165,7 @@ def verdict(intervals: list[tuple[float, float]], target: float) -> str:
 
 
 def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] = (0,)) -> Path:
-    task = get_task(problem.task)
+    task = problem.task
     cells = [v for v in problem.paper_errors.values() if v is not None]  # None: the paper's "T!" cells
     best_paper = min(cells) if cells else None
     scale = 100 if task.classification else 1
@@ -200,7 +200,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
                 rows = read_metrics(run)
                 pred, target = read_predictions(run)
                 data[(recipe, arch, seed)] = (pred, target)
-                err, lo, hi = error_interval(task.classification, pred, target)
+                err, lo, hi = task.interval(pred, target)
                 tests.append(err)
                 vals.append(summary["val_error"])
                 intervals.append((lo, hi))
@@ -218,7 +218,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         for seed in seeds:
             a, b = data.get(("fast", arch, seed)), data.get(("paper", arch, seed))
             if a is not None and b is not None and len(a[1]) == len(b[1]) and (a[1] == b[1]).all():
-                t = paired_test(task.classification, a[0], b[0], a[1])
+                t = task.paired(a[0], b[0], a[1])
                 paired_lines.append(f"| {arch} | {seed} | {t.only_a_worse:,} | {t.only_b_worse:,} | {format_p(t.p)} |")
     lines += ["", "Over the seeds (mean ± sample standard deviation; the verdict against the paper's best cell reads every seed's "
               "interval: beats = all below it, reaches = all reach it):", "",
@@ -227,8 +227,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         v = verdict(intervals, best_paper) if best_paper is not None else "-"
         lines.append(f"| {recipe} | {arch} | {len(tests)} | {_mean_std(vals, task)} | {_mean_std(tests, task)} | {v} |")
     if paired_lines:
-        worse = "wrong" if task.classification else "larger squared error"
-        name = "exact McNemar" if task.classification else "Wilcoxon signed-rank on squared errors"
+        worse, name = task.worse, task.paired_name
         lines += ["", f"Fast against paper, same seed, same test examples ({name}, two-sided):", "",
                   f"| arch | seed | only fast {worse} | only paper {worse} | p |", "|---|---|---|---|---|"] + paired_lines
     if best_paper is not None:

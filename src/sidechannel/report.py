@@ -21,12 +21,13 @@ import json
 import math
 from pathlib import Path
 
-from sidechannel.models import arch_family
+from sidechannel.models import PAPER_FAMILIES, arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
 from sidechannel.datasets import config_problem
-from sidechannel.runs import read_failure, read_predictions, read_summary, run_dirs
-from sidechannel.stats import error_interval, format_p, paired_test
+from sidechannel.runs import has_checkpoint, has_predictions, read_config, read_failure, read_predictions, read_summary, run_dirs
+from sidechannel.stats import format_p
+from sidechannel.tasks import Task, get_task
 
 COLUMNS = [
     ("arch", "architecture"),
@@ -48,16 +49,13 @@ ERRORS = ("smoothed_val_error", "val_error", "test_error", "train_error", "gap")
 NUMBERS = ERRORS + ("params", "seconds", "seconds_per_step", "examples_per_second", "peak_memory_mb", "steps")
 
 
-def fmt_error(value, task: str) -> str:
-    if value is None:
-        return "T!"  # the paper's mark for "did not converge in a day"
-    return f"{100 * value:.1f}%" if task == "classification" else f"{value:.3g}"
+NOT_CONVERGED = "T!"  # the paper's mark for "did not converge in a day"
 
 
-def fmt_mean_std(mean, std, task: str) -> str:
+def fmt_mean_std(mean, std, task: Task) -> str:
     if mean is None:
         return "-"
-    return fmt_error(mean, task) + ("" if std is None else f" ± {fmt_error(std, task)}")
+    return task.format(mean) + ("" if std is None else f" ± {task.format(std)}")
 
 
 def mean_std(values: list[float]) -> tuple[float | None, float | None]:
@@ -79,7 +77,7 @@ def run_records(folder: Path) -> list[dict]:
     if planned is None:  # a comparison folder written before compare.json listed its runs
         planned = []
         for run in run_dirs(folder):
-            cfg = json.loads((run / "config.json").read_text())
+            cfg = read_config(run)
             planned.append({"run": run.name, "arch": cfg["arch"], "seed": cfg["seed"]})
     records = []
     for p in planned:
@@ -98,10 +96,10 @@ def run_records(folder: Path) -> list[dict]:
     return records
 
 
-def aggregate(arch: str, records: list[dict], task: str, paper: dict) -> dict:
+def aggregate(arch: str, records: list[dict], task: Task, paper: dict) -> dict:
     """One table row for an architecture over its seeds."""
     done = [r for r in records if r["state"] == "done"]
-    row = {"arch": arch, "task": task, "seeds": [r["seed"] for r in records], "runs": [r["run"] for r in records]}
+    row = {"arch": arch, "task": task.name, "seeds": [r["seed"] for r in records], "runs": [r["run"] for r in records]}
     row["values"] = {k: [r["summary"].get(k) if r["state"] == "done" else None for r in records] for k in NUMBERS}
     row["std"] = {}
     for k in NUMBERS:
@@ -156,11 +154,11 @@ def table_rows(folder: Path) -> tuple[dict, list[dict], list[dict]]:
 
 def _cell(key: str, r: dict) -> str:
     v = r.get(key)
-    task = r["task"]
+    task = get_task(r["task"])
     if key in ERRORS:
         return fmt_mean_std(v, r["std"][key], task)
     if key == "paper_error":
-        return fmt_error(v, task) if r["in_paper"] else "-"
+        return task.format(v, none=NOT_CONVERGED) if r["in_paper"] else "-"
     if v is None:
         return "-"
     if key == "params":
@@ -170,10 +168,9 @@ def _cell(key: str, r: dict) -> str:
     if key in ("examples_per_second", "peak_memory_mb", "steps"):
         return f"{v:,.0f}"
     if key == "time_to_error":
-        percent = task == "classification"
         cells = []
         for level, t in v.items():
-            label = f"{float(level) * (100 if percent else 1):g}{'%' if percent else ''}"
+            label = task.format_level(float(level))
             value = "-" if t["mean"] is None else f"{t['mean']:.0f}"
             cells.append(f"{label}: {value}" + ("" if t["reached"] in (0, t["of"]) else f" ({t['reached']}/{t['of']})"))
         return ", ".join(cells)
@@ -216,7 +213,7 @@ def write_report(folder: Path) -> Path:
     meta, table, records = table_rows(folder)
     problem = config_problem(meta["config"])
     best, basis = choose_best(table)
-    paired = paired_rows(folder, table, records, problem.task == "classification", best) if best is not None else []
+    paired = paired_rows(folder, table, records, problem.task, best) if best is not None else []
     choice = {"best": None if best is None else best["arch"], "chosen_on": basis}
     (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n")
     with open(folder / "table.csv", "w", newline="") as f:
@@ -237,16 +234,15 @@ def write_report(folder: Path) -> Path:
         first = next((rec for rec in done if rec["arch"] == r["arch"]), None)  # the maps of its first seed
         if first is not None and has_activation_map(r["arch"]):
             figure = folder / f"maps__{first['run']}.png"
-            if (folder / first["run"] / "checkpoint.pt").exists():
+            if has_checkpoint(folder / first["run"]):
                 figures.append(plot_maps(folder / first["run"], figure))
             elif figure.exists():  # committed results keep the figure, not the weights
                 figures.append(figure)
-    if problem.task == "regression" and best is not None:
+    if not problem.task.classification and best is not None:
         run = next(rec for rec in done if rec["arch"] == best["arch"])  # its first seed
         figures.append(plot_regression(folder / run["run"], folder / f"regression__{run['run']}.png"))
 
-    lo, hi = problem.target_range
-    unit = "error rate" if problem.task == "classification" else f"RMSE (targets in [{lo:g}, {hi:g}])"
+    unit = problem.task.unit(problem.target_range)
     c = meta["config"]
     seeds = meta.get("seeds", [c["seed"]])
     lines = [
@@ -272,13 +268,13 @@ def write_report(folder: Path) -> Path:
         "peak memory is " + (done[0]["summary"]["memory_kind"] if done else "-") + ".",
         "",
     ]
-    lines += paired_section(paired, problem.task == "classification", best, basis)
+    lines += paired_section(paired, problem.task, best, basis)
     if len(seeds) > 1:
         lines += ["Full-test-set error of each seed:", "", "| architecture | " + " | ".join(f"seed {s}" for s in seeds) + " |",
                   "|" + "---|" * (len(seeds) + 1)]
         for r in table:
             by_seed = dict(zip(r["seeds"], r["values"]["test_error"]))
-            cells = ["failed" if str(s) in r["errors"] else "-" if by_seed.get(s) is None else fmt_error(by_seed[s], problem.task) for s in seeds]
+            cells = ["failed" if str(s) in r["errors"] else "-" if by_seed.get(s) is None else problem.task.format(by_seed[s]) for s in seeds]
             lines.append(f"| {r['arch']} | " + " | ".join(cells) + " |")
         lines.append("")
     failures = [rec for rec in records if rec["state"] == "failed"]
@@ -290,7 +286,7 @@ def write_report(folder: Path) -> Path:
     return path
 
 
-def paired_rows(folder: Path, table: list[dict], records: list[dict], classification: bool, best: dict) -> list[dict]:
+def paired_rows(folder: Path, table: list[dict], records: list[dict], task: Task, best: dict) -> list[dict]:
     """Per architecture and seed: its test error with the 95% interval, and the paired test
     against the best architecture's run of the same seed (same test examples)."""
     done = {(rec["arch"], rec["seed"]): rec for rec in records if rec["state"] == "done"}
@@ -298,33 +294,31 @@ def paired_rows(folder: Path, table: list[dict], records: list[dict], classifica
     for r in table:
         for seed in r["seeds"]:
             rec = done.get((r["arch"], seed))
-            if rec is None or not (folder / rec["run"] / "predictions.npz").exists():
+            if rec is None or not has_predictions(folder / rec["run"]):
                 continue
             pred, target = read_predictions(folder / rec["run"])
-            err, lo, hi = error_interval(classification, pred, target)
+            err, lo, hi = task.interval(pred, target)
             row = {"arch": r["arch"], "seed": seed, "test_error": err, "low": lo, "high": hi, "n": len(target), "test": None}
             ref = done.get((best["arch"], seed))
-            if r["arch"] != best["arch"] and ref is not None and (folder / ref["run"] / "predictions.npz").exists():
+            if r["arch"] != best["arch"] and ref is not None and has_predictions(folder / ref["run"]):
                 ref_pred, ref_target = read_predictions(folder / ref["run"])
                 if len(ref_target) == len(target) and (ref_target == target).all():
-                    t = paired_test(classification, pred, ref_pred, target)
+                    t = task.paired(pred, ref_pred, target)
                     row["test"] = {"only_this_worse": t.only_a_worse, "only_best_worse": t.only_b_worse, "p": t.p, "name": t.test}
             out.append(row)
     return out
 
 
-def paired_section(rows: list[dict], classification: bool, best: dict | None, basis: str) -> list[str]:
+def paired_section(rows: list[dict], task: Task, best: dict | None, basis: str) -> list[str]:
     """report.md's section of intervals and paired tests (`paired_rows`)."""
     if best is None or not rows:
         return []
-    fmt = (lambda v: f"{100 * v:.1f}%") if classification else (lambda v: f"{v:.3g}")
-    worse = "wrong" if classification else "larger squared error"
-    name = "exact McNemar" if classification else "Wilcoxon signed-rank on squared errors"
+    fmt, worse, name = task.format, task.worse, task.paired_name
     lines = [
         f"Best architecture, chosen on the {basis} error: **{best['arch']}**"
         + (" (these runs predate the validation split, so the choice read the test set)." if basis == "test" else "."),
         f"Each architecture against it on the same test examples ({name}, two-sided); "
-        f"95% interval {'Wilson' if classification else 'of the MSE through the square root'}:",
+        f"95% intervals ({task.interval_name}):",
         "",
         f"| architecture | seed | test error | 95% interval | examples only it gets {worse} | only the best gets {worse} | p |",
         "|---|---|---|---|---|---|---|",
@@ -342,15 +336,12 @@ def has_activation_map(arch: str) -> bool:
     return hasattr(model_class(arch_family(arch)), "activation_map")
 
 
-FAMILIES = (("activation", "Act"), ("mixin", "Mix-In"), ("stack", "Stack"), ("kernel", "Kernel"), ("baseline", "Base"))
-
-
 def write_table2(folders: list[Path], path: Path) -> Path:
     """Table II over several comparison folders: ours (paper) per problem and family.
 
     For each family the architecture with the lowest mean validation error counts, as the
     paper's "Act" column does for widths; its cell is its test error."""
-    header = ["problem"] + [label for _, label in FAMILIES] + ["range", "budget"]
+    header = ["problem"] + list(PAPER_FAMILIES.values()) + ["range", "budget"]
     metas = [json.loads((Path(f) / "compare.json").read_text()) for f in folders]
     seeds = sorted({tuple(m.get("seeds", [m["config"]["seed"]])) for m in metas})
     lines = [
@@ -373,9 +364,9 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         meta, table, records = table_rows(folder)
         problem = config_problem(meta["config"])
         cells = [problem.name]
-        for fam, _ in FAMILIES:
+        for fam in PAPER_FAMILIES:
             rows = [r for r in table if arch_family(r["arch"]) == fam]
-            paper = fmt_error(problem.paper_errors[fam], problem.task) if fam in problem.paper_errors else "-"
+            paper = problem.task.format(problem.paper_errors[fam], none=NOT_CONVERGED) if fam in problem.paper_errors else "-"
             best, basis = choose_best(rows)
             if best is not None:
                 ours = fmt_mean_std(best["test_error"], best["std"]["test_error"], problem.task) + ("" if basis == "validation" else " †")
@@ -383,8 +374,7 @@ def write_table2(folders: list[Path], path: Path) -> Path:
             else:
                 ours = "failed" if any(r["errors"] for r in rows) else "-"
             cells.append(f"{ours} ({paper})")
-        lo, hi = problem.target_range
-        cells.append("[0, 100%]" if problem.task == "classification" else f"[{lo:g}, {hi:g}]")
+        cells.append(problem.task.error_range(problem.target_range))
         c = meta["config"]
         precision = sorted({p for r in table for p in r.get("precision", [])})
         cells.append(

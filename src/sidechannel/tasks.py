@@ -1,26 +1,56 @@
 """What "classification" and "regression" mean, defined once: the loss (paper Section
 III-A: softmax cross-entropy, mean squared error), the error measure of Table II (error
-rate, RMSE in problem units), the target dtype, and how an error is written."""
+rate, RMSE in problem units) with its interval and paired test, the target dtype, the
+network's output size, and how an error and a target are written.
+
+A problem's `task` is one of these objects; on disk (summary.json, an imported problem's
+description) it is its name. A Task equals its name, so `problem.task == "regression"`
+in code written before it was an object still holds."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+
+from sidechannel.errors import UserError
+
+# Every problem imports this module, and so do the processes that generate datasets,
+# which need neither torch nor scipy: those two are imported where they are used.
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Task:
     name: str
     error_name: str  # what Table II reports
     target_dtype: np.dtype
+    interval_name: str  # the 95% interval of `interval`
+    paired_name: str  # the test of `paired`
+    worse: str  # what makes one model worse than another on an example, in the paired test
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, Task):
+            return self.name == other.name
+        return isinstance(other, str) and self.name == other
+
+    def __hash__(self) -> int:
+        return hash(self.name)
+
+    def __str__(self) -> str:
+        return self.name
 
     @property
     def classification(self) -> bool:
         return self.name == "classification"
 
-    def loss(self) -> torch.nn.Module:
+    def out_dim(self, num_classes: int) -> int:
+        """The network's output size: one score per class, or one value."""
+        return num_classes if self.classification else 1
+
+    def loss(self):
+        """The training loss as a torch module: softmax cross-entropy, or mean squared error."""
+        import torch
+
         return torch.nn.CrossEntropyLoss() if self.classification else torch.nn.MSELoss()
 
     def error(self, pred: np.ndarray, target: np.ndarray) -> float:
@@ -29,10 +59,45 @@ class Task:
             return float(np.mean(pred != target))
         return float(np.sqrt(np.mean((np.asarray(pred, np.float64) - target) ** 2)))
 
-    def format(self, value: float | None) -> str:
+    def interval(self, pred: np.ndarray, target: np.ndarray) -> tuple[float, float, float]:
+        """(error, low, high) with its 95% interval (`stats.error_interval`)."""
+        from sidechannel import stats
+
+        return stats.error_interval(self.classification, pred, target)
+
+    def paired(self, pred_a: np.ndarray, pred_b: np.ndarray, target: np.ndarray):
+        """The paired test of two models on the same examples (`stats.paired_test`, a `stats.Paired`)."""
+        from sidechannel import stats
+
+        return stats.paired_test(self.classification, pred_a, pred_b, target)
+
+    def format(self, value: float | None, none: str = "-") -> str:
+        """An error as Table II writes it: 12.3% or 0.0123 (problem units); `none` for a missing one."""
         if value is None:
-            return "-"
+            return none
         return f"{100 * value:.1f}%" if self.classification else f"{value:.3g}"
+
+    def format_level(self, level: float) -> str:
+        """An error level as a label: 10% or 0.5 (problem units)."""
+        return f"{100 * level:g}%" if self.classification else f"{level:g}"
+
+    def unit(self, target_range: tuple[float, float]) -> str:
+        """What the error is measured in, for a report's sentence."""
+        lo, hi = target_range
+        return "error rate" if self.classification else f"RMSE (targets in [{lo:g}, {hi:g}])"
+
+    def error_range(self, target_range: tuple[float, float]) -> str:
+        """The range an error can take: [0, 100%], or the targets' range."""
+        lo, hi = target_range
+        return "[0, 100%]" if self.classification else f"[{lo:g}, {hi:g}]"
+
+    def targets(self, num_classes: int, target_range: tuple[float, float]) -> str:
+        """The targets in words: "2 classes" or "targets in [0, 4725]"."""
+        lo, hi = target_range
+        return f"{num_classes} classes" if self.classification else f"targets in [{lo:g}, {hi:g}]"
+
+    def format_target(self, value) -> str:
+        return f"class {int(value)}" if self.classification else f"{float(value):.3g}"
 
     def default_levels(self, target_range: tuple[float, float]) -> tuple[float, ...]:
         """Error levels for time-to-reach: error rates, or fractions of the target range."""
@@ -42,10 +107,16 @@ class Task:
         return tuple((hi - lo) * f for f in (0.2, 0.1, 0.05))
 
 
-CLASSIFICATION = Task("classification", "error rate", np.dtype(np.int64))
-REGRESSION = Task("regression", "RMSE", np.dtype(np.float32))
+CLASSIFICATION = Task("classification", "error rate", np.dtype(np.int64), "Wilson", "exact McNemar", "wrong")
+REGRESSION = Task("regression", "RMSE", np.dtype(np.float32), "MSE interval through the square root",
+                  "Wilcoxon signed-rank on squared errors", "larger squared error")
 TASKS = {t.name: t for t in (CLASSIFICATION, REGRESSION)}
 
 
-def get_task(name: str) -> Task:
-    return TASKS[name]
+def get_task(task: str | Task) -> Task:
+    """The Task of a name (or the Task itself); an unknown name is a UserError listing the two."""
+    if isinstance(task, Task):
+        return task
+    if task not in TASKS:
+        raise UserError(f"task {task!r} must be one of {', '.join(TASKS)}")
+    return TASKS[task]

@@ -29,251 +29,30 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import resource
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from sidechannel import __version__, checkpoints
-from sidechannel.datasets import check_memory, config_problem, open_dataset
+from sidechannel import __version__, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
+from sidechannel.config import TrainConfig, config_from_dict, pick_device
+from sidechannel.datasets import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
-from sidechannel.precision import MEMORY_FORMATS, PRECISIONS, autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
-from sidechannel.problems import Batch, Problem
+from sidechannel.normalize import Normalizer, predict
+from sidechannel.precision import autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
+from sidechannel.problems import Batch
+from sidechannel.runs import load_checkpoint, save_checkpoint
 from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded
-from sidechannel.tasks import get_task
-
-SCHEDULES = ("constant", "cosine")
-CLOCKS = ("wall", "cpu")
-
-
-@dataclass
-class TrainConfig:
-    """One training run. Saved as config.json and inside every checkpoint."""
-
-    problem: str = "2d-block-v1"
-    """Problem id (see `sidechannel problems`); the latest version if given without one."""
-    arch: str = "mixin"
-    """Architecture with options, e.g. `activation:hidden=1000`."""
-    spec: str | None = None
-    """Layer spec in the paper's notation; default: the problem's Table I network."""
-    data: str | None = None
-    """Training dataset file; default: generate `train_size` examples from the seed."""
-    test_data: str | None = None
-    """Test dataset file; default: the last `test_size` rows of `data`, or generated."""
-    train_size: int = 100_000
-    """Examples in the training set when generating (unused with `online`)."""
-    val_size: int = 2_000
-    """Examples in the validation set (its own stream, or the `data` rows before the test rows): the curve, time-to-error and every choice read it."""
-    test_size: int = 5_000
-    """Examples in the held-out test set, evaluated once, on the final weights."""
-    problem_params: dict[str, Any] = field(default_factory=dict)
-    """Generator parameters of the problem, when generating (key=value, repeatable)."""
-    batch_size: int = 100
-    """Mini-batch size (the paper: 5 to 200)."""
-    lr: float = 1e-3
-    """Adam learning rate (the peak rate under a schedule)."""
-    steps: int = 2_000
-    """Budget in optimizer steps."""
-    epochs: float | None = None
-    """Budget in passes over the training set; overrides `steps` when given."""
-    time_limit: float | None = None
-    """Budget in seconds of training; the run stops at whichever budget comes first."""
-    clock: str = "wall"
-    """What `time_limit` counts: `wall` seconds, or `cpu` seconds of this process (all its threads; independent of other load)."""
-    eval_every: int = 50
-    """Steps between evaluations on a test subset."""
-    eval_subset: int = 500
-    """Validation examples drawn at random for each evaluation (Section V-A's test subset)."""
-    smooth: int = 10
-    """Evaluations in the moving average of the validation error."""
-    checkpoint_every: int = 500
-    """Steps between checkpoints (one is always written at the end)."""
-    seed: int = 0
-    """Seeds data generation, data order, evaluation subsets and initialization."""
-    device: str = "auto"
-    """`auto` (CUDA, then MPS, then CPU), or a torch device such as `cpu`, `cuda:1`."""
-    precision: str = "auto"
-    """`auto` (bf16 where the device computes it natively, else fp32), `fp32`, `bf16`, or `fp16` (CUDA only)."""
-    memory_format: str = "auto"
-    """Layout of the conv stages: `auto` (the measured faster one), `channels_last` or `contiguous`."""
-    online: bool = False
-    """Draw fresh training examples from the generator every step instead of a fixed training set."""
-    augment: bool = False
-    """Apply a random symmetry of the problem (rotation, mirror) to each training example."""
-    schedule: str = "constant"
-    """Learning-rate schedule: `constant` (the paper's) or `cosine` (decay to 0 over the step budget)."""
-    warmup: int = 0
-    """Steps of linear learning-rate warm-up from 0 (any schedule)."""
-    weight_decay: float = 0.0
-    """Decoupled weight decay (AdamW); 0 keeps the paper's Adam."""
-    error_levels: tuple[float, ...] = ()
-    """Error levels for time-to-reach; default: the problem's task's (see `Task.default_levels`)."""
-    tensorboard: bool = False
-    """Also log the metrics for TensorBoard (needs the tensorboard package)."""
-
-    def total_steps(self, epoch_size: int | None) -> int:
-        if self.epochs is not None and epoch_size is not None:
-            return max(1, math.ceil(self.epochs * epoch_size / self.batch_size))
-        return self.steps
-
-    def validate(self) -> None:
-        """Check every value on its own (before any work): one UserError naming the first bad one."""
-        positive_ints = ("train_size", "val_size", "test_size", "batch_size", "steps", "eval_every", "eval_subset", "smooth", "checkpoint_every")
-        for name in positive_ints:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise UserError(f"{name} must be a whole number >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise UserError(f"seed must be a whole number >= 0, got {self.seed!r}")
-        if not isinstance(self.warmup, int) or isinstance(self.warmup, bool) or self.warmup < 0:
-            raise UserError(f"warmup must be a whole number of steps >= 0, got {self.warmup!r}")
-        for name, value, low in (("lr", self.lr, 0.0), ("epochs", self.epochs, 0.0), ("time_limit", self.time_limit, 0.0)):
-            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > low):
-                raise UserError(f"{name} must be a finite number > 0, got {value!r}")
-        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise UserError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
-        if any(not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) for v in self.error_levels):
-            raise UserError(f"error_levels must be finite numbers >= 0, got {list(self.error_levels)}")
-        for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES), ("clock", CLOCKS)):
-            if getattr(self, name) not in allowed:
-                raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-        if self.online and (self.data is not None or self.test_data is not None):
-            raise UserError("online draws fresh examples from the problem's generator; it cannot be combined with a dataset file (--data/--test-data)")
-        if self.online and self.epochs is not None:
-            raise UserError("epochs counts passes over a fixed training set; an online run has none: give steps instead")
-        if self.test_data is not None and self.data is None:
-            raise UserError("test_data given without data; give both files or neither")
-
-
-def pick_device(name: str) -> torch.device:
-    """The torch device of `name` (`auto`: CUDA, then MPS, then CPU); one that is not there is a UserError."""
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as err:
-        raise UserError(f"unknown device {name!r}: {err}") from None
-    there = {
-        "cpu": True,
-        "cuda": torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count(),
-        "mps": getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available(),
-    }.get(device.type, False)
-    if not there:
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        raise UserError(f"device {name!r} is not available here (CUDA devices: {count}); use auto or cpu")
-    return device
-
-
-class Normalizer:
-    """Problem units <-> network units: occupancy as 0/1 floats, side channel to
-    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range.
-
-    On CUDA the host arrays go through pinned memory with non-blocking copies, so the
-    copy of step t+1 overlaps the compute of step t."""
-
-    def __init__(self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format):
-        low, high = (np.asarray(v, dtype=np.float32) for v in problem.side_range())
-        self.side_low = torch.as_tensor(low, device=device)
-        self.side_scale = torch.as_tensor(2.0 / np.maximum(high - low, 1e-12), device=device)
-        self.regression = not get_task(problem.task).classification
-        self.t_low, t_high = problem.target_range
-        self.t_scale = t_high - self.t_low
-        self.device = device
-        self.layout = layout
-        self._pin = device.type == "cuda"
-
-    def _move(self, array: np.ndarray) -> torch.Tensor:
-        t = torch.from_numpy(np.ascontiguousarray(array))
-        if self._pin:
-            return t.pin_memory().to(self.device, non_blocking=True)
-        return t.to(self.device)
-
-    def inputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        main = self._move(batch.main).unsqueeze(1).float()  # (B, 1, *grid)
-        if self.layout is not torch.contiguous_format:
-            main = main.contiguous(memory_format=self.layout)
-        side = self._move(batch.side)
-        return main, (side - self.side_low) * self.side_scale - 1
-
-    def target(self, batch: Batch) -> torch.Tensor:
-        t = self._move(batch.target)
-        return ((t.float() - self.t_low) / self.t_scale).unsqueeze(1) if self.regression else t.long()
-
-    def prediction(self, out: torch.Tensor) -> torch.Tensor:
-        """Network output -> prediction in problem units (class index or value)."""
-        out = out.float()
-        return out[:, 0] * self.t_scale + self.t_low if self.regression else out.argmax(1)
-
-
-# Cells of main-channel input per inference batch: the first conv stage's output is about
-# channels x cells floats, so this bounds it near 50 x 2^21 x 4 B = 400 MB (Col Arm: 22
-# examples a batch, 20x20 grids: the cap of 500).
-_EVAL_CELLS = 2**21
-
-
-def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int | None = None) -> np.ndarray:
-    """Predictions in problem units for examples[idx], in inference mode under `precision`."""
-    if batch_size is None:
-        batch_size = int(max(1, min(500, _EVAL_CELLS // math.prod(model.main_shape))))
-    was_training = model.training
-    model.eval()
-    preds = []
-    with torch.inference_mode(), autocast(precision, norm.device):
-        for start in range(0, len(idx), batch_size):
-            main, side = norm.inputs(examples.get(idx[start : start + batch_size]))
-            preds.append(norm.prediction(model(main, side)).cpu().numpy())
-    model.train(was_training)
-    return np.concatenate(preds) if preds else np.zeros(0)
-
-
-# --------------------------------------------------------------------------- files
-
-
-def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: dict) -> None:
-    """Write the checkpoint with its checksum; the one it replaces is kept as
-    checkpoint.prev.pt (sidechannel.checkpoints)."""
-    state = {
-        "format": 2,
-        "config": asdict(cfg),
-        "step": step,
-        "model": model.state_dict(),
-        "optim": opt.state_dict(),
-        "extra": extra,
-        "version": __version__,
-    }
-    checkpoints.save(path, state)
-
-
-def load_checkpoint(path: Path) -> dict:
-    """Load without executing code (weights_only) and verify the checksum; a bad file
-    is a one-line UserError naming the last good alternative, if any."""
-    return checkpoints.load(path)
-
-
-def config_from_dict(data: dict) -> TrainConfig:
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise UserError(f"unknown config keys {', '.join(unknown)}")
-    data = dict(data)
-    if "error_levels" in data:
-        data["error_levels"] = tuple(data["error_levels"])
-    return TrainConfig(**data)
 
 
 def _rss_mb() -> float:
@@ -346,7 +125,7 @@ class Run:
         self.rank, self.world = _dist_info()
         problem = config_problem(cfg)
         self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
-        self.problem, self.task, self.out = problem, get_task(problem.task), out
+        self.problem, self.task, self.out = problem, problem.task, out
         if cfg.batch_size % self.world:
             raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")
         if cfg.augment:
@@ -356,7 +135,7 @@ class Run:
         self.device = pick_device(cfg.device)
         self.precision = resolve_precision(cfg.precision, self.device)
         self.layout = memory_format(cfg.memory_format, len(problem.grid_shape), self.precision)
-        self.ckpt_path = out / "checkpoint.pt"
+        self.ckpt_path = runs.checkpoint_path(out)
         ckpt = self._checkpoint(resume)
 
         torch.manual_seed(cfg.seed)
@@ -572,9 +351,8 @@ class _Log:
     def __init__(self, run: Run, *, enabled: bool, progress: bool, on_evaluation=None):
         self.run, self.enabled, self.on_evaluation = run, enabled, on_evaluation
         if enabled:
-            run.out.mkdir(parents=True, exist_ok=True)
-            (run.out / "config.json").write_text(json.dumps(asdict(run.cfg), indent=2) + "\n")
-            _truncate_log(run.out / "metrics.jsonl", run.state.step)
+            runs.write_config(run.out, run.cfg)
+            runs.truncate_metrics(run.out, run.state.step)
         if run.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(run.device)
         self.peak_rss = _rss_mb()
@@ -588,8 +366,7 @@ class _Log:
         row = self.run.evaluate(state, loss)
         self.peak_rss = max(self.peak_rss, _rss_mb())
         state.history.append(row)
-        with open(self.run.out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+        runs.append_metrics(self.run.out, row)
         if self.board is not None:
             for key in ("loss", "val_error", "smoothed_error"):
                 self.board.add_scalar(key, row[key], state.step)
@@ -647,7 +424,7 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test:
     summary = {
         "problem": problem.id,
         "arch": cfg.arch,
-        "task": problem.task,
+        "task": problem.task.name,
         "target_range": list(problem.target_range),
         "status": status,
         "steps": state.step,
@@ -675,7 +452,7 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test:
         "paper_error": problem.paper_errors.get(arch_family(cfg.arch)),
         "version": __version__,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    runs.write_summary(out, summary)
     return summary
 
 
@@ -683,7 +460,7 @@ def _evaluate_test_set(run: Run) -> float:
     """The run's one evaluation of the test set: predictions.npz and the error."""
     all_test = np.arange(len(run.test_set))
     pred, truth = run.predict(run.test_set, all_test), run.test_set.get(all_test).target
-    np.savez_compressed(run.out / "predictions.npz", prediction=pred, target=truth)
+    runs.write_predictions(run.out, pred, truth)
     return run.task.error(pred, truth)
 
 
@@ -691,33 +468,22 @@ def evaluate_test(out: str | Path) -> dict:
     """Evaluate the final weights of a run trained with test=False on its test set, once:
     writes predictions.npz and the summary's test_error; returns the summary."""
     out = Path(out)
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
-        raise UserError(f"{out} has no summary.json; is the run finished?")
-    summary = json.loads(summary_path.read_text())
+    summary = runs.finished_summary(out)
     if summary.get("test_error") is not None:
         raise UserError(f"{out}: the test set was already evaluated (test_error {summary['test_error']:g}); it is evaluated once")
     with folder_lock(out):
-        cfg = config_from_dict(load_checkpoint(out / "checkpoint.pt")["config"])
+        cfg = config_from_dict(load_checkpoint(runs.checkpoint_path(out))["config"])
         run = Run(cfg, out, resume=True)
         try:
             summary.update(test_error=_evaluate_test_set(run), test_size=len(run.test_set))
         finally:
             run.train_source.close()
-        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        runs.write_summary(out, summary)
     return summary
 
 
 def _ckpt_step(path: Path) -> int:
     return load_checkpoint(path)["step"]
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past `step`: a resumed run rewrites them exactly."""
-    if not path.exists():
-        return
-    rows = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    path.write_text("".join(r + "\n" for r in rows))
 
 
 class _StopFlag:

@@ -26,11 +26,9 @@ exact.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import multiprocessing
-import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -42,7 +40,10 @@ from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch
-from sidechannel.train import TrainConfig, config_from_dict, evaluate_test, train
+from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
+from sidechannel.runs import finished_summary, has_checkpoint, load_config
+from sidechannel.train import evaluate_test, train
+from sidechannel.tune_report import counted, write_tune_report
 
 try:
     import tomllib
@@ -51,7 +52,6 @@ except ImportError:  # Python 3.10
 
 PRUNERS = ("median", "halving", "none")
 TRAIN_FIELDS = ("lr", "batch_size", "weight_decay", "online", "augment", "schedule", "warmup", "precision", "epochs")
-COUNTED = ("COMPLETE", "PRUNED", "FAIL")  # trial states that count toward --trials (FAIL: unless interrupted)
 
 
 def _optuna():
@@ -238,6 +238,9 @@ class Setup:
     study: str
     threads: int
 
+    def trial_dir(self, number: int) -> Path:
+        return Path(self.out) / "trials" / f"{number:04d}"
+
     def space_obj(self, problem) -> Space:
         return parse_space(self.space, problem, self.data, "the study's space")
 
@@ -275,13 +278,8 @@ def _open_study(setup: Setup, trials: int, number: int = 0):
                              pruner=_pruner(setup.pruner, setup.base["steps"], setup.base["eval_every"]))
 
 
-def counted(trial) -> bool:
-    """Whether a trial counts toward --trials (an interrupted one does not)."""
-    return trial.state.name in COUNTED and not trial.user_attrs.get("interrupted")
-
-
 def _trial_dir(setup: Setup, number: int) -> Path:
-    return Path(setup.out) / "trials" / f"{number:04d}"
+    return setup.trial_dir(number)
 
 
 def _recover(study, setup: Setup) -> None:
@@ -332,7 +330,7 @@ def _objective(setup: Setup, trial, problem) -> float:
             raise optuna.TrialPruned(f"pruned at step {row['step']} (smoothed validation error {row['smoothed_error']:.4g})")
 
     run = _trial_dir(setup, trial.number) / "run"
-    resume = (run / "checkpoint.pt").exists()
+    resume = has_checkpoint(run)
     summary = train(cfg, run, resume=resume, progress=False, on_evaluation=report, test=False)
     trial.set_user_attr("steps", summary["steps"])
     trial.set_user_attr("ms_per_step", 1000 * summary["seconds_per_step"])
@@ -541,36 +539,15 @@ class _Board:
 
 def finish(setup: Setup, trials: int) -> Path:
     """Evaluate the best trial on the test set (once) and write best.json and the report."""
-    from sidechannel.tune_report import write_tune_report
-
     study = _open_study(setup, trials)
     complete = [t for t in study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
     best = min(complete, key=lambda t: (t.value, t.number)) if complete else None
+    run = None
     if best is not None:
         run = _trial_dir(setup, best.number) / "run"
         with waiting_lock(Path(setup.out) / ".claim.lock"):  # a second process finishing too evaluates nothing twice
-            if json.loads((run / "summary.json").read_text()).get("test_error") is None:
+            if finished_summary(run).get("test_error") is None:
                 evaluate_test(run)
-        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        cfg = load_config(run)
         (Path(setup.out) / "best.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    return write_tune_report(setup, study, best)
-
-
-def train_command(cfg: TrainConfig) -> str:
-    """The `sidechannel train` line that trains `cfg` (the fields that differ from the defaults)."""
-    default = TrainConfig()
-    parts = ["sidechannel train"]
-    for f in dataclasses.fields(TrainConfig):
-        value, base = getattr(cfg, f.name), getattr(default, f.name)
-        if f.name == "device" or (value == base and f.name not in ("problem", "arch")):
-            continue
-        flag = "--" + ("param" if f.name == "problem_params" else f.name).replace("_", "-")
-        if isinstance(value, bool):
-            parts.append(flag if value else "--no-" + flag[2:])
-        elif isinstance(value, dict):
-            parts += [f"{flag} {k}={v}" for k, v in value.items()]
-        elif isinstance(value, (tuple, list)):
-            parts += [f"{flag} {v}" for v in value]
-        else:
-            parts.append(f"{flag} {shlex.quote(str(value))}")
-    return " ".join(parts)
+    return write_tune_report(setup, study, best, run)

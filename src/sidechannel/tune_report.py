@@ -17,10 +17,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sidechannel.config import train_command  # noqa: E402
 from sidechannel.datasets import resolve_problem  # noqa: E402
-from sidechannel.runs import read_predictions  # noqa: E402
-from sidechannel.stats import error_interval  # noqa: E402
-from sidechannel.tasks import get_task  # noqa: E402
+from sidechannel.runs import load_config, read_predictions  # noqa: E402
 
 
 def _save(ax, path: Path) -> Path | None:
@@ -86,13 +85,19 @@ def _pareto(trials, path: Path) -> Path:
     return path
 
 
-def write_tune_report(setup, study, best) -> Path:
-    from sidechannel.train import config_from_dict
-    from sidechannel.tune import _trial_dir, counted, train_command
+COUNTED = ("COMPLETE", "PRUNED", "FAIL")  # trial states that count toward --trials (FAIL: unless interrupted)
 
+
+def counted(trial) -> bool:
+    """Whether a trial counts toward --trials (an interrupted one does not)."""
+    return trial.state.name in COUNTED and not trial.user_attrs.get("interrupted")
+
+
+def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
+    """report.md of the study in `setup.out`; `best_run` is the best trial's run folder."""
     out = Path(setup.out)
     problem = resolve_problem(setup.problem, None, setup.data)
-    task = get_task(problem.task)
+    task = problem.task
     trials = study.get_trials(deepcopy=False)
     states = [t.state.name for t in trials if counted(t)]
     interrupted = sum(bool(t.user_attrs.get("interrupted")) for t in trials)
@@ -109,15 +114,14 @@ def write_tune_report(setup, study, best) -> Path:
     ]
     figures, notes = _figures(setup, study, out)
     if best is not None:
-        run = _trial_dir(setup, best.number) / "run"
-        summary = json.loads((run / "summary.json").read_text())
-        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        run = best_run
+        cfg = load_config(run)
         pred, target = read_predictions(run)
-        err, lo, hi = error_interval(task.classification, pred, target)
+        err, lo, hi = task.interval(pred, target)
         lines += [
             f"Best trial: **{best.number}**, `{cfg.arch}`, validation error {task.format(best.value)}, "
             f"test error {task.format(err)} [{task.format(lo)}, {task.format(hi)}] (95%, "
-            + ("Wilson" if task.classification else "MSE interval through the square root") + f"; {len(target):,} examples).", "",
+            + task.interval_name + f"; {len(target):,} examples).", "",
             "Train it again (or give `best.json` to `sidechannel train --config best.json`):", "",
             "```sh", train_command(cfg), "```", "",
         ]

@@ -121,7 +121,7 @@ def import_(
     arrays = load_arrays(main, side, target, npz)
     p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range,
                       side_range=side_range, spec=spec)
-    kind = f"{p.num_classes} classes" if p.task == "classification" else f"targets in [{p.target_range[0]:g}, {p.target_range[1]:g}]"
+    kind = p.task.targets(p.num_classes, p.target_range)
     measured = f"; measured from the data: {', '.join(p.measured)}" if p.measured else ""
     typer.echo(
         f"wrote {len(arrays[2]):,} examples of {p.id} to {out}: grid {'x'.join(map(str, p.grid_shape))}, side {p.side_dim}, "

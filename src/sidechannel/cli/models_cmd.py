@@ -94,8 +94,8 @@ def problems() -> None:
     for pid in list_problems():
         p = get_problem(pid)
         lo, hi = p.target_range
-        table.add_row(pid, p.name, "x".join(map(str, p.grid_shape)), str(p.side_dim), p.task,
-                      f"[{lo:g}, {hi:g}]" if p.task == "regression" else f"{p.num_classes} classes", p.spec)
+        table.add_row(pid, p.name, "x".join(map(str, p.grid_shape)), str(p.side_dim), p.task.name,
+                      f"{p.num_classes} classes" if p.task.classification else f"[{lo:g}, {hi:g}]", p.spec)
     console().print(table)
 
 

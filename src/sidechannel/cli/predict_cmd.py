@@ -56,8 +56,8 @@ def predict(
         t0 = time.perf_counter()
 
         def fill(f, check) -> None:
-            classification = problem.task == "classification"
-            pred = f.create_dataset("prediction", shape=(n,), dtype=np.int64 if classification else np.float32)
+            classification = problem.task.classification
+            pred = f.create_dataset("prediction", shape=(n,), dtype=problem.task.target_dtype)
             prob = f.create_dataset("probabilities", shape=(n, problem.out_dim), dtype=np.float32) if classification else None
             for start, stop, p, _ in _predictions(predictor, ds, 16 * batch_size):
                 pred[start:stop] = p.value
@@ -84,7 +84,6 @@ def evaluate(
     interval, or RMSE in problem units)."""
     from sidechannel.datasets import open_dataset
     from sidechannel.predict import Predictor
-    from sidechannel.stats import error_interval
 
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
@@ -97,13 +96,14 @@ def evaluate(
     table = Table(title=f"{predictor.arch} on {data.name} ({problem.id}, {len(target):,} examples, {precision})")
     for col in ("subset", "examples", "metric", "value", "95% interval"):
         table.add_column(col, justify="left" if col in ("subset", "metric") else "right")
-    classification = problem.task == "classification"
-    metric = "error rate" if classification else "RMSE"
+    task = problem.task
+    classification = task.classification
+    metric = task.error_name
 
     def row(name: str, mask: np.ndarray) -> None:
         if not mask.any():
             return
-        err, lo, hi = error_interval(classification, pred[mask], target[mask])
+        err, lo, hi = task.interval(pred[mask], target[mask])
         fmt = (lambda v: f"{100 * v:.2f}%") if classification else (lambda v: f"{v:.4g}")
         table.add_row(name, f"{int(mask.sum()):,}", metric, fmt(err), f"{fmt(lo)} .. {fmt(hi)}")
 
@@ -146,6 +146,7 @@ def plan(
     checks only (and lazy PRM without a model); every returned path is checked exactly."""
     from sidechannel import planner as pl
     from sidechannel.predict import Predictor
+    from sidechannel.runs import finished_summary
 
     predictor = Predictor.from_run(run, device=device, precision=precision)
     check = pl.learned_edge_check(predictor)
@@ -178,7 +179,7 @@ def plan(
     typer.echo("per query means; every returned path was re-checked exactly and is valid. wrong free: path edges the model "
                "called free that collide (repaired); wrong blocked: edges it called blocked that were free (found by the fallback)")
     shown = _draw_plan(picture, queries, results, predictor)
-    summary = json.loads((run / "summary.json").read_text())
+    summary = finished_summary(run)
     payload = {"run": str(run), "problem": predictor.problem.id, "arch": predictor.arch, "spec": predictor.cfg.spec,
                "model_test_error": summary.get("test_error"), "scenes": scenes, "seed": seed,
                "nodes": nodes, "neighbors": neighbors, "rounds": rounds, "precision": precision, "device": str(predictor.device),

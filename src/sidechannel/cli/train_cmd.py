@@ -12,7 +12,7 @@ import typer
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
 from sidechannel.errors import UserError
-from sidechannel.train import TrainConfig
+from sidechannel.config import TrainConfig
 
 def _problem_params(problem, items: list[str] | None) -> dict:
     from sidechannel.problems.base import parse_params
@@ -32,9 +32,10 @@ def train_command(
     **fields,
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
-    from sidechannel.runs import run_name
+    from sidechannel.config import config_from_dict
     from sidechannel.datasets import resolve_problem
-    from sidechannel.train import config_from_dict, train
+    from sidechannel.runs import run_name
+    from sidechannel.train import train
 
     saved = _read_config(config) if config is not None else {}
     given = {name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"}
@@ -59,7 +60,7 @@ def train_command(
 
 
 def _read_config(path: Path) -> dict:
-    from sidechannel.train import config_from_dict
+    from sidechannel.config import config_from_dict
 
     try:
         data = json.loads(path.read_text())

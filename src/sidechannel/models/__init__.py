@@ -30,6 +30,16 @@ from sidechannel.models.spec import parse_spec, resolve_spec
 from sidechannel.plugins import MODELS as _GROUP, load_plugins as _load_plugins
 
 
+# The paper's four fusion families and its baseline, as Table II's columns name and order
+# them; every other family is an extension beyond the paper.
+PAPER_FAMILIES = {"activation": "Act", "mixin": "Mix-In", "stack": "Stack", "kernel": "Kernel", "baseline": "Base"}
+
+
+def is_paper_arch(arch: str) -> bool:
+    """Whether `arch` (with options, e.g. `activation:hidden=1000`) is of one of the paper's families."""
+    return arch_family(arch) in PAPER_FAMILIES
+
+
 def _register_plugin(ep, obj) -> None:
     # A module registered its architectures when it was imported; a class is registered
     # here under the entry point's name.
@@ -40,9 +50,11 @@ def _register_plugin(ep, obj) -> None:
 _load_plugins(_GROUP, _register_plugin)  # last: a plugin imports the names above
 
 __all__ = [
+    "PAPER_FAMILIES",
     "SideChannelNet",
     "arch_family",
     "build_model",
+    "is_paper_arch",
     "list_models",
     "model_options",
     "parse_arch",

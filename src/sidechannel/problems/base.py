@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 import numpy as np
 
 from sidechannel.errors import UserError
+from sidechannel.tasks import TASKS, Task
 from sidechannel.values import parse_value
-
-Task = Literal["classification", "regression"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,7 @@ class Problem:
     name: ClassVar[str]  # the paper's name, e.g. "2D Block"
     grid_shape: ClassVar[tuple[int, ...]]  # main channel without the channel axis
     side_dim: ClassVar[int]
-    task: ClassVar[Task]
+    task: ClassVar[Task]  # tasks.CLASSIFICATION or tasks.REGRESSION (a subclass may give the name)
     num_classes: ClassVar[int] = 0  # classification only
     target_range: ClassVar[tuple[float, float]]  # min and max possible target
     spec: ClassVar[str]  # the network of Table I in the paper's layer notation
@@ -66,6 +65,13 @@ class Problem:
     # A named variant (see `register_variant`): the id of the problem whose parameter
     # set it changes; None for a problem in its own right.
     variant_of: ClassVar[str | None] = None
+    # Motion planning with a learned edge check (sidechannel.planner): a plannable
+    # problem's example is an edge query, its side channel the edge's start then goal
+    # point and its label whether the edge is valid; such a problem implements
+    # `edges_valid` (the exact check) and `edge_motion` (what a valid edge does).
+    plannable: ClassVar[bool] = False
+    valid_class: ClassVar[int] = 0  # the label of a valid edge
+    directed: ClassVar[bool] = False  # whether a -> b and b -> a are different edges
 
     @property
     def main_shape(self) -> tuple[int, ...]:
@@ -75,7 +81,14 @@ class Problem:
     @property
     def out_dim(self) -> int:
         """Model output size: number of classes, or 1 for regression."""
-        return self.num_classes if self.task == "classification" else 1
+        return self.task.out_dim(self.num_classes)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # A problem written before tasks were objects (a plugin's) names its task; an
+        # unknown name is left for `check_problem` to report.
+        if isinstance(cls.__dict__.get("task"), str) and cls.__dict__["task"] in TASKS:
+            cls.task = TASKS[cls.__dict__["task"]]
 
     def side_range(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-dimension (low, high) of the side channel, used to normalize it.
@@ -105,6 +118,16 @@ class Problem:
     def _transform(self, batch: Batch, element: np.ndarray) -> Batch:
         """`transform` for a validated (n,) int64 element array."""
         raise NotImplementedError
+
+    def edges_valid(self, grid: np.ndarray, obstacles, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(m,) bool: edge a[i] -> b[i] (a, b (m, D) in cells) is valid in the scene of
+        `grid` (*grid_shape) and the generator's `obstacles` (None where the grid is all).
+        Plannable problems only."""
+        raise NotImplementedError
+
+    def edge_motion(self, obstacles, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(P, D) points the motion of a valid edge a -> b passes; default the straight segment."""
+        return np.stack([a, b])
 
     def require_symmetries(self) -> None:
         """Raise the one-line UserError of `augment` if the problem has no symmetry group

@@ -16,6 +16,7 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.problems.base import _REGISTRY, Batch, Problem
+from sidechannel.tasks import Task
 
 
 class ProblemCheckError(Exception):
@@ -79,12 +80,12 @@ def _check_attributes(problem, fail) -> None:
         fail("attributes", f"grid_shape must be a tuple of positive ints, got {shape!r}")
     if not isinstance(problem.side_dim, int) or problem.side_dim < 1:
         fail("attributes", f"side_dim must be a positive int, got {problem.side_dim!r}")
-    if problem.task not in ("classification", "regression"):
+    if not isinstance(problem.task, Task):
         fail("attributes", f"task must be 'classification' or 'regression', got {problem.task!r}")
     lo, hi = problem.target_range
     if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
         fail("attributes", f"target_range must be finite (min, max), got {problem.target_range}")
-    if problem.task == "classification":
+    if problem.task.classification:
         if not isinstance(problem.num_classes, int) or problem.num_classes < 2:
             fail("attributes", f"a classification problem needs num_classes >= 2, got {problem.num_classes!r}")
         if (lo, hi) != (0, problem.num_classes - 1):
@@ -155,7 +156,7 @@ def _check_batch(problem, batch: Batch, n: int, low, high, fail, what: str) -> N
     expect = {
         "main": ((n, *problem.grid_shape), np.uint8),
         "side": ((n, problem.side_dim), np.float32),
-        "target": ((n,), np.int64 if problem.task == "classification" else np.float32),
+        "target": ((n,), problem.task.target_dtype),
     }
     for name, (shape, dtype) in expect.items():
         array = getattr(batch, name)

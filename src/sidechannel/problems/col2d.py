@@ -22,6 +22,7 @@ from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
+from sidechannel.tasks import REGRESSION, Task
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
 _SIZE = 100
@@ -113,7 +114,7 @@ def _draw_grid(ax, grid: np.ndarray) -> None:
 
 class _Col2D(Problem):
     grid_shape: ClassVar[tuple[int, ...]] = (_SIZE, _SIZE)
-    task: ClassVar[str] = "regression"
+    task: ClassVar[Task] = REGRESSION
     spec: ClassVar[str] = _SPEC
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:

@@ -35,6 +35,7 @@ from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry3d import capsule_hits_cylinder, point_segment_dist2
 from sidechannel.robots import tx90l
+from sidechannel.tasks import REGRESSION, Task
 
 STEPS = 4726  # path length of the paper
 VOXEL = 0.06  # m: 52 x 52 x 34 voxels cover 3.12 m x 3.12 m x 2.04 m
@@ -429,7 +430,7 @@ class ColArm(Problem):
     name: ClassVar[str] = "Col Arm"
     grid_shape: ClassVar[tuple[int, ...]] = GRID
     side_dim: ClassVar[int] = 1
-    task: ClassVar[str] = "regression"
+    task: ClassVar[Task] = REGRESSION
     target_range: ClassVar[tuple[float, float]] = (0.0, float(STEPS - 1))
     spec: ClassVar[str] = "C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500"
     paper_errors: ClassVar[dict[str, float | None]] = {

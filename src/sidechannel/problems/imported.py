@@ -30,6 +30,7 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem
+from sidechannel.tasks import TASKS, Task
 
 KIND = "imported"  # the `kind` of a problem description in a dataset file
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -67,7 +68,7 @@ class ImportedProblem(Problem):
     id: str
     grid_shape: tuple[int, ...]
     side_dim: int
-    task: str
+    task: Task  # its name (the description's) is turned into the Task
     target_range: tuple[float, float]
     side_low: tuple[float, ...]
     side_high: tuple[float, ...]
@@ -80,6 +81,8 @@ class ImportedProblem(Problem):
         return "imported data"
 
     def __post_init__(self):
+        if isinstance(self.task, str) and self.task in TASKS:  # the description's name -> the Task
+            object.__setattr__(self, "task", TASKS[self.task])
         _check_description(self)
 
     def side_range(self) -> tuple[np.ndarray, np.ndarray]:
@@ -95,7 +98,7 @@ class ImportedProblem(Problem):
         title; nothing is known of what the side channel means, so it is printed."""
         grid = batch.main[i].sum(-1) if len(self.grid_shape) == 3 else batch.main[i]
         ax.imshow(grid.T, origin="lower", cmap="Greys", extent=(0, grid.shape[0], 0, grid.shape[1]))
-        target = f"class {int(batch.target[i])}" if self.task == "classification" else f"{float(batch.target[i]):.3g}"
+        target = self.task.format_target(batch.target[i])
         side = ", ".join(f"{v:.3g}" for v in batch.side[i][:6]) + (", ..." if self.side_dim > 6 else "")
         ax.set_title(f"{target}\nside ({side})", fontsize=9)
 
@@ -110,7 +113,7 @@ class ImportedProblem(Problem):
             "id": self.id,
             "grid_shape": list(self.grid_shape),
             "side_dim": self.side_dim,
-            "task": self.task,
+            "task": self.task.name,
             "num_classes": self.num_classes,
             "target_range": list(self.target_range),
             "side_range": [list(self.side_low), list(self.side_high)],
@@ -154,9 +157,9 @@ def _check_description(p: ImportedProblem) -> None:
         raise bad(f"grid_shape {p.grid_shape} must be 2 or 3 positive integers")
     if not isinstance(p.side_dim, int) or p.side_dim < 1:
         raise bad(f"side_dim {p.side_dim!r} must be a positive integer")
-    if p.task not in ("classification", "regression"):
+    if not isinstance(p.task, Task):
         raise bad(f"task {p.task!r} must be classification or regression")
-    if p.task == "classification" and (not isinstance(p.num_classes, int) or p.num_classes < 2):
+    if p.task.classification and (not isinstance(p.num_classes, int) or p.num_classes < 2):
         raise bad(f"num_classes {p.num_classes!r} must be an integer >= 2")
     lo, hi = _floats(p.target_range, 2, "target_range", bad)
     if not lo < hi:
@@ -212,8 +215,9 @@ def from_arrays(
     (n,) numbers; target: (n,) (or (n, 1)) labels or values. Ranges are strings
     "LOW,HIGH"; `side_range` holds one for every entry or one per entry. Every problem
     with the arrays is a one-line UserError naming the array, and a row where it shows."""
-    if task not in ("classification", "regression"):
+    if task not in TASKS:
         raise UserError(f"task {task!r} must be classification or regression")
+    task = TASKS[task]
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise UserError(f"name {name!r} must start with a letter or digit and hold only letters, digits, '.', '_' and '-'")
     arrays = {"main": np.asarray(main), "side": np.asarray(side), "target": np.asarray(target)}
@@ -273,7 +277,7 @@ def from_arrays(
         low, high = side.min(axis=0), side.max(axis=0)
         measured.append("side_range")
 
-    if task == "classification":
+    if task.classification:
         if target.dtype.kind == "f":
             frac = target != np.round(target)
             if frac.any():

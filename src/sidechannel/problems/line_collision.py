@@ -17,8 +17,9 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
-from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit
+from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit, segments_hit_grid
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
+from sidechannel.tasks import CLASSIFICATION, Task
 
 _SPEC = "C3/50-M2-C4/30-M2-F100-F100"  # Table I, shared by the three problems
 
@@ -50,10 +51,15 @@ def _points_in_cells(cells: np.ndarray, shape: tuple[int, ...], rng: np.random.G
 class _LineCollision(Problem):
     """Shared machinery; each subclass supplies its obstacles and its end points."""
 
-    task: ClassVar[str] = "classification"
+    task: ClassVar[Task] = CLASSIFICATION
     num_classes: ClassVar[int] = 2
     target_range: ClassVar[tuple[float, float]] = (0.0, 1.0)
     spec: ClassVar[str] = _SPEC
+
+    plannable: ClassVar[bool] = True  # an edge is valid iff the segment misses every occupied cell (label 0)
+
+    def edges_valid(self, grid, obstacles, a, b):
+        return ~segments_hit_grid(grid, a, b)
 
     def side_range(self) -> tuple[np.ndarray, np.ndarray]:
         dims = len(self.grid_shape)

@@ -204,9 +204,8 @@ def generate(problem: Problem, n: int, rng: np.random.Generator) -> Batch:
     """`problem.generate` written one example at a time: the same distribution and the
     same label definition, though not the same random stream."""
     rows = [_EXAMPLE[problem.id](problem, rng) for _ in range(n)]
-    target_dtype = np.int64 if problem.task == "classification" else np.float32
     return Batch(
         main=np.stack([r[0] for r in rows]).astype(np.uint8),
         side=np.array([r[1] for r in rows], dtype=np.float32),
-        target=np.array([r[2] for r in rows], dtype=target_dtype),
+        target=np.array([r[2] for r in rows], dtype=problem.task.target_dtype),
     )

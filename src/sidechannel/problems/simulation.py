@@ -34,6 +34,7 @@ from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
+from sidechannel.tasks import CLASSIFICATION, Task
 
 REACHED, SETTLED, BUDGET = 1, 0, 2  # outcomes of one simulation; only REACHED is label 1
 
@@ -341,7 +342,7 @@ class Simulation(Problem):
     name: ClassVar[str] = "Simulation"
     grid_shape: ClassVar[tuple[int, ...]] = (100, 100)
     side_dim: ClassVar[int] = 4
-    task: ClassVar[str] = "classification"
+    task: ClassVar[Task] = CLASSIFICATION
     num_classes: ClassVar[int] = 2
     target_range: ClassVar[tuple[float, float]] = (0.0, 1.0)
     spec: ClassVar[str] = "C15/50-M2-C14/30-M3-C5/20-M2-F100-F100"
@@ -349,6 +350,11 @@ class Simulation(Problem):
         "activation": 0.239, "mixin": 0.268, "stack": 0.350, "kernel": None, "baseline": 0.470,
     }
     symmetries: ClassVar[tuple[str, ...]] = SQUARE
+    # An edge a -> b is a compliant motion, valid iff released at a, pulled toward b, the
+    # point reaches b (label 1); the motion from b to a is another one.
+    plannable: ClassVar[bool] = True
+    valid_class: ClassVar[int] = REACHED
+    directed: ClassVar[bool] = True
 
     num_triangles: int = 22
     """Triangles per example (they may overlap)."""
@@ -422,6 +428,13 @@ class Simulation(Problem):
         """Outcomes (n,) for triangles (n, K, 3, 2) and start/goal (n, 2) in cells."""
         count = np.full(len(tris), tris.shape[1], dtype=np.int64)
         return simulate(tris, count, start, goal, size=float(self.grid_shape[0]), max_events=self.max_events)
+
+    def edges_valid(self, grid, obstacles, a, b):
+        """`obstacles`: the scene's triangles (K, 3, 2)."""
+        return self.simulate(np.broadcast_to(obstacles, (len(a), *obstacles.shape)), a, b) == REACHED
+
+    def edge_motion(self, obstacles, a, b):
+        return trajectory(obstacles, a, b, size=float(self.grid_shape[0]), max_events=self.max_events)[1]
 
     def draw(self, ax, batch: Batch, i: int) -> None:
         """Fig. 7: the grid, the triangles and the simulated trajectory when the batch

@@ -1,0 +1,76 @@
+"""Problem units <-> network units, and batched inference (paper Section III-A: the
+network's inputs are the occupancy grid and the side-channel vector; its output a class
+score or a value): the one conversion that training, evaluation and prediction share."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from sidechannel.batches import Examples
+from sidechannel.precision import autocast
+from sidechannel.problems import Batch, Problem
+
+
+class Normalizer:
+    """Problem units <-> network units: occupancy as 0/1 floats, side channel to
+    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range.
+
+    On CUDA the host arrays go through pinned memory with non-blocking copies, so the
+    copy of step t+1 overlaps the compute of step t."""
+
+    def __init__(self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format):
+        low, high = (np.asarray(v, dtype=np.float32) for v in problem.side_range())
+        self.side_low = torch.as_tensor(low, device=device)
+        self.side_scale = torch.as_tensor(2.0 / np.maximum(high - low, 1e-12), device=device)
+        self.regression = not problem.task.classification
+        self.t_low, t_high = problem.target_range
+        self.t_scale = t_high - self.t_low
+        self.device = device
+        self.layout = layout
+        self._pin = device.type == "cuda"
+
+    def _move(self, array: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if self._pin:
+            return t.pin_memory().to(self.device, non_blocking=True)
+        return t.to(self.device)
+
+    def inputs(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        main = self._move(batch.main).unsqueeze(1).float()  # (B, 1, *grid)
+        if self.layout is not torch.contiguous_format:
+            main = main.contiguous(memory_format=self.layout)
+        side = self._move(batch.side)
+        return main, (side - self.side_low) * self.side_scale - 1
+
+    def target(self, batch: Batch) -> torch.Tensor:
+        t = self._move(batch.target)
+        return ((t.float() - self.t_low) / self.t_scale).unsqueeze(1) if self.regression else t.long()
+
+    def prediction(self, out: torch.Tensor) -> torch.Tensor:
+        """Network output -> prediction in problem units (class index or value)."""
+        out = out.float()
+        return out[:, 0] * self.t_scale + self.t_low if self.regression else out.argmax(1)
+
+
+# Cells of main-channel input per inference batch: the first conv stage's output is about
+# channels x cells floats, so this bounds it near 50 x 2^21 x 4 B = 400 MB (Col Arm: 22
+# examples a batch, 20x20 grids: the cap of 500).
+_EVAL_CELLS = 2**21
+
+
+def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int | None = None) -> np.ndarray:
+    """Predictions in problem units for examples[idx], in inference mode under `precision`."""
+    if batch_size is None:
+        batch_size = int(max(1, min(500, _EVAL_CELLS // math.prod(model.main_shape))))
+    was_training = model.training
+    model.eval()
+    preds = []
+    with torch.inference_mode(), autocast(precision, norm.device):
+        for start in range(0, len(idx), batch_size):
+            main, side = norm.inputs(examples.get(idx[start : start + batch_size]))
+            preds.append(norm.prediction(model(main, side)).cpu().numpy())
+    model.train(was_training)
+    return np.concatenate(preds) if preds else np.zeros(0)
