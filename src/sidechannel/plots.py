@@ -31,12 +31,13 @@ def _arch(run_dir: Path) -> str:
 def _error_label(run_dir: Path) -> tuple[str, bool]:
     problem = config_problem(read_config(run_dir))
     if problem.task.classification:
-        return "test error rate (smoothed)", True
-    return f"test RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
+        return "validation error rate (smoothed)", True
+    return f"validation RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
 
 
 def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
-    """Fig. 9: the smoothed test error of every run, against steps and against time.
+    """Fig. 9: the smoothed validation error of every run (the paper's curve was on its test
+    pool; ours reads the validation set), against steps and against time.
     The seeds of one architecture share its colour and its legend entry."""
     runs = run_dirs(folder)
     meta = Path(folder) / "compare.json"
@@ -52,7 +53,8 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
         rows = read_metrics(run)
         err = np.array([r["smoothed_error"] for r in rows]) * (100 if percent else 1)
         # Solid: the paper's architectures; dashed: the ones beyond it.
-        style = dict(color=colors[(2 * i) % 20 + (2 * i) // 20], ls="-" if is_paper_arch(arch) else "--")
+        # Markers: a run with one evaluation is a point, which a line alone would not show.
+        style = dict(color=colors[(2 * i) % 20 + (2 * i) // 20], ls="-" if is_paper_arch(arch) else "--", marker="o", ms=2.5)
         first = run == next(r for r in runs if _arch(r) == arch)
         axes[0].plot([r["step"] for r in rows], err, label=arch if first else None, **style)
         axes[1].plot([r["time"] for r in rows], err, **style)
@@ -107,7 +109,7 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
         # Cell (i, j) covers [i, i+1) x [j, j+1), as in the problems' pictures.
         im = ax.imshow(flat.T, origin="lower", cmap="inferno", extent=(0, flat.shape[0], 0, flat.shape[1]))
         ax.set_title("activation map" + (" (max over last axis)" if three_d else ""))
-        fig.colorbar(im, ax=ax, fraction=0.046)
+        fig.colorbar(im, ax=ax, fraction=0.046).set_label("map value (multiplies the input cell)")
         if three_d:
             ax = fig.add_subplot(n, cols, cols * i + 3, projection="3d")
             top = np.argsort(m.ravel())[-500:]

@@ -92,7 +92,8 @@ def show(
     out = check_file_target(out or Path(f"{p.id}.png"))
     cols = min(len(batch), 3)
     rows = math.ceil(len(batch) / cols)
-    fig = Figure(figsize=(3.3 * cols, 3.5 * rows + 0.4), layout="constrained")
+    fig = Figure(figsize=(3.3 * cols, 3.7 * rows + 0.4), layout="constrained")
+    fig.get_layout_engine().set(hspace=0.06)  # room between a panel's start/goal caption and the title below it
     for i in range(len(batch)):
         ax = fig.add_subplot(rows, cols, i + 1, **p.axes_kwargs())
         p.draw(ax, batch, i)
