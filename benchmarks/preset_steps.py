@@ -23,7 +23,8 @@ import torch
 
 from sidechannel.models import build_model, parse_arch
 from sidechannel.problems import get_problem, list_problems
-from sidechannel.compare import PRESETS, default_archs, machine_description
+from sidechannel.compare import default_archs, machine_description
+from sidechannel.presets import PRESETS
 
 
 def step_ms(problem, arch: str, batch: int, steps: int) -> float:

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sidechannel.compare import PRESETS, default_archs
+from sidechannel.compare import default_archs
+from sidechannel.presets import PRESETS
 from sidechannel.streams import STREAM_TRAIN_SET
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size

@@ -205,7 +205,8 @@ def test_missing_ray_is_one_line_naming_the_extra(tmp_path, monkeypatch):
 
 
 def test_cpu_preset_has_a_budget_for_each_paper_problem():
-    from sidechannel.compare import PAPER_PROBLEMS, PRESETS, default_archs
+    from sidechannel.compare import default_archs
+    from sidechannel.presets import PAPER_PROBLEMS, PRESETS
     from sidechannel.problems import get_problem, list_problems
 
     cpu = PRESETS["cpu"]

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -71,3 +73,10 @@ def test_module_level_imports_have_no_cycle():
 def test_only_runs_spells_a_run_file_name(name):
     spelled = [str(p.relative_to(SRC)) for p in MODULES.values() if re.search(rf"[\"']{re.escape(name)}[\"']", p.read_text())]
     assert spelled == ["runs.py"]
+
+
+def test_the_command_line_starts_without_the_heavy_modules():
+    # The rule of sidechannel/cli/__init__.py: heavy imports inside the command functions.
+    code = "import sys, sidechannel.cli; print(sorted(m for m in ('torch', 'matplotlib', 'h5py') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"

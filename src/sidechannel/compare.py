@@ -20,7 +20,7 @@ import re
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -32,86 +32,13 @@ from sidechannel.errors import UserError
 from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.fsio import locks_folder
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
+from sidechannel.presets import PRESETS, Preset
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import clear_failure, has_checkpoint, has_config, last_row, last_step, read_config, read_summary, run_name, started_since, write_failure
-from sidechannel.config import TrainConfig, config_from_dict, pick_device
+from sidechannel.config import TrainConfig, config_from_dict
+from sidechannel.precision import pick_device
 from sidechannel.train import train
-
-@dataclass(frozen=True)
-class Budget:
-    """What one run of a comparison gets: the TrainConfig fields a preset sets."""
-
-    steps: int
-    batch_size: int
-    train_size: int
-    test_size: int  # the validation set is as large (val_size)
-    eval_every: int
-    eval_subset: int
-    smooth: int
-    time_limit: float | None  # seconds of training per run, a safety net on slow machines
-
-    def config_fields(self) -> dict:
-        """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
-        set as large as the test set)."""
-        return {**asdict(self), "val_size": self.test_size, "checkpoint_every": max(self.eval_every, self.steps // 10)}
-
-
-@dataclass(frozen=True)
-class Preset:
-    """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
-    problem (looked up by its full id, then by the id without its `-vN` version)."""
-
-    name: str
-    description: str
-    default: Budget
-    activation_widths: tuple[int, ...]
-    per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-
-    def budget(self, problem_id: str) -> Budget:
-        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
-        return replace(self.default, **changes)
-
-
-_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
-
-# The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
-# one thread each) in about an hour on the reference 2-core Xeon (AMX) when it is otherwise
-# idle. Budgets are in steps, so a cell does not depend on the machine's load; the
-# 20-minute time_limit is only a safety net. Measured ms per training step at these
-# batches, bf16 autocast and channels-last, one thread (benchmarks/train_speed.py, CPU
-# time): 20x20 networks 17-47, 3D Block 58-220, 100x100 networks about 145-500, Col Arm
-# 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). fp32 costs 1.2-3.5x
-# more (benchmarks/preset_steps.py has fp32 times measured on a loaded machine).
-_CPU_SAFETY = 1200.0
-_CPU_BUDGETS = {
-    "2d-block": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "2d-indep": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "3d-block": dict(steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "simulation": dict(steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-f": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-v": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col-arm": dict(steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY),
-}
-
-PRESETS = {
-    "quick": Preset(
-        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
-        _QUICK, activation_widths=(10, 1000),
-    ),
-    "cpu": Preset(
-        "cpu", "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
-        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
-    ),
-    "paper": Preset(
-        "paper", "long budgets for a GPU, as in the paper's Table II",
-        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
-        activation_widths=(10, 1000, 2000),
-    ),
-}
-
-# Table II's rows, in the paper's order: `reproduce`'s default problems.
-PAPER_PROBLEMS = ("2d-block", "2d-indep", "3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
 
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
@@ -229,8 +156,26 @@ class PlannedRun:
         return self.path.name
 
 
-def comparison_name(problem_id: str, preset: str, seeds: list[int]) -> str:
-    return f"compare__{problem_id}__{preset}__{'-'.join(map(str, seeds))}"
+def budget_label(preset: str, overrides: Mapping[str, Any] | None = None) -> str:
+    """The preset and the fields that override it, for a folder name: `quick`, `quick-steps50`,
+    `quick-batch_size20-online`; so that changing an override does not reuse the earlier folder."""
+    parts = [preset]
+    for key, value in sorted((overrides or {}).items()):
+        if isinstance(value, bool):
+            text = key if value else f"no_{key}"
+        elif isinstance(value, dict):
+            text = key + ",".join(f"{k}={v}" for k, v in sorted(value.items()))
+        elif isinstance(value, (list, tuple)):
+            text = key + ",".join(map(str, value))
+        else:
+            text = f"{key}{value}"
+        parts.append(re.sub(r"[^A-Za-z0-9=.,_-]+", "_", text))
+    return "-".join(parts)
+
+
+def comparison_name(problem_id: str, preset: str, seeds: list[int], overrides: Mapping[str, Any] | None = None) -> str:
+    """`compare__2d-block-v1__quick__0`, or `compare__2d-block-v1__quick-steps50__0` with overrides."""
+    return f"compare__{problem_id}__{budget_label(preset, overrides)}__{'-'.join(map(str, seeds))}"
 
 
 def plan(

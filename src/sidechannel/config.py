@@ -1,22 +1,23 @@
 """A training run's settings (paper Section III-F's training recipe and Section V-A's
 measurements, and the extensions beyond them): one `TrainConfig` dataclass whose every
-field has a one-line docstring (the command line is generated from them), its checks,
-and the device it names. Saved as a run's config.json and inside every checkpoint."""
+field has a one-line docstring (the command line is generated from them), and its checks. Saved as a run's config.json and inside every checkpoint.
+
+Plain data, imported by the command line to generate its options without loading torch."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import shlex
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-
 from sidechannel.errors import UserError
-from sidechannel.precision import MEMORY_FORMATS, PRECISIONS
 
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # sidechannel.precision says what each means
+MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
+# The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
+INFERENCE_PRECISIONS = ("fp32", "bf16")
 SCHEDULES = ("constant", "cosine")
 CLOCKS = ("wall", "cpu")
 
@@ -118,29 +119,6 @@ class TrainConfig:
             raise UserError("epochs counts passes over a fixed training set; an online run has none: give steps instead")
         if self.test_data is not None and self.data is None:
             raise UserError("test_data given without data; give both files or neither")
-
-
-def pick_device(name: str) -> torch.device:
-    """The torch device of `name` (`auto`: CUDA, then MPS, then CPU); one that is not there is a UserError."""
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as err:
-        raise UserError(f"unknown device {name!r}: {err}") from None
-    there = {
-        "cpu": True,
-        "cuda": torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count(),
-        "mps": getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available(),
-    }.get(device.type, False)
-    if not there:
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        raise UserError(f"device {name!r} is not available here (CUDA devices: {count}); use auto or cpu")
-    return device
 
 
 def config_from_dict(data: dict) -> TrainConfig:

@@ -12,22 +12,22 @@ Measured on the reference CPU (benchmarks/train_speed.py, one thread, CPU time):
 speeds every network up, in fp32 and in bf16 (3D Block baseline at batch 20: bf16 80.5
 ms contiguous, 58.1 ms channels-last; fp32 91.6 and 63.9), so `auto` uses it always; the
 choice stays a setting for devices where it is not faster.
+
+The device a run names (`pick_device`) is here too, beside what it computes natively.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import warnings
 
 import torch
 
+from sidechannel.config import INFERENCE_PRECISIONS, MEMORY_FORMATS, PRECISIONS
 from sidechannel.errors import UserError
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-# The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
-INFERENCE_PRECISIONS = ("fp32", "bf16")
-MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -107,3 +107,26 @@ def to_memory_format(model: torch.nn.Module, layout: torch.memory_format) -> tor
             if module.weight.dim() == (4 if layout is torch.channels_last else 5):
                 module.to(memory_format=layout)
     return model
+
+
+def pick_device(name: str) -> torch.device:
+    """The torch device of `name` (`auto`: CUDA, then MPS, then CPU); one that is not there is a UserError."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise UserError(f"unknown device {name!r}: {err}") from None
+    there = {
+        "cpu": True,
+        "cuda": torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count(),
+        "mps": getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available(),
+    }.get(device.type, False)
+    if not there:
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        raise UserError(f"device {name!r} is not available here (CUDA devices: {count}); use auto or cpu")
+    return device

@@ -24,8 +24,8 @@ from torch import nn
 
 from sidechannel.errors import UserError
 from sidechannel.problems import Problem
-from sidechannel.precision import autocast, check_inference_precision
-from sidechannel.config import TrainConfig, pick_device
+from sidechannel.precision import autocast, check_inference_precision, pick_device
+from sidechannel.config import TrainConfig
 from sidechannel.normalize import Normalizer
 from sidechannel.runs import finished_run, load_run
 

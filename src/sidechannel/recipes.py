@@ -100,8 +100,11 @@ def _folder(out: Path, recipe: str, arch: str) -> Path:
 def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], seconds: float, seeds: list[int] = (0,),
                       clock: str = "cpu", batch_size: int = 100, spec: str | None = None, train_size: int = PAPER_TRAIN_SIZE,
                       val_size: int = 5_000, test_size: int = 5_000, threads: int | None = 1, jobs: int = 1,
-                      progress: bool = False, isolate: bool = True) -> Path:
-    """Train `archs` on `problem_id` under each recipe and seed for `seconds` each; returns recipes.md."""
+                      overrides: dict | None = None, progress: bool = False, isolate: bool = True) -> Path:
+    """Train `archs` on `problem_id` under each recipe and seed for `seconds` each; returns recipes.md.
+
+    overrides: TrainConfig fields every run of both recipes takes (e.g. {"lr": 3e-4});
+    not the ones the recipes or the time budget set."""
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise UserError(f"the budget must be a positive number of seconds, got {seconds}")
     if clock not in CLOCKS:
@@ -117,11 +120,14 @@ def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], sec
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder")
     common = {"batch_size": batch_size, "val_size": val_size, "test_size": test_size, "eval_subset": min(500, val_size),
-              "smooth": 10, "time_limit": float(seconds), "clock": clock, "device": "cpu", **({"spec": spec} if spec else {})}
+              "smooth": 10, "time_limit": float(seconds), "clock": clock, "device": "cpu", **({"spec": spec} if spec else {}),
+              **(overrides or {})}
     plan_file = out / "plan.json"  # the measured costs, fixed once so that a re-run resumes
     saved = json.loads(plan_file.read_text()) if plan_file.exists() else {}
     if saved and (saved.get("seconds"), saved.get("clock")) != (seconds, clock):
         raise UserError(f"{out} was planned for {saved.get('seconds')} s on the {saved.get('clock')} clock; use another --out")
+    if saved and saved.get("overrides", {}) != json.loads(json.dumps(overrides or {})):
+        raise UserError(f"{out} was planned with other options ({saved.get('overrides', {})}); use another --out")
     costs = saved.get("costs", {})
     for recipe in RECIPES:
         for arch in archs:
@@ -141,7 +147,7 @@ def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], sec
                 fields.update(steps=n, checkpoint_every=max(10, n // 10))
             planned.append(plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu"))
     out.mkdir(parents=True, exist_ok=True)
-    plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "costs": costs}, indent=2) + "\n")
+    plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
     for (meta, runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
         folder = _folder(out, recipe, arch)
         folder.mkdir(parents=True, exist_ok=True)

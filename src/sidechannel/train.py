@@ -43,13 +43,13 @@ import torch.distributed as dist
 
 from sidechannel import __version__, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
-from sidechannel.config import TrainConfig, config_from_dict, pick_device
+from sidechannel.config import TrainConfig, config_from_dict
 from sidechannel.datasets import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
 from sidechannel.normalize import Normalizer, predict
-from sidechannel.precision import autocast, grad_scaler, memory_format, resolve_precision, to_memory_format
+from sidechannel.precision import autocast, grad_scaler, pick_device, memory_format, resolve_precision, to_memory_format
 from sidechannel.problems import Batch
 from sidechannel.runs import load_checkpoint, save_checkpoint
 from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded

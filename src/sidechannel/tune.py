@@ -35,7 +35,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from sidechannel.compare import PRESETS, check_run_options, cpu_cores, machine_description
+from sidechannel.compare import check_run_options, cpu_cores, machine_description
+from sidechannel.presets import PRESETS
 from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock

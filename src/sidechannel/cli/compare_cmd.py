@@ -10,15 +10,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from sidechannel import plots
 from sidechannel.cli import app
-from sidechannel.compare import PAPER_PROBLEMS, PRESETS, check_run_options, comparison_name, parse_problems, parse_seeds
-from sidechannel.compare import compare as run_compare
-from sidechannel.compare import reproduce as run_reproduce
-from sidechannel.datasets import resolve_problem
+from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
-from sidechannel.problems import get_problem
-from sidechannel.report import write_report
+from sidechannel.presets import PAPER_PROBLEMS, PRESETS
 
 plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")
@@ -26,7 +22,8 @@ app.add_typer(plot_app, name="plot")
 _PRESETS_HELP = ", ".join(f"{name} ({p.description})" for name, p in PRESETS.items())
 _JOBS_HELP = "Runs at once; each gets max(1, cores // jobs) torch threads unless --threads is given."
 _SEEDS_HELP = "Comma-separated seeds (of data, order and initialization); several give mean ± std per cell."
-_EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pip install 'sidechannel[ray]')."
+# "\[ray]": rich markup would take [ray] for a style tag and drop it from the help.
+_EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pip install 'sidechannel\\[ray]')."
 
 
 def parse_jobs(text: str) -> int:
@@ -35,65 +32,93 @@ def parse_jobs(text: str) -> int:
     return int(text)
 
 
-def _overrides(**values) -> dict:
-    return {k: v for k, v in values.items() if v is not None}
+def _run_parameters(skip: tuple[str, ...]) -> list:
+    """TrainConfig's fields as options that override the preset's budget: none has a
+    default, so only the ones given on the command line count (`given_fields`)."""
+    params = config_parameters(TrainConfig, skip=skip, rename={"problem_params": "param"})
+    return [p.replace(default=None) for p in params]
 
 
-@app.command()
+def _overrides(ctx: typer.Context, fields: dict, problem_id: str | None = None) -> dict:
+    """The TrainConfig fields given on the command line, as TrainConfig values."""
+    from sidechannel.problems.base import parse_params
+
+    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
+    if "problem_params" in overrides:
+        overrides["problem_params"] = parse_params(problem_id, overrides["problem_params"])
+    if "error_levels" in overrides:
+        overrides["error_levels"] = tuple(overrides["error_levels"])
+    return overrides
+
+
+# Compare's own --arch, --seeds, --data and --device stand for those fields.
+_COMPARE_SKIP = ("problem", "arch", "seed", "data", "device")
+# Reproduce runs the paper's problems: no field that names one problem's data or parameters.
+_REPRODUCE_SKIP = _COMPARE_SKIP + ("test_data", "problem_params")
+
+
 def compare(
+    ctx: typer.Context,
     problem: Annotated[Optional[str], typer.Argument(help="Problem id, e.g. 2d-block; may be left out with --data (the file's problem).")] = None,
-    preset: Annotated[str, typer.Option(help=f"Budget: {_PRESETS_HELP}.")] = "quick",
+    preset: Annotated[str, typer.Option(help=f"Budget: {_PRESETS_HELP}. Every TrainConfig option given below overrides it.")] = "quick",
     arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=1000 (repeatable); 'paper' (default) is the paper's set, 'all' adds every other registered one.")] = None,
-    out: Annotated[Optional[Path], typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset}__{seeds}. Running again resumes it.")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset and overrides}__{seeds}. Running again resumes it.")] = None,
     seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP)] = "1",
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
     data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating (e.g. from `sidechannel import`).")] = None,
-    test_data: Annotated[Optional[str], typer.Option(help="Held-out test file; default: the last --test-size rows of --data.")] = None,
-    test_size: Annotated[Optional[int], typer.Option(help="Test pool size; default the preset's, at most a fifth of a --data file.")] = None,
-    steps: Annotated[Optional[int], typer.Option(help="Override the preset's step budget.")] = None,
-    time_limit: Annotated[Optional[float], typer.Option(help="Override the preset's seconds per run.")] = None,
-    batch_size: Annotated[Optional[int], typer.Option(help="Override the preset's batch size.")] = None,
-    spec: Annotated[Optional[str], typer.Option(help="Network for every architecture instead of the problem's Table I one.")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
+    **fields,
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
+    from sidechannel.compare import check_run_options, comparison_name, parse_seeds
+    from sidechannel.compare import compare as run_compare
+    from sidechannel.datasets import resolve_problem
+
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
     check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
-    pid = resolve_problem(problem, None, data, test_data).id
-    out = out or Path("runs") / comparison_name(pid, preset, seed_list)
-    overrides = _overrides(steps=steps, time_limit=time_limit, batch_size=batch_size, spec=spec, test_data=test_data, test_size=test_size)
+    pid = resolve_problem(problem, None, data, fields["test_data"]).id
+    overrides = _overrides(ctx, fields, pid)
+    out = out or Path("runs") / comparison_name(pid, preset, seed_list, overrides)
     run_compare(pid, out, preset=preset, archs=arch, seeds=seed_list, data=data, overrides=overrides, device=device,
                 progress=progress, threads=threads, jobs=n_jobs, executor=executor)
-    typer.echo(f"report: {out / 'report.md'}")
+    typer.echo(f"wrote {out / 'report.md'}")
 
 
-@app.command()
 def reproduce(
+    ctx: typer.Context,
     problems: Annotated[Optional[str], typer.Option(help="Comma-separated problem ids; default the seven of Table II, in its order.")] = None,
-    preset: Annotated[str, typer.Option(help=f"Budget for every problem: {_PRESETS_HELP}.")] = "quick",
-    out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset}__{seeds}. Running again resumes it.")] = None,
+    preset: Annotated[str, typer.Option(help=f"Budget for every problem: {_PRESETS_HELP}. Every TrainConfig option given below overrides it.")] = "quick",
+    out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset and overrides}__{seeds}. Running again resumes it.")] = None,
     seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP + " The runs of all problems share the jobs.")] = "1",
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
-    steps: Annotated[Optional[int], typer.Option(help="Override the preset's step budget.")] = None,
-    time_limit: Annotated[Optional[float], typer.Option(help="Override the preset's seconds per run.")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
+    **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
+    from sidechannel.compare import budget_label, check_run_options, parse_problems, parse_seeds
+    from sidechannel.compare import reproduce as run_reproduce
+
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
     check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
     ids = parse_problems(problems if problems is not None else ",".join(PAPER_PROBLEMS))
-    out = out or Path("runs") / f"reproduce__{preset}__{'-'.join(map(str, seed_list))}"
-    path = run_reproduce(ids, out, preset=preset, seeds=seed_list, overrides=_overrides(steps=steps, time_limit=time_limit),
+    overrides = _overrides(ctx, fields)
+    out = out or Path("runs") / f"reproduce__{budget_label(preset, overrides)}__{'-'.join(map(str, seed_list))}"
+    path = run_reproduce(ids, out, preset=preset, seeds=seed_list, overrides=overrides,
                          device=device, progress=progress, threads=threads, jobs=n_jobs, executor=executor)
     typer.echo(path.read_text())
+    typer.echo(f"wrote {path}")
+
+
+app.command("compare")(with_parameters(compare, _run_parameters(_COMPARE_SKIP)))
+app.command("reproduce")(with_parameters(reproduce, _run_parameters(_REPRODUCE_SKIP)))
 
 
 @plot_app.command("curves")
@@ -102,7 +127,10 @@ def plot_curves(
     out: Annotated[Optional[Path], typer.Option(help="PNG path; default FOLDER/learning_curves.png.")] = None,
 ) -> None:
     """Fig. 9: learning curves of every run in FOLDER."""
-    typer.echo(plots.plot_curves(folder, out or folder / "learning_curves.png"))
+    from sidechannel import plots
+
+    path = plots.plot_curves(folder, out or folder / "learning_curves.png")
+    typer.echo(f"wrote {path}")
 
 
 @plot_app.command("maps")
@@ -113,7 +141,10 @@ def plot_maps(
     seed: Annotated[int, typer.Option(help="Seed of the examples drawn.")] = 0,
 ) -> None:
     """Figs. 11-14: the learned activation maps for a few side inputs."""
-    typer.echo(plots.plot_maps(run, out or run / "maps.png", n=n, seed=seed))
+    from sidechannel import plots
+
+    path = plots.plot_maps(run, out or run / "maps.png", n=n, seed=seed)
+    typer.echo(f"wrote {path}")
 
 
 @plot_app.command("regression")
@@ -122,12 +153,17 @@ def plot_regression(
     out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/regression.png.")] = None,
 ) -> None:
     """Fig. 10: prediction against ground truth, and the CDF of absolute errors."""
-    typer.echo(plots.plot_regression(run, out or run / "regression.png"))
+    from sidechannel import plots
+
+    path = plots.plot_regression(run, out or run / "regression.png")
+    typer.echo(f"wrote {path}")
 
 
 @plot_app.command("report")
 def plot_report(folder: Annotated[Path, typer.Argument(help="A comparison folder.")]) -> None:
     """Rewrite report.md, the tables and all figures of a comparison folder."""
+    from sidechannel.report import write_report
+
     if not (folder / "compare.json").exists():
         raise UserError(f"{folder} is not a comparison folder (no compare.json)")
-    typer.echo(write_report(folder))
+    typer.echo(f"wrote {write_report(folder)}")

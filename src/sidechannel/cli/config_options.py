@@ -56,8 +56,15 @@ def config_parameters(cls: type, *, skip: tuple[str, ...] = (), rename: dict[str
 
 def with_parameters(func: Callable, params: list[inspect.Parameter]) -> Callable:
     """Give `func(**kwargs)` the signature typer reads its options from."""
-    sig = inspect.signature(func)
+    # eval_str: under `from __future__ import annotations` the function's own annotations
+    # are strings, and typer, handed the mixed signature, lost their help text.
+    sig = inspect.signature(func, eval_str=True)
     own = [p for p in sig.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
     func.__signature__ = sig.replace(parameters=own + params)
     func.__annotations__ = {p.name: p.annotation for p in own + params}
     return func
+
+
+def given_fields(ctx: typer.Context, fields: dict) -> list[str]:
+    """The names in `fields` whose values the user gave (not typer's defaults)."""
+    return [name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"]

@@ -81,6 +81,7 @@ def models(
     console().print(table)
     if json_out is not None:
         json_out.write_text(json.dumps({"title": title, "rows": rows}, indent=2) + "\n")
+        typer.echo(f"wrote {json_out}")
 
 
 @app.command()

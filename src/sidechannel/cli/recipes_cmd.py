@@ -8,11 +8,21 @@ from typing import Annotated, Optional
 import typer
 
 from sidechannel.cli import app
+from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 
+# What the recipes are (precision, online, augment, schedule, warmup), what the time budget
+# sets (steps, epochs, time_limit, clock, eval_every, checkpoint_every), the options below
+# (arch, seed, batch size, sizes, spec) and what a recipe comparison fixes (its generated
+# data, on the CPU it measured) are not options here.
+_SKIP = ("problem", "arch", "seed", "steps", "epochs", "time_limit", "clock", "eval_every", "checkpoint_every", "online",
+         "augment", "schedule", "warmup", "precision", "data", "test_data", "device", "batch_size", "spec", "train_size",
+         "val_size", "test_size")
 
-@app.command()
+
 def recipes(
+    ctx: typer.Context,
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block.")],
     arch: Annotated[list[str], typer.Option(help="Architecture (repeatable), e.g. --arch kernel --arch activation-deconv.")],
     seconds: Annotated[float, typer.Option(help="Budget of every run, in seconds on --clock.")] = 300.0,
@@ -26,14 +36,21 @@ def recipes(
     test_size: Annotated[int, typer.Option(help="Held-out test examples, evaluated once per run.")] = 5_000,
     threads: Annotated[int, typer.Option(help="Torch CPU threads per run.")] = 1,
     out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/recipes__{problem}. Running again resumes it.")] = None,
+    **fields,
 ) -> None:
     """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
     from sidechannel.compare import parse_seeds
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem
+    from sidechannel.problems.base import parse_params
     from sidechannel.recipes import recipe_comparison
 
     p = get_problem(problem)
+    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
+    if "problem_params" in overrides:
+        overrides["problem_params"] = parse_params(p.id, overrides["problem_params"])
+    if "error_levels" in overrides:
+        overrides["error_levels"] = tuple(overrides["error_levels"])
     for a in arch:
         parse_arch(a)
     for name, value in (("batch_size", batch_size), ("test_size", test_size), ("val_size", val_size), ("train_size", train_size),
@@ -42,6 +59,14 @@ def recipes(
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     path = recipe_comparison(p.id, out or Path("runs") / f"recipes__{p.id}", archs=arch, seconds=seconds, seeds=parse_seeds(seeds),
                              clock=clock, batch_size=batch_size, spec=spec, train_size=train_size, val_size=val_size,
-                             test_size=test_size, threads=threads, jobs=jobs, progress=True)
+                             test_size=test_size, threads=threads, jobs=jobs, overrides=overrides, progress=True)
     typer.echo(path.read_text())
-    typer.echo(f"report: {path}")
+    typer.echo(f"wrote {path}")
+
+
+def _parameters() -> list:
+    """The TrainConfig fields a recipe comparison leaves open, as options for every run."""
+    return [p.replace(default=None) for p in config_parameters(TrainConfig, skip=_SKIP, rename={"problem_params": "param"})]
+
+
+app.command("recipes")(with_parameters(recipes, _parameters()))

@@ -55,8 +55,19 @@ def train_command(
             raise UserError("--resume needs --out, the run folder to continue")
         out = Path("runs") / f"{run_name(problem.id, cfg.arch, cfg.seed)}__{int(time.time())}"
     summary = train(cfg, out, resume=resume, progress=progress)
-    typer.echo(json.dumps(summary, indent=2))
-    typer.echo(f"run folder: {out}")
+    typer.echo(summary_line(summary, out))
+
+
+def summary_line(summary: dict, out: Path) -> str:
+    """What a finished run reached, in one line for people (the whole record is summary.json)."""
+    from sidechannel.tasks import get_task
+
+    task = get_task(summary["task"])
+    return (
+        f"{summary['problem']} {summary['arch']}: validation {task.error_name} {task.format(summary['val_error'])}, "
+        f"test {task.format(summary['test_error'])}; {summary['steps']:,} steps ({summary['status']}) in {summary['seconds']:.1f} s, "
+        f"{summary['precision']} on {summary['device']}; wrote {out}"
+    )
 
 
 def _read_config(path: Path) -> dict:

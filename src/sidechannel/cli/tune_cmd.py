@@ -10,11 +10,17 @@ from typing import Annotated, Optional
 import typer
 
 from sidechannel.cli import app
+from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 
+# The help is rich markup: "\\[" keeps a bracket that would be read as a style tag.
+# Tune's own --problem, --data, --steps and --seed stand for those fields; arch is searched.
+_SKIP = ("problem", "arch", "seed", "data", "steps")
 
-@app.command()
+
 def tune(
+    ctx: typer.Context,
     trials: Annotated[int, typer.Option(help="Trials the study should hold in all (finished, pruned and failed); run the same command again to finish an interrupted study.")],
     problem: Annotated[Optional[str], typer.Option(help="Problem id, e.g. 2d-block (or --data).")] = None,
     data: Annotated[Optional[str], typer.Option(help="Dataset file to tune on (its problem); validation and test are its last rows.")] = None,
@@ -23,16 +29,18 @@ def tune(
     timeout: Annotated[Optional[float], typer.Option(help="Start no trial after this many seconds.")] = None,
     jobs: Annotated[int, typer.Option(help="Trials at once (processes, or Ray tasks in flight at most).")] = 1,
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per trial (default: cores // jobs).")] = None,
-    executor: Annotated[str, typer.Option(help="local (processes) or ray (a Ray task per trial; pip install 'sidechannel[ray]').")] = "local",
+    executor: Annotated[str, typer.Option(help="local (processes) or ray (a Ray task per trial; pip install 'sidechannel\\[ray]').")] = "local",
     storage: Annotated[Optional[str], typer.Option(help="Optuna storage URL; default sqlite:///{out}/study.db.")] = None,
     study: Annotated[Optional[str], typer.Option(help="Study name; default the problem id.")] = None,
-    space: Annotated[Optional[Path], typer.Option(help="Search space, a TOML file ([arch.FAMILY] and [train] tables); default the task's.")] = None,
+    space: Annotated[Optional[Path], typer.Option(help="Search space, a TOML file (\\[arch.FAMILY] and \\[train] tables); default the task's.")] = None,
     pruner: Annotated[str, typer.Option(help="median, halving (successive halving) or none.")] = "median",
     seed: Annotated[int, typer.Option(help="Seed of the sampler and of every trial's data and initialization.")] = 0,
     progress: Annotated[bool, typer.Option(help="Show the study's progress.")] = True,
+    **fields,
 ) -> None:
     """Search the fusion families, their options and the training settings for the lowest validation error; report the best."""
     from sidechannel.datasets import resolve_problem
+    from sidechannel.problems.base import parse_params
     from sidechannel.tune import tune as run_tune
 
     if problem is None and data is None:
@@ -40,9 +48,24 @@ def tune(
     if seed < 0:
         raise UserError(f"--seed {seed}: must be >= 0")
     p = resolve_problem(problem, None, data)
+    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
+    if "problem_params" in overrides:
+        overrides["problem_params"] = parse_params(p.id, overrides["problem_params"])
+    if "error_levels" in overrides:
+        overrides["error_levels"] = tuple(overrides["error_levels"])
     path = run_tune(p.id if data is None else problem, out or Path("runs") / f"tune__{p.id}", trials=trials, data=data, steps=steps,
                     timeout=timeout, jobs=jobs, threads=threads, executor=executor, storage=storage, study=study, space=space,
-                    pruner=pruner, seed=seed, progress=progress)
+                    pruner=pruner, seed=seed, overrides=overrides, progress=progress)
     text = path.read_text()
     typer.echo(text.split("Leading trials")[0].rstrip())
-    typer.echo(f"report: {path}")
+    typer.echo(f"wrote {path}")
+
+
+def _parameters() -> list:
+    """TrainConfig's fields as options every trial takes instead of the preset's (the
+    searched ones are the space's to choose; a given value is their default)."""
+    params = config_parameters(TrainConfig, skip=_SKIP, rename={"problem_params": "param"})
+    return [p.replace(default=None) for p in params]
+
+
+app.command("tune")(with_parameters(tune, _parameters()))

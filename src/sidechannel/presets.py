@@ -1,0 +1,86 @@
+"""The budgets of the comparison (paper Section V): what one run of each problem gets
+under each preset (`quick`, `cpu`, `paper`), and Table II's problems in its order.
+
+Plain data, imported by the command line to write its help without loading torch."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What one run of a comparison gets: the TrainConfig fields a preset sets."""
+
+    steps: int
+    batch_size: int
+    train_size: int
+    test_size: int  # the validation set is as large (val_size)
+    eval_every: int
+    eval_subset: int
+    smooth: int
+    time_limit: float | None  # seconds of training per run, a safety net on slow machines
+
+    def config_fields(self) -> dict:
+        """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
+        set as large as the test set)."""
+        return {**asdict(self), "val_size": self.test_size, "checkpoint_every": max(self.eval_every, self.steps // 10)}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
+    problem (looked up by its full id, then by the id without its `-vN` version)."""
+
+    name: str
+    description: str
+    default: Budget
+    activation_widths: tuple[int, ...]
+    per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def budget(self, problem_id: str) -> Budget:
+        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
+        return replace(self.default, **changes)
+
+
+_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
+
+# The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
+# one thread each) in about an hour on the reference 2-core Xeon (AMX) when it is otherwise
+# idle. Budgets are in steps, so a cell does not depend on the machine's load; the
+# 20-minute time_limit is only a safety net. Measured ms per training step at these
+# batches, bf16 autocast and channels-last, one thread (benchmarks/train_speed.py, CPU
+# time): 20x20 networks 17-47, 3D Block 58-220, 100x100 networks about 145-500, Col Arm
+# 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). fp32 costs 1.2-3.5x
+# more (benchmarks/preset_steps.py has fp32 times measured on a loaded machine).
+_CPU_SAFETY = 1200.0
+_CPU_BUDGETS = {
+    "2d-block": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
+    "2d-indep": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
+    "3d-block": dict(steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "simulation": dict(steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col2d-f": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col2d-v": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
+    "col-arm": dict(steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY),
+}
+
+PRESETS = {
+    "quick": Preset(
+        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        _QUICK, activation_widths=(10, 1000),
+    ),
+    "cpu": Preset(
+        "cpu", "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
+        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
+    ),
+    "paper": Preset(
+        "paper", "long budgets for a GPU, as in the paper's Table II",
+        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
+        activation_widths=(10, 1000, 2000),
+    ),
+}
+
+# Table II's rows, in the paper's order: `reproduce`'s default problems.
+PAPER_PROBLEMS = ("2d-block", "2d-indep", "3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
