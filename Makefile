@@ -20,8 +20,10 @@ $(BIN)/sidechannel: pyproject.toml
 demo: $(BIN)/sidechannel
 	$(BIN)/sidechannel compare 2d-block --preset quick
 
-# Two test processes (the CI machine has two cores); the Ray tests go to one of them.
+# Lint and format first (seconds); then two test processes (the CI machine has two cores),
+# the Ray tests going to one of them.
 test: $(BIN)/sidechannel
+	$(BIN)/ruff check src tests benchmarks && $(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/pytest -q -n 2 --dist loadgroup
 
 # Speed and memory measurements (minutes; not part of the tests).

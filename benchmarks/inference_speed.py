@@ -28,15 +28,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sidechannel.config import TrainConfig
 from sidechannel.export import export_predictor, onnx_session
 from sidechannel.models import build_model
+from sidechannel.normalize import Normalizer
 from sidechannel.predict import Predictor
 from sidechannel.problems import get_problem
 from sidechannel.problems.geometry import segments_hit
 from sidechannel.problems.simulation import REACHED
-from sidechannel.config import TrainConfig
-
-from sidechannel.normalize import Normalizer
 
 PROBLEMS = ("2d-block-v1", "2d-indep-v1", "3d-block-v1", "simulation-v1")  # those whose exact label is one call
 OUT = Path(__file__).parent / "results" / "inference_speed.json"

@@ -22,6 +22,7 @@ from sidechannel.models import build_model, list_models
 from sidechannel.models.summary import model_size
 from sidechannel.problems import get_problem, list_problems
 
+
 def configs() -> list[tuple[str, tuple[int, ...], int, str, int]]:
     """(name, main shape, side dim, spec, out dim) of the first registered problem of each
     distinct (main shape, spec); named variants share their parent's network."""

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import torch
 
-from sidechannel.models import build_model, parse_arch
-from sidechannel.problems import get_problem, list_problems
 from sidechannel.compare import default_archs, machine_description
+from sidechannel.models import build_model, parse_arch
 from sidechannel.presets import PRESETS
+from sidechannel.problems import get_problem, list_problems
 
 
 def step_ms(problem, arch: str, batch: int, steps: int) -> float:

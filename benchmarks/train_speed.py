@@ -33,15 +33,13 @@ import numpy as np
 import torch
 
 from sidechannel.compare import default_archs
-from sidechannel.presets import PRESETS
-from sidechannel.streams import STREAM_TRAIN_SET
+from sidechannel.config import TrainConfig
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
-from sidechannel.problems import get_problem
-from sidechannel.config import TrainConfig
-
 from sidechannel.normalize import Normalizer
-
+from sidechannel.presets import PRESETS
+from sidechannel.problems import get_problem
+from sidechannel.streams import STREAM_TRAIN_SET
 from sidechannel.train import Run
 
 PROBLEMS = ("2d-block", "3d-block", "simulation", "col2d-v", "col-arm")

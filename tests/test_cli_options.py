@@ -6,9 +6,9 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+import toy_problem  # noqa: F401  (registers the toy problems)
 from typer.testing import CliRunner
 
-import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import compare as compare_module
 from sidechannel import recipes as recipes_module
 from sidechannel import tune as tune_module

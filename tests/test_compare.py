@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-
 import toy_problem  # noqa: F401  (registers the toy problems)
+
 from sidechannel.compare import compare
 from sidechannel.errors import UserError
 from sidechannel.report import steps_got, write_report, write_table2

@@ -12,14 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import toy_problem  # noqa: F401  (registers the toy problems)
+
 from sidechannel import Predictor
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.export import export_run, run_onnx, run_torchscript
 from sidechannel.models import list_models
-from sidechannel.config import TrainConfig
-
 from sidechannel.train import train
 
 TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=200, test_size=50, batch_size=16, steps=4,

@@ -10,11 +10,9 @@ import numpy as np
 import pytest
 
 from sidechannel import planner as pl
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.config import TrainConfig
-
-
 from sidechannel.train import train
 
 

@@ -13,16 +13,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
 import toy_problem  # noqa: F401  (registers the toy problems)
+
 from sidechannel import Predictor
+from sidechannel.config import TrainConfig
 from sidechannel.datasets import save_batch
 from sidechannel.errors import UserError
-from sidechannel.stats import error_interval
 from sidechannel.problems import get_problem
+from sidechannel.stats import error_interval
 from sidechannel.streams import STREAM_TEST_SET, seeded
-from sidechannel.config import TrainConfig
-
 from sidechannel.train import train
 
 TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=600, test_size=300, batch_size=32, steps=40,

@@ -9,11 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-
 import toy_problem  # noqa: F401  (registers the toy problems: a user's own problem is checked too)
+from toy_problem import ToyLookup
+
 from sidechannel.datasets import open_dataset, write_dataset
 from sidechannel.problems import Batch, ProblemCheckError, check_problem, get_problem, list_problems, register_variant
-from toy_problem import ToyLookup
 
 
 @pytest.mark.parametrize("pid", list_problems())

@@ -7,12 +7,12 @@ import os
 
 import numpy as np
 import pytest
+from file_checks import assert_two_worker_file_equals_one_worker
 
 from sidechannel.problems import col_arm, get_problem, list_problems
 from sidechannel.problems import geometry3d as g3
 from sidechannel.problems.col_arm import GRID, ORIGIN, STEPS, VOXEL, ColArm
 from sidechannel.robots import tx90l
-from file_checks import assert_two_worker_file_equals_one_worker
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -179,7 +179,7 @@ def test_balance_and_end_points_in_free_cells(pid):
     if d == 2:
         for p in (start, goal):
             assert (p % 1 != 0).all()
-            assert (batch.main[rows, *np.floor(p).astype(int).T] == 0).all()
+            assert (batch.main[(rows, *np.floor(p).astype(int).T)] == 0).all()
     else:
         assert (start[:, 2] == 20).all() and (goal[:, 2] == 0).all()
         i, j = np.floor(start[:, :2]).astype(int).T

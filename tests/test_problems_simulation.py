@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
-
 import sim_reference
 from file_checks import assert_two_worker_file_equals_one_worker
+
 from sidechannel.problems import get_problem, list_problems
 from sidechannel.problems.simulation import (
     BUDGET,

@@ -62,7 +62,7 @@ def test_indep_labels_are_invariant(g):
     e, i, j = np.nonzero(batch.main)
     centre = move_points(np.column_stack([i, j]) + 0.5, g, 20.0)
     grid = np.zeros_like(batch.main)
-    grid[e, *np.floor(centre).astype(int).T] = 1
+    grid[(e, *np.floor(centre).astype(int).T)] = 1
     np.testing.assert_array_equal(moved.main, grid)
     start = move_points(batch.side[:, :2].astype(float), g, 20.0)
     goal = move_points(batch.side[:, 2:].astype(float), g, 20.0)

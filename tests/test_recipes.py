@@ -6,8 +6,8 @@ import json
 import subprocess
 import sys
 
-from sidechannel.recipes import recipe_comparison, recipe_overrides
 from sidechannel.problems import get_problem
+from sidechannel.recipes import recipe_comparison, recipe_overrides
 
 
 def test_recipes_are_what_they_say():

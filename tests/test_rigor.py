@@ -15,18 +15,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import toy_problem  # noqa: F401  (registers the toy problems)
 from scipy import stats as scipy_stats
 
-import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import streams
 from sidechannel.compare import compare
+from sidechannel.config import TrainConfig
 from sidechannel.datasets import write_dataset
 from sidechannel.problems import get_problem
 from sidechannel.recipes import verdict
 from sidechannel.stats import mcnemar_exact, paired_squared, wilson
 from sidechannel.streams import seeded
-from sidechannel.config import TrainConfig
-
 from sidechannel.train import Run
 
 STREAM_IDS = [getattr(streams, name) for name in dir(streams) if name.startswith("STREAM_")]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import json
 import os
 import re
 import signal
@@ -23,20 +22,18 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import toy_problem  # noqa: F401  (registers the toy problems)
 import typer
 from typer.testing import CliRunner
 
-import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import checkpoints, fsio
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
+from sidechannel.config import TrainConfig
 from sidechannel.datasets import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.config import TrainConfig
-
 from sidechannel.runs import load_checkpoint
-
 from sidechannel.train import train
 
 BLOCK = get_problem("2d-block-v1")

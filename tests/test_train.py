@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -15,16 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 import toy_problem  # noqa: F401  (registers the toy problems)
+
+from sidechannel.batches import batch_indices
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.models import build_model
-from sidechannel.batches import batch_indices
-from sidechannel.tasks import CLASSIFICATION
-from sidechannel.config import TrainConfig
-
 from sidechannel.runs import load_checkpoint
-
+from sidechannel.tasks import CLASSIFICATION
 from sidechannel.train import train
 
 TESTS = Path(__file__).parent
@@ -49,7 +46,7 @@ def test_a_run_learns_and_reports(tmp_path):
     summary = train(replace(BASE, steps=600), tmp_path / "run", progress=False)
     assert summary["test_error"] < 0.1  # the grid alone gives about 25%
     assert summary["steps"] == 600 and summary["params"] > 0
-    rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(25, 601, 25))
     # The smoothed error is the moving average of the last `smooth` raw errors.
     assert rows[-1]["smoothed_error"] == pytest.approx(np.mean([r["val_error"] for r in rows[-4:]]))
@@ -83,9 +80,9 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
     # Every run of this test is a fresh process, as a user's runs are: the comparison is
     # then between runs that differ only in being interrupted.
     code = (
-        "import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, %r); import toy_problem; "
+        f"import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, {str(TESTS)!r}); import toy_problem; "
         "from sidechannel.config import config_from_dict; from sidechannel.train import train; "
-        "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], resume=sys.argv[3] == '1', progress=False)" % str(TESTS)
+        "train(config_from_dict(json.loads(sys.argv[1])), sys.argv[2], resume=sys.argv[3] == '1', progress=False)"
     )
     return subprocess.Popen([sys.executable, "-c", code, json.dumps(asdict(cfg)), str(run), "1" if resume else "0"])
 
@@ -111,7 +108,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     assert _train_in_subprocess(cfg, run, resume=True).wait() == 0
     assert straight.wait() == 0
     assert_same_weights(run, tmp_path / "straight")
-    steps = [json.loads(l)["step"] for l in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == list(range(200, 1601, 200))  # no duplicate or missing log lines
 
 

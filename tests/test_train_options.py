@@ -9,13 +9,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 import toy_problem  # noqa: F401  (registers the toy problems)
+
 from sidechannel.batches import OnlineBatches
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
-from sidechannel.config import TrainConfig
-
 from sidechannel.train import lr_at, train
 
 BASE = TrainConfig(
@@ -70,7 +69,9 @@ def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
     plain = train(replace(BASE, steps=40), tmp_path / "a", progress=False)
     decayed = train(replace(BASE, steps=40, weight_decay=50.0, lr=1e-2), tmp_path / "b", progress=False)
     assert plain and decayed
-    norm = lambda run: sum(float((v.float() ** 2).sum()) for k, v in load_checkpoint(run / "checkpoint.pt")["model"].items() if "weight" in k)
+    def norm(run):
+        return sum(float((v.float() ** 2).sum()) for k, v in load_checkpoint(run / "checkpoint.pt")["model"].items() if "weight" in k)
+
     assert norm(tmp_path / "b") < norm(tmp_path / "a")
 
 

@@ -19,12 +19,13 @@ import pytest
 optuna = pytest.importorskip("optuna")
 
 import toy_problem  # noqa: E402,F401  (registers the toy problems)
-from sidechannel.errors import UserError  # noqa: E402
-from sidechannel.train import Run  # noqa: E402
+
 from sidechannel.batches import Examples  # noqa: E402
-from sidechannel.problems import Batch  # noqa: E402
-from sidechannel.tune import counted, train_command, tune  # noqa: E402
 from sidechannel.config import TrainConfig  # noqa: E402
+from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.problems import Batch  # noqa: E402
+from sidechannel.train import Run  # noqa: E402
+from sidechannel.tune import counted, train_command, tune  # noqa: E402
 
 SMALL = {"train_size": 3000, "val_size": 300, "test_size": 300, "eval_every": 25, "eval_subset": 200, "smooth": 3}
 TESTS = Path(__file__).parent

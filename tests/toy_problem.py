@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sidechannel.problems import Batch, Problem, register_problem, list_problems
+from sidechannel.problems import Batch, Problem, list_problems, register_problem
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,6 @@ def ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> No
     """Entry point of one rank in the DDP test (spawned, so it must be importable)."""
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     from sidechannel.config import config_from_dict
-
     from sidechannel.train import train
 
     train(config_from_dict(cfg_dict), out, progress=False)

@@ -16,7 +16,6 @@ from sidechannel.problems import Batch, Problem
 from sidechannel.streams import STREAM_ONLINE, STREAM_ORDER, STREAM_TRAIN_EVAL, seeded
 
 
-
 class Examples:
     """A fixed set of examples readable by index: an in-memory Batch, or rows of a dataset file."""
 

@@ -20,24 +20,36 @@ import re
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from sidechannel.errors import UserError
+from sidechannel.config import TrainConfig, config_from_dict
 from sidechannel.datasets import dataset_rows, resolve_problem
+from sidechannel.errors import UserError
 from sidechannel.fsio import locks_folder
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
+from sidechannel.precision import pick_device
 from sidechannel.presets import PRESETS, Preset
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
-from sidechannel.runs import clear_failure, has_checkpoint, has_config, last_row, last_step, read_config, read_summary, run_name, started_since, write_failure
-from sidechannel.config import TrainConfig, config_from_dict
-from sidechannel.precision import pick_device
+from sidechannel.runs import (
+    clear_failure,
+    has_checkpoint,
+    has_config,
+    last_row,
+    last_step,
+    read_config,
+    read_summary,
+    run_name,
+    started_since,
+    write_failure,
+)
 from sidechannel.train import train
 
 

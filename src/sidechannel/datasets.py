@@ -270,9 +270,8 @@ class _progress:
     def __enter__(self):
         if not self.enabled:
             return lambda k: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
         from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         self.bar = Progress(
             TextColumn("{task.description}"),
@@ -571,7 +570,7 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
     for name in ("main", "side", "target"):
         if name not in f or not isinstance(f[name], h5py.Dataset):
             raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
-    main, side, target = f["main"], f["side"], f["target"]
+    main, target = f["main"], f["target"]
     n = target.shape[0] if target.ndim else -1
     packed = bool(main.attrs.get("packbits", 0))
     expect = {

@@ -17,11 +17,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.datasets import config_problem, open_dataset  # noqa: E402
-from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
+from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import is_paper_arch  # noqa: E402
 from sidechannel.runs import load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
+from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
 
 
 def _arch(run_dir: Path) -> str:

@@ -22,12 +22,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from sidechannel.errors import UserError
-from sidechannel.problems import Problem
-from sidechannel.precision import autocast, check_inference_precision, pick_device
 from sidechannel.config import TrainConfig
+from sidechannel.errors import UserError
 from sidechannel.normalize import Normalizer
+from sidechannel.precision import autocast, check_inference_precision, pick_device
+from sidechannel.problems import Problem
 from sidechannel.runs import finished_run, load_run
+
 
 class InferenceNet(nn.Module):
     """model(main, side) in problem units: main (B, *grid) 0/1 float, side (B, d) as the

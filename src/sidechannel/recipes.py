@@ -40,12 +40,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from sidechannel.compare import check_run_options, execute, parse_seeds, plan  # noqa: E402
+from sidechannel.config import CLOCKS, TrainConfig  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
-from sidechannel.config import CLOCKS, TrainConfig  # noqa: E402
 from sidechannel.train import Run, RunState  # noqa: E402
 
 RECIPES = ("paper", "fast")
@@ -148,7 +148,7 @@ def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], sec
             planned.append(plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu"))
     out.mkdir(parents=True, exist_ok=True)
     plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
-    for (meta, runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
+    for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
         folder = _folder(out, recipe, arch)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -21,10 +21,10 @@ import json
 import math
 from pathlib import Path
 
+from sidechannel.datasets import config_problem
 from sidechannel.models import PAPER_FAMILIES, arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
-from sidechannel.datasets import config_problem
 from sidechannel.runs import has_checkpoint, has_predictions, read_config, read_failure, read_predictions, read_summary, run_dirs
 from sidechannel.stats import format_p
 from sidechannel.tasks import Task, get_task

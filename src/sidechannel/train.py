@@ -33,9 +33,9 @@ import math
 import os
 import resource
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -49,7 +49,7 @@ from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
 from sidechannel.normalize import Normalizer, predict
-from sidechannel.precision import autocast, grad_scaler, pick_device, memory_format, resolve_precision, to_memory_format
+from sidechannel.precision import autocast, grad_scaler, memory_format, pick_device, resolve_precision, to_memory_format
 from sidechannel.problems import Batch
 from sidechannel.runs import load_checkpoint, save_checkpoint
 from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded

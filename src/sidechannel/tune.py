@@ -36,12 +36,12 @@ from pathlib import Path
 from typing import Any
 
 from sidechannel.compare import check_run_options, cpu_cores, machine_description
-from sidechannel.presets import PRESETS
+from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
 from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch
-from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
+from sidechannel.presets import PRESETS
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
 from sidechannel.tune_report import counted, write_tune_report

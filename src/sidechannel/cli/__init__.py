@@ -42,13 +42,15 @@ def _root() -> None:
     """CNNs with side-channel inputs (Zhou & Hauser, ICRA 2017)."""
 
 
-# Sub-command modules register on `app` when imported.
+# Sub-command modules register on `app` when imported, in the order --help lists them.
+# isort: off
 from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
 from sidechannel.cli import compare_cmd  # noqa: E402,F401  (compare, reproduce, plot)
 from sidechannel.cli import data_cmd  # noqa: E402,F401  (generate, show)
 from sidechannel.cli import recipes_cmd  # noqa: E402,F401
 from sidechannel.cli import tune_cmd  # noqa: E402,F401
 from sidechannel.cli import predict_cmd  # noqa: E402,F401  (predict, evaluate, export, plan)
+# isort: on
 
 
 def main() -> None:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import typing
-from typing import Annotated, Any, Callable, Literal, Optional
+from collections.abc import Callable
+from typing import Annotated, Any, Literal, Optional
 
 import docstring_parser
 import typer

@@ -11,8 +11,9 @@ import typer
 
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
-from sidechannel.errors import UserError
 from sidechannel.config import TrainConfig
+from sidechannel.errors import UserError
+
 
 def _problem_params(problem, items: list[str] | None) -> dict:
     from sidechannel.problems.base import parse_params

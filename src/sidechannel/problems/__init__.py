@@ -7,7 +7,8 @@ Importing this package registers every built-in problem, then those of plugins
 from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem, register_variant
 
-# Each module below registers its problems on import.
+# Each module below registers its problems on import, in Table I's order (the registry's).
+# isort: off
 from sidechannel.problems import line_collision  # noqa: E402,F401  (2D Block, 2D Indep, 3D Block)
 from sidechannel.problems import col2d  # noqa: E402,F401  (Col 2D F, Col 2D V)
 from sidechannel.problems import simulation  # noqa: E402,F401  (Simulation)
@@ -15,6 +16,7 @@ from sidechannel.problems import col_arm  # noqa: E402,F401  (Col Arm)
 from sidechannel.problems.check import ProblemCheckError, check_problem  # noqa: E402
 from sidechannel.problems.base import problem_class as _problem_class  # noqa: E402
 from sidechannel.plugins import PROBLEMS as _GROUP, load_plugins as _load_plugins  # noqa: E402
+# isort: on
 
 
 def _register_plugin(ep, obj) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
