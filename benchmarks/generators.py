@@ -85,8 +85,10 @@ def main() -> None:
             f"{pid:<13}{r['examples_per_s']:>12,.0f}{r['target_examples_per_s']:>9,}{r['reference_examples_per_s']:>18,.0f}"
             f"{r['speedup']:>8,.0f}x{r['file_examples_per_s_2_workers']:>16,.0f}{r['file_bytes_per_example']:>7.0f}"
         )
-    print(f"\n{million['n']:,} 2D Block examples generated and written (2 workers): {million['seconds']:.1f} s, "
-          f"{million['megabytes']:.1f} MB (target < 60 s)")
+    print(
+        f"\n{million['n']:,} 2D Block examples generated and written (2 workers): {million['seconds']:.1f} s, "
+        f"{million['megabytes']:.1f} MB (target < 60 s)"
+    )
     machine = {
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
@@ -95,7 +97,9 @@ def main() -> None:
         "numba": numba.__version__,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": machine, "quick": args.quick, "problems": rows, "million_2d_block": million}, indent=2) + "\n")
+    args.out.write_text(
+        json.dumps({"machine": machine, "quick": args.quick, "problems": rows, "million_2d_block": million}, indent=2) + "\n"
+    )
 
 
 if __name__ == "__main__":

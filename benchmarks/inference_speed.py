@@ -88,27 +88,37 @@ def main() -> None:
         torch.manual_seed(0)
         model = build_model(args.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec)
         cfg = TrainConfig(problem=pid, arch=args.arch, spec=problem.spec, device="cpu")
-        preds = {prec: Predictor(model, problem, cfg, Normalizer(problem, torch.device("cpu")), precision=prec, batch_size=args.batch)
-                 for prec in ("fp32", "bf16")}
+        preds = {
+            prec: Predictor(model, problem, cfg, Normalizer(problem, torch.device("cpu")), precision=prec, batch_size=args.batch)
+            for prec in ("fp32", "bf16")
+        }
         main1, side1 = batch.main[:1], batch.side[:1]
         with tempfile.TemporaryDirectory() as tmp:
             onnx_file = export_predictor(preds["fp32"], "onnx", Path(tmp) / "m.onnx")
             mainf, sidef = batch.main.astype(np.float32), batch.side
             for threads in sorted({1, cores}):
                 torch.set_num_threads(threads)
-                row = {"problem": pid, "arch": args.arch, "spec": problem.spec, "threads": threads,
-                       "exact_examples_per_s": len(batch) / exact_s, "exact_latency_ms": exact_1 * 1e3}
+                row = {
+                    "problem": pid,
+                    "arch": args.arch,
+                    "spec": problem.spec,
+                    "threads": threads,
+                    "exact_examples_per_s": len(batch) / exact_s,
+                    "exact_latency_ms": exact_1 * 1e3,
+                }
                 # Throughput: warmed up on 64 examples, so a big network costs one full batch per row.
                 for prec, p in preds.items():
                     row[f"torch_{prec}_latency_ms"] = timed(lambda: p.outputs(main1, side1), args.seconds / 2, 5) * 1e3
                     row[f"torch_{prec}_examples_per_s"] = len(batch) / timed(
-                        lambda: p.outputs(batch.main, batch.side), args.seconds, warm=lambda: p.outputs(batch.main[:64], batch.side[:64]))
+                        lambda: p.outputs(batch.main, batch.side), args.seconds, warm=lambda: p.outputs(batch.main[:64], batch.side[:64])
+                    )
                 session = onnx_session(onnx_file, threads=threads)
                 feed1 = {"main": mainf[:1], "side": sidef[:1]}
                 feed = {"main": mainf, "side": sidef}
                 row["onnx_fp32_latency_ms"] = timed(lambda: session.run(None, feed1), args.seconds / 2, 5) * 1e3
                 row["onnx_fp32_examples_per_s"] = len(batch) / timed(
-                    lambda: session.run(None, feed), args.seconds, warm=lambda: session.run(None, {"main": mainf[:64], "side": sidef[:64]}))
+                    lambda: session.run(None, feed), args.seconds, warm=lambda: session.run(None, {"main": mainf[:64], "side": sidef[:64]})
+                )
                 rows.append(row)
                 print(_line(row), flush=True)
                 _write(args.out, cores, args.batch, rows)  # after every row: a long run keeps what it measured
@@ -117,8 +127,13 @@ def main() -> None:
 
 
 def _write(out: Path, cores: int, batch: int, rows: list[dict]) -> None:
-    payload = {"machine": platform.processor() or platform.machine(), "cores": cores, "torch": torch.__version__,
-               "batch": batch, "rows": rows}
+    payload = {
+        "machine": platform.processor() or platform.machine(),
+        "cores": cores,
+        "torch": torch.__version__,
+        "batch": batch,
+        "rows": rows,
+    }
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2) + "\n")
@@ -130,17 +145,41 @@ def _line(r: dict) -> str:
 
 
 def _table(rows: list[dict]) -> str:
-    head = ("problem", "threads", "exact /s", "exact 1 (ms)", "torch fp32 /s", "torch bf16 /s", "onnx fp32 /s",
-            "torch fp32 1 (ms)", "torch bf16 1 (ms)", "onnx fp32 1 (ms)", "model / exact")
+    head = (
+        "problem",
+        "threads",
+        "exact /s",
+        "exact 1 (ms)",
+        "torch fp32 /s",
+        "torch bf16 /s",
+        "onnx fp32 /s",
+        "torch fp32 1 (ms)",
+        "torch bf16 1 (ms)",
+        "onnx fp32 1 (ms)",
+        "model / exact",
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         best = max(r["torch_fp32_examples_per_s"], r["torch_bf16_examples_per_s"], r["onnx_fp32_examples_per_s"])
-        lines.append("| " + " | ".join([
-            r["problem"], str(r["threads"]), f"{r['exact_examples_per_s']:,.0f}", f"{r['exact_latency_ms']:.3f}",
-            f"{r['torch_fp32_examples_per_s']:,.0f}", f"{r['torch_bf16_examples_per_s']:,.0f}", f"{r['onnx_fp32_examples_per_s']:,.0f}",
-            f"{r['torch_fp32_latency_ms']:.2f}", f"{r['torch_bf16_latency_ms']:.2f}", f"{r['onnx_fp32_latency_ms']:.2f}",
-            f"{best / r['exact_examples_per_s']:.3g}x",
-        ]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["problem"],
+                    str(r["threads"]),
+                    f"{r['exact_examples_per_s']:,.0f}",
+                    f"{r['exact_latency_ms']:.3f}",
+                    f"{r['torch_fp32_examples_per_s']:,.0f}",
+                    f"{r['torch_bf16_examples_per_s']:,.0f}",
+                    f"{r['onnx_fp32_examples_per_s']:,.0f}",
+                    f"{r['torch_fp32_latency_ms']:.2f}",
+                    f"{r['torch_bf16_latency_ms']:.2f}",
+                    f"{r['onnx_fp32_latency_ms']:.2f}",
+                    f"{best / r['exact_examples_per_s']:.3g}x",
+                ]
+            )
+            + " |"
+        )
     return "\n".join(lines)
 
 

@@ -84,10 +84,20 @@ def bench_network(name: str, variants: list[str], batch: int, reps: int, device:
         model.to(device)
         layer_impls = [
             block.resolve_impl(torch.empty(1, *model.resolved.shapes[i], device=device))
-            for i, block in enumerate(model.conv.blocks) if isinstance(block, ModulatedConv)
+            for i, block in enumerate(model.conv.blocks)
+            if isinstance(block, ModulatedConv)
         ]
-        rows.append({"network": name, "arch": arch, "device": device.type, "flops_per_step": flops, "layer_impls": layer_impls,
-                     "step": make_step(model, batch, out_dim, device), "times": []})
+        rows.append(
+            {
+                "network": name,
+                "arch": arch,
+                "device": device.type,
+                "flops_per_step": flops,
+                "layer_impls": layer_impls,
+                "step": make_step(model, batch, out_dim, device),
+                "times": [],
+            }
+        )
     for row in rows:  # warm-up: allocator, oneDNN primitive caches
         row["step"]()
     for _ in range(reps):
@@ -135,16 +145,24 @@ def bench_layers(batch: int, reps: int, device: torch.device) -> list[dict]:
                     if rep:  # the first round warms up
                         times[impl].append(CLOCK() - t0)
             conv.impl = "auto"
-            rows.append({
-                "network": name, "layer": layer.token, "input": list(in_shape), "device": device.type,
-                "fwd_mflop_per_example": flops / 1e6, "auto": conv.resolve_impl(x),
-                **{f"{impl}_s": min(t) for impl, t in times.items()},
-            })
+            rows.append(
+                {
+                    "network": name,
+                    "layer": layer.token,
+                    "input": list(in_shape),
+                    "device": device.type,
+                    "fwd_mflop_per_example": flops / 1e6,
+                    "auto": conv.resolve_impl(x),
+                    **{f"{impl}_s": min(t) for impl, t in times.items()},
+                }
+            )
     return rows
 
 
 def print_layers(rows: list[dict]) -> None:
-    head = f"{'network':9} {'layer':11} {'input':>14} {'MFLOP/ex':>9} " + " ".join(f"{i + ' ms':>9}" for i in LAYER_IMPLS) + "  fastest  auto"
+    head = (
+        f"{'network':9} {'layer':11} {'input':>14} {'MFLOP/ex':>9} " + " ".join(f"{i + ' ms':>9}" for i in LAYER_IMPLS) + "  fastest  auto"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:

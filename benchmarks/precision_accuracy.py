@@ -21,7 +21,13 @@ ROOT = Path(__file__).resolve().parent
 CASES = [
     # (problem, architectures, overrides of the quick preset, tolerance kind, tolerance)
     ("2d-block", None, {"time_limit": None}, "points", 1.5),  # steps decide, not the load
-    ("col2d-v", ["mixin", "activation:hidden=1000"], {"steps": 300, "batch_size": 20, "train_size": 20_000, "test_size": 2_000, "eval_every": 50, "time_limit": None}, "relative", 0.05),
+    (
+        "col2d-v",
+        ["mixin", "activation:hidden=1000"],
+        {"steps": 300, "batch_size": 20, "train_size": 20_000, "test_size": 2_000, "eval_every": 50, "time_limit": None},
+        "relative",
+        0.05,
+    ),
 ]
 
 
@@ -35,23 +41,43 @@ def main() -> None:
     for problem, archs, overrides, kind, tol in CASES:
         by_precision = {}
         for precision in ("fp32", "auto"):
-            summaries = compare(problem, args.out / f"{problem}__{precision}", preset="quick", archs=archs,
-                                overrides={**overrides, "precision": precision}, threads=args.threads, progress=False)
+            summaries = compare(
+                problem,
+                args.out / f"{problem}__{precision}",
+                preset="quick",
+                archs=archs,
+                overrides={**overrides, "precision": precision},
+                threads=args.threads,
+                progress=False,
+            )
             by_precision[precision] = {s["arch"]: s for s in summaries}
         for arch, ref in by_precision["fp32"].items():
             low = by_precision["auto"][arch]
             diff = low["test_error"] - ref["test_error"]
             passed = abs(diff) * 100 <= tol if kind == "points" else abs(diff) <= tol * ref["test_error"]
             ok &= passed
-            rows.append({"problem": ref["problem"], "arch": arch, "fp32": ref["test_error"], "auto": low["test_error"],
-                         "auto_precision": low.get("precision"), "difference": diff, "tolerance": f"{tol} {kind}", "passed": passed,
-                         "fp32_ms_per_step": 1e3 * ref["seconds_per_step"], "auto_ms_per_step": 1e3 * low["seconds_per_step"]})
+            rows.append(
+                {
+                    "problem": ref["problem"],
+                    "arch": arch,
+                    "fp32": ref["test_error"],
+                    "auto": low["test_error"],
+                    "auto_precision": low.get("precision"),
+                    "difference": diff,
+                    "tolerance": f"{tol} {kind}",
+                    "passed": passed,
+                    "fp32_ms_per_step": 1e3 * ref["seconds_per_step"],
+                    "auto_ms_per_step": 1e3 * low["seconds_per_step"],
+                }
+            )
     print("| problem | arch | fp32 | auto | difference | within | ms/step fp32 -> auto |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         fmt = (lambda v: f"{100 * v:.1f}%") if r["problem"].startswith("2d") else (lambda v: f"{v:.3f}")
-        print(f"| {r['problem']} | {r['arch']} | {fmt(r['fp32'])} | {fmt(r['auto'])} ({r['auto_precision']}) | "
-              f"{r['difference']:+.4f} | {'yes' if r['passed'] else 'NO'} ({r['tolerance']}) | {r['fp32_ms_per_step']:.1f} -> {r['auto_ms_per_step']:.1f} |")
+        print(
+            f"| {r['problem']} | {r['arch']} | {fmt(r['fp32'])} | {fmt(r['auto'])} ({r['auto_precision']}) | "
+            f"{r['difference']:+.4f} | {'yes' if r['passed'] else 'NO'} ({r['tolerance']}) | {r['fp32_ms_per_step']:.1f} -> {r['auto_ms_per_step']:.1f} |"
+        )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"rows": rows, "all_passed": ok}, indent=2) + "\n")
     print(f"{'all within tolerance' if ok else 'SOME OUTSIDE TOLERANCE'}; wrote {args.json}")

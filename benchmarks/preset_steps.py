@@ -30,7 +30,9 @@ from sidechannel.problems import get_problem, list_problems
 def step_ms(problem, arch: str, batch: int, steps: int) -> float:
     name, options = parse_arch(arch)
     torch.manual_seed(0)
-    model = build_model(name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options)
+    model = build_model(
+        name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options
+    )
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     main = (torch.rand(batch, *problem.main_shape) < 0.3).float()
     side = torch.rand(batch, problem.side_dim) * 2 - 1

@@ -124,7 +124,9 @@ def col2d_v_stats(problem, scenes: int, draws: int, rng) -> dict:
         free = ~(((row[None, None, :2] - c) ** 2).sum(-1) < r**2).any(1)
         c, r = c[free][:draws], r[free][:draws]
         m = len(c)
-        side_t.append(_first_hit_times(np.repeat(row[None, :2], m, 0), np.repeat(row[None, 2:], m, 0), c, r, 100.0, problem.walls, problem.max_time))
+        side_t.append(
+            _first_hit_times(np.repeat(row[None, :2], m, 0), np.repeat(row[None, 2:], m, 0), c, r, 100.0, problem.walls, problem.max_time)
+        )
     return {
         "target_mean": float(t.mean()),
         "target_std": float(t.std()),

@@ -62,8 +62,16 @@ def _timed(fn):
 
 
 def trainer(problem_id: str, arch: str, batch: int, precision: str, tmp: Path) -> Run:
-    cfg = TrainConfig(problem=problem_id, arch=arch, batch_size=batch, train_size=max(4 * batch, 200), test_size=50,
-                      device="cpu", precision=precision, steps=10**6)
+    cfg = TrainConfig(
+        problem=problem_id,
+        arch=arch,
+        batch_size=batch,
+        train_size=max(4 * batch, 200),
+        test_size=50,
+        device="cpu",
+        precision=precision,
+        steps=10**6,
+    )
     return Run(cfg, tmp / f"{problem_id}-{arch}-{precision}", resume=False)
 
 
@@ -120,9 +128,13 @@ def measure(problem_id: str, arch: str, reps: int, tmp: Path, peaks: dict) -> di
     flops = model_size(runs["trainer fp32"].model, batch=2).flops_per_example * batch
     precision = runs["trainer auto"].precision
     row = {
-        "problem": problem.id, "arch": arch, "batch": batch, "auto_precision": precision,
+        "problem": problem.id,
+        "arch": arch,
+        "batch": batch,
+        "auto_precision": precision,
         "auto_memory_format": str(runs["trainer auto"].layout).replace("torch.", ""),
-        "gflop_per_step": flops / 1e9, "data_ms": 1e3 * min(data_cpu),
+        "gflop_per_step": flops / 1e9,
+        "data_ms": 1e3 * min(data_cpu),
     }
     for name in steps:
         row[f"{name} ms"] = 1e3 * min(wall[name])
@@ -152,7 +164,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for pid in args.problems.split(","):
             problem = get_problem(pid)
-            archs = args.archs.split(",") if args.archs else [a for a in default_archs(problem, PRESETS["cpu"]) if a not in ("activation:hidden=10", "activation:hidden=2000")]
+            archs = (
+                args.archs.split(",")
+                if args.archs
+                else [a for a in default_archs(problem, PRESETS["cpu"]) if a not in ("activation:hidden=10", "activation:hidden=2000")]
+            )
             for arch in archs:
                 row = measure(pid, arch, max(1, round(REPS[re.sub(r"-v\d+$", "", pid)] * args.reps)), Path(tmp), peaks)
                 rows.append(row)
@@ -165,19 +181,35 @@ def main() -> None:
                 )
     _table(rows, peaks)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "threads": 1,
-                                     "clock": "thread CPU time (and wall)", "matmul_peak_gflops": peaks, "rows": rows}, indent=2) + "\n")
+    args.json.write_text(
+        json.dumps(
+            {
+                "machine": platform.processor() or platform.machine(),
+                "torch": torch.__version__,
+                "threads": 1,
+                "clock": "thread CPU time (and wall)",
+                "matmul_peak_gflops": peaks,
+                "rows": rows,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"wrote {args.json}")
 
 
 def _table(rows: list[dict], peaks: dict) -> None:
     print()
-    print("| problem | arch | batch | trainer fp32 ms | trainer auto ms | plain fp32 ms | auto / plain | data ms | auto GFLOP/s | of peak |")
+    print(
+        "| problem | arch | batch | trainer fp32 ms | trainer auto ms | plain fp32 ms | auto / plain | data ms | auto GFLOP/s | of peak |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['problem']} | {r['arch']} | {r['batch']} | {r['trainer fp32 cpu ms']:.1f} | {r['trainer auto cpu ms']:.1f} "
-              f"({r['auto_precision']}) | {r['plain fp32 cpu ms']:.1f} | {r['auto vs plain']:.2f}x | {r['data_ms']:.2f} | "
-              f"{r['trainer auto GFLOP/s']:.0f} | {100 * r['trainer auto of peak']:.0f}% |")
+        print(
+            f"| {r['problem']} | {r['arch']} | {r['batch']} | {r['trainer fp32 cpu ms']:.1f} | {r['trainer auto cpu ms']:.1f} "
+            f"({r['auto_precision']}) | {r['plain fp32 cpu ms']:.1f} | {r['auto vs plain']:.2f}x | {r['data_ms']:.2f} | "
+            f"{r['trainer auto GFLOP/s']:.0f} | {100 * r['trainer auto of peak']:.0f}% |"
+        )
 
 
 if __name__ == "__main__":

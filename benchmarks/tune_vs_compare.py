@@ -77,8 +77,14 @@ def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
     table = json.loads((out / "table.json").read_text())
     best = table["choice"]["best"]
     run = next(r["run"] for r in table["runs"] if r["arch"] == best)
-    return {"best": best, "run": str(out / run), "steps": sum(s["steps"] for s in summaries), "runs": len(summaries),
-            "seconds": time.perf_counter() - t0, "val_error": next(r["val_error"] for r in table["rows"] if r["arch"] == best)}
+    return {
+        "best": best,
+        "run": str(out / run),
+        "steps": sum(s["steps"] for s in summaries),
+        "runs": len(summaries),
+        "seconds": time.perf_counter() - t0,
+        "val_error": next(r["val_error"] for r in table["rows"] if r["arch"] == best),
+    }
 
 
 def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str) -> dict:
@@ -89,8 +95,14 @@ def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, 
     best = min((t for t in ts if t.state.name == "COMPLETE"), key=lambda t: t.value)
     run = out / "trials" / f"{best.number:04d}" / "run"
     steps_run = sum(int(t.user_attrs.get("steps") or t.last_step or 0) for t in ts)
-    return {"best": json.loads((run / "config.json").read_text())["arch"], "run": str(run), "steps": steps_run,
-            "pruned": sum(t.state.name == "PRUNED" for t in ts), "seconds": time.perf_counter() - t0, "val_error": best.value}
+    return {
+        "best": json.loads((run / "config.json").read_text())["arch"],
+        "run": str(run),
+        "steps": steps_run,
+        "pruned": sum(t.state.name == "PRUNED" for t in ts),
+        "seconds": time.perf_counter() - t0,
+        "val_error": best.value,
+    }
 
 
 def main() -> None:
@@ -111,6 +123,7 @@ def main() -> None:
         problem = get_problem(problem_id) if data is None else None
         if problem is None:
             from sidechannel.datasets import resolve_problem
+
             problem = resolve_problem(None, None, data)
         per_trial = steps or 1500
         space = space_with_batch(problem, data, 100)
@@ -122,18 +135,37 @@ def main() -> None:
             pred, t = read_predictions(Path(r["run"]))
             err, lo, hi = error_interval(True, pred, t)
             test = mcnemar_exact(pred, ref_pred, target) if arm != "compare" and (t == target).all() else None
-            rows.append({"problem": name, "arm": arm, **r, "test_error": err, "low": lo, "high": hi,
-                         "vs_compare": None if test is None else {"only_this_wrong": test.only_a_worse, "only_compare_wrong": test.only_b_worse, "p": test.p}})
+            rows.append(
+                {
+                    "problem": name,
+                    "arm": arm,
+                    **r,
+                    "test_error": err,
+                    "low": lo,
+                    "high": hi,
+                    "vs_compare": None
+                    if test is None
+                    else {"only_this_wrong": test.only_a_worse, "only_compare_wrong": test.only_b_worse, "p": test.p},
+                }
+            )
     print(f"machine: {machine_description()} ({cpu_flags()})")
     print(f"{'problem':10} {'arm':14} {'best':34} {'val':>7} {'test [95%]':>22} {'steps':>8} {'pruned':>6} {'s':>6}  vs compare (McNemar)")
     for r in rows:
-        vs = "" if r["vs_compare"] is None else f"{r['vs_compare']['only_this_wrong']}/{r['vs_compare']['only_compare_wrong']} p={r['vs_compare']['p']:.3g}"
-        print(f"{r['problem']:10} {r['arm']:14} {r['best'][:34]:34} {100 * r['val_error']:6.2f}% "
-              f"{100 * r['test_error']:6.2f}% [{100 * r['low']:.2f}, {100 * r['high']:.2f}] {r['steps']:8,} {r.get('pruned', '-')!s:>6} {r['seconds']:6.0f}  {vs}")
+        vs = (
+            ""
+            if r["vs_compare"] is None
+            else f"{r['vs_compare']['only_this_wrong']}/{r['vs_compare']['only_compare_wrong']} p={r['vs_compare']['p']:.3g}"
+        )
+        print(
+            f"{r['problem']:10} {r['arm']:14} {r['best'][:34]:34} {100 * r['val_error']:6.2f}% "
+            f"{100 * r['test_error']:6.2f}% [{100 * r['low']:.2f}, {100 * r['high']:.2f}] {r['steps']:8,} {r.get('pruned', '-')!s:>6} {r['seconds']:6.0f}  {vs}"
+        )
     for name in dict.fromkeys(r["problem"] for r in rows):
         med, none = (next(r for r in rows if r["problem"] == name and r["arm"] == f"tune ({p})") for p in ("median", "none"))
-        print(f"{name}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
-              f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%")
+        print(
+            f"{name}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
+            f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%"
+        )
     path = ROOT / "benchmarks" / "results" / "tune_vs_compare.json"
     path.write_text(json.dumps({"machine": machine_description(), "cpu": cpu_flags(), "rows": rows}, indent=2) + "\n")
     print(f"wrote {path}")

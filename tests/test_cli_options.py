@@ -30,10 +30,29 @@ def _flag(name: str) -> str:
 @pytest.mark.parametrize("command", ["compare", "reproduce", "tune", "recipes"])
 def test_every_training_command_takes_the_train_config_fields(command):
     text = _help(command)
-    own = {"compare": ("problem", "arch", "seed"), "reproduce": ("problem", "arch", "seed", "data", "test_data", "problem_params"),
-           "tune": ("problem", "arch"), "recipes": ("problem", "arch", "seed", "steps", "epochs", "time_limit", "online", "augment",
-                                                    "schedule", "warmup", "precision", "data", "test_data", "device",
-                                                    "checkpoint_every", "eval_every")}[command]
+    own = {
+        "compare": ("problem", "arch", "seed"),
+        "reproduce": ("problem", "arch", "seed", "data", "test_data", "problem_params"),
+        "tune": ("problem", "arch"),
+        "recipes": (
+            "problem",
+            "arch",
+            "seed",
+            "steps",
+            "epochs",
+            "time_limit",
+            "online",
+            "augment",
+            "schedule",
+            "warmup",
+            "precision",
+            "data",
+            "test_data",
+            "device",
+            "checkpoint_every",
+            "eval_every",
+        ),
+    }[command]
     for f in dataclasses.fields(TrainConfig):
         if f.name not in own:
             assert _flag(f.name) in text, (command, f.name)
@@ -68,6 +87,7 @@ def test_reproduce_tune_and_recipes_pass_the_given_fields_on(tmp_path, monkeypat
             path = tmp_path / f"{name}.md"
             path.write_text("Leading trials\n")
             return path
+
         return fake
 
     monkeypatch.setattr(compare_module, "reproduce", record("reproduce"))
@@ -85,4 +105,5 @@ def test_a_comparison_folder_is_named_by_its_effective_budget():
     assert comparison_name("2d-block-v1", "quick", [0]) == "compare__2d-block-v1__quick__0"
     assert comparison_name("2d-block-v1", "quick", [0], {"steps": 50}) == "compare__2d-block-v1__quick-steps50__0"
     assert comparison_name("2d-block-v1", "cpu", [0, 1], {"problem_params": {"boxes": 3}, "augment": False}) == (
-        "compare__2d-block-v1__cpu-no_augment-problem_paramsboxes=3__0-1")
+        "compare__2d-block-v1__cpu-no_augment-problem_paramsboxes=3__0-1"
+    )

@@ -66,7 +66,10 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     [
         (["compare", "no-such-problem"], "unknown problem 'no-such-problem'"),
         (["train", "--problem", "2d-block", "--arch", "bogus"], "unknown architecture 'bogus'"),
-        (["train", "--problem", "2d-block", "--spec", "C30/5-F10", "--steps", "1"], "kernel of 'C30/5' is larger than its input (1, 20, 20)"),
+        (
+            ["train", "--problem", "2d-block", "--spec", "C30/5-F10", "--steps", "1"],
+            "kernel of 'C30/5' is larger than its input (1, 20, 20)",
+        ),
         (["models", "--main", "1x20", "--side", "4", "--spec", "C3/5"], "bad shape '1x20'"),
         (["plot", "curves", "/nonexistent"], "holds no runs"),
     ],
@@ -81,17 +84,64 @@ def test_cli_errors_are_one_line_without_traceback(args, message):
 
 def test_cli_train_resume_of_another_config_and_wrong_dataset(tmp_path):
     run = tmp_path / "run"
-    ok = run_cli("train", "--problem", "2d-block", "--arch", "mixin", "--steps", "5", "--train-size", "500",
-                 "--test-size", "100", "--eval-every", "5", "--no-progress", "--out", str(run))
+    ok = run_cli(
+        "train",
+        "--problem",
+        "2d-block",
+        "--arch",
+        "mixin",
+        "--steps",
+        "5",
+        "--train-size",
+        "500",
+        "--test-size",
+        "100",
+        "--eval-every",
+        "5",
+        "--no-progress",
+        "--out",
+        str(run),
+    )
     assert ok.returncode == 0, ok.stderr
-    bad = run_cli("train", "--problem", "2d-block", "--arch", "mixin", "--steps", "5", "--train-size", "500",
-                  "--test-size", "100", "--eval-every", "5", "--lr", "0.1", "--no-progress", "--out", str(run), "--resume")
+    bad = run_cli(
+        "train",
+        "--problem",
+        "2d-block",
+        "--arch",
+        "mixin",
+        "--steps",
+        "5",
+        "--train-size",
+        "500",
+        "--test-size",
+        "100",
+        "--eval-every",
+        "5",
+        "--lr",
+        "0.1",
+        "--no-progress",
+        "--out",
+        str(run),
+        "--resume",
+    )
     assert bad.returncode == 2 and "its checkpoint is of another config (differs in lr)" in bad.stderr
     data = tmp_path / "indep.h5"
     gen = run_cli("generate", "2d-indep", "--n", "300", "--seed", "0", "--out", str(data))
     assert gen.returncode == 0, gen.stderr
-    wrong = run_cli("train", "--problem", "2d-block", "--data", str(data), "--test-size", "100", "--steps", "1",
-                    "--no-progress", "--out", str(tmp_path / "r2"))
+    wrong = run_cli(
+        "train",
+        "--problem",
+        "2d-block",
+        "--data",
+        str(data),
+        "--test-size",
+        "100",
+        "--steps",
+        "1",
+        "--no-progress",
+        "--out",
+        str(tmp_path / "r2"),
+    )
     assert wrong.returncode == 2 and "Traceback" not in wrong.stderr
     assert "2d-indep-v1" in wrong.stderr and "2d-block-v1" in wrong.stderr
 
@@ -155,7 +205,9 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
     import sidechannel.train as train_module
 
     archs = ["baseline", "stack"]
-    serial = compare("toy-lookup-v1", tmp_path / "serial", archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+    serial = compare(
+        "toy-lookup-v1", tmp_path / "serial", archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu", threads=1
+    )
     parallel = compare("toy-lookup-v1", tmp_path / "parallel", archs=archs, overrides=TINY, progress=False, jobs=2, threads=1, device="cpu")
     key = lambda s: (s["arch"], s["steps"], s["test_error"], s["train_error"], s["smoothed_val_error"], s["val_error"])  # noqa: E731
     assert [key(s) for s in parallel] == [key(s) for s in serial]
@@ -171,10 +223,14 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_module.Run, "evaluate", evaluate_then_interrupt)
     with pytest.raises(UserError, match="interrupted; finished runs are kept"):
-        compare("toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+        compare(
+            "toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1
+        )
     assert "interrupted at step 20" in json.loads((tmp_path / "resumed" / "toy-lookup-v1__stack__0" / "failed.json").read_text())["error"]
     monkeypatch.setattr(train_module.Run, "evaluate", real_evaluate)
-    again = compare("toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1)
+    again = compare(
+        "toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1
+    )
     assert key(again[0]) == key(serial[1])
 
 
@@ -220,12 +276,17 @@ def test_cpu_preset_has_a_budget_for_each_paper_problem():
         assert b.time_limit is not None
     assert "stack:at=1" in default_archs(get_problem("col2d-v"), cpu)
     assert [a for a in default_archs(get_problem("2d-block"), cpu) if a.startswith("activation")] == [
-        "activation:hidden=10", "activation:hidden=1000", "activation:hidden=2000"]
+        "activation:hidden=10",
+        "activation:hidden=1000",
+        "activation:hidden=2000",
+    ]
     assert PRESETS["quick"].budget("col2d-v-v1") == PRESETS["quick"].default
 
 
 def test_report_header_states_the_budget(tmp_path):
-    compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides={**TINY, "time_limit": 100.0}, progress=False, isolate=False, device="cpu")
+    compare(
+        "toy-lookup-v1", tmp_path, archs=["mixin"], overrides={**TINY, "time_limit": 100.0}, progress=False, isolate=False, device="cpu"
+    )
     report = (tmp_path / "report.md").read_text()
     assert "40 steps of batch 100, 1,000 training examples, test pool 200, at most 100 s per run" in report
     assert "| Toy lookup |" in write_table2([tmp_path], tmp_path / "t2.md").read_text()

@@ -226,8 +226,7 @@ def test_errors_on_shapes_dtypes_and_datasets(tmp_path):
         f"{tmp_path / 'd.h5'}: side has shape (9, 4), expected (10, 4) for 2d-block-v1"
     )
     assert error_of(own_file(tmp_path / "e.h5", drop=("side",))) == (
-        f"{tmp_path / 'e.h5'}: no dataset 'side'; a 2d-block-v1 file holds "
-        "main (n, 20, 20) uint8, side (n, 4) float32, target (n,) int64"
+        f"{tmp_path / 'e.h5'}: no dataset 'side'; a 2d-block-v1 file holds main (n, 20, 20) uint8, side (n, 4) float32, target (n,) int64"
     )
     assert "metadata says n = 11" in error_of(own_file(tmp_path / "f.h5", attrs={"n": 11}))
 
@@ -271,8 +270,22 @@ def test_cli_generate_and_show(tmp_path):
     runner = CliRunner()
     out = tmp_path / "cli.h5"
     result = runner.invoke(
-        app, ["generate", "2d-indep", "--n", "700", "--seed", "2", "--out", str(out), "--workers", "1",
-              "--param", "density=0.1", "--no-progress"],
+        app,
+        [
+            "generate",
+            "2d-indep",
+            "--n",
+            "700",
+            "--seed",
+            "2",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--param",
+            "density=0.1",
+            "--no-progress",
+        ],
     )
     assert result.exit_code == 0, result.output
     assert "wrote 700 examples of 2d-indep-v1" in result.output
@@ -292,8 +305,10 @@ def test_cli_generate_and_show(tmp_path):
     "args, message",
     [
         (["generate", "nope", "--n", "5", "--out", "x.h5"], "error: unknown problem 'nope'; known problems: "),
-        (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=lots"],
-         "error: parameter num_boxes takes a value of type int like 6, got 'lots'"),
+        (
+            ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=lots"],
+            "error: parameter num_boxes takes a value of type int like 6, got 'lots'",
+        ),
         (["show", "2d-block", "--data", "missing.h5"], "error: missing.h5: no such file"),
     ],
 )

@@ -21,8 +21,18 @@ from sidechannel.export import export_run, run_onnx, run_torchscript
 from sidechannel.models import list_models
 from sidechannel.train import train
 
-TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=200, test_size=50, batch_size=16, steps=4,
-                   eval_every=4, eval_subset=50, smooth=1, device="cpu")
+TINY = TrainConfig(
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=200,
+    test_size=50,
+    batch_size=16,
+    steps=4,
+    eval_every=4,
+    eval_subset=50,
+    smooth=1,
+    device="cpu",
+)
 SMALL = {"activation": ":hidden=16", "hybrid": ":hidden=16", "kernel": ":hidden=8"}
 
 
@@ -79,8 +89,14 @@ def test_grouped_kernel_is_refused_too(tmp_path):
 
 def test_cli_unknown_format_is_one_line(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    result = subprocess.run([sys.executable, "-m", "sidechannel", "export", str(tmp_path), "--format", "tflite", "--out", "m.x"],
-                            cwd=tmp_path, capture_output=True, text=True, env=env, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "sidechannel", "export", str(tmp_path), "--format", "tflite", "--out", "m.x"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert result.returncode == 2
     assert result.stderr == "error: unknown export format 'tflite'; choose one of onnx, torchscript\n"
     assert not (tmp_path / "m.x").exists()

@@ -58,8 +58,9 @@ def save(folder: Path, main, side, target) -> list[str]:
 def test_import_writes_the_arrays_and_measures_what_is_not_declared(tmp_path, monkeypatch, capsys):
     main, side, target = toy_arrays(300)
     out = tmp_path / "toy.h5"
-    code, stdout, err = run(monkeypatch, capsys, "import", *save(tmp_path, main, side, target),
-                            "--task", "classification", "--name", "toy", "--out", str(out))
+    code, stdout, err = run(
+        monkeypatch, capsys, "import", *save(tmp_path, main, side, target), "--task", "classification", "--name", "toy", "--out", str(out)
+    )
     assert code == 0, err
     assert "wrote 300 examples of toy" in stdout and "measured from the data: side_range, num_classes" in stdout
     with open_dataset(out) as ds:
@@ -84,8 +85,25 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     npz = tmp_path / "all.npz"
     np.savez(npz, main=main, side=side, target=target)
     out = tmp_path / "r.h5"
-    code, _, err = run(monkeypatch, capsys, "import", "--npz", str(npz), "--task", "regression", "--name", "arm.v2",
-                       "--target-range", "-2,5", "--side-range", "0,10", "--spec", "C2/4-F8", "--out", str(out))
+    code, _, err = run(
+        monkeypatch,
+        capsys,
+        "import",
+        "--npz",
+        str(npz),
+        "--task",
+        "regression",
+        "--name",
+        "arm.v2",
+        "--target-range",
+        "-2,5",
+        "--side-range",
+        "0,10",
+        "--spec",
+        "C2/4-F8",
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     with open_dataset(out) as ds:
         p, batch = ds.problem, ds.load()
@@ -97,8 +115,25 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     assert described["kind"] == "imported" and described["grid_shape"] == [6, 7, 5] and described["measured"] == []
     # One --side-range per entry, in order, and a measured regression range.
     out2 = tmp_path / "r2.h5"
-    code, _, err = run(monkeypatch, capsys, "import", "--npz", str(npz), "--task", "regression", "--name", "arm2",
-                       "--side-range", "0,10", "--side-range", "-1,11", "--side-range", "0,20", "--out", str(out2))
+    code, _, err = run(
+        monkeypatch,
+        capsys,
+        "import",
+        "--npz",
+        str(npz),
+        "--task",
+        "regression",
+        "--name",
+        "arm2",
+        "--side-range",
+        "0,10",
+        "--side-range",
+        "-1,11",
+        "--side-range",
+        "0,20",
+        "--out",
+        str(out2),
+    )
     assert code == 0, err
     with open_dataset(out2) as ds:
         assert ds.problem.side_low == (0.0, -1.0, 0.0) and ds.problem.side_high == (10.0, 11.0, 20.0)
@@ -172,9 +207,27 @@ def _bad(kind: str, folder: Path) -> tuple[list[str], str]:
     return [*args, *extra, "--name", name], message
 
 
-@pytest.mark.parametrize("kind", ["lengths", "not01", "float grid", "nan side", "inf target", "fraction label",
-                                  "negative label", "label range", "target range", "side range", "empty",
-                                  "collision", "bad name", "npz keys", "npz as npy", "npy as npz"])
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "lengths",
+        "not01",
+        "float grid",
+        "nan side",
+        "inf target",
+        "fraction label",
+        "negative label",
+        "label range",
+        "target range",
+        "side range",
+        "empty",
+        "collision",
+        "bad name",
+        "npz keys",
+        "npz as npy",
+        "npy as npz",
+    ],
+)
 def test_bad_input_is_one_line_exit_2_and_no_file(tmp_path, monkeypatch, capsys, kind):
     args, message = _bad(kind, tmp_path)
     out = tmp_path / "sub" / "out.h5"
@@ -199,8 +252,9 @@ def test_a_broken_description_is_one_line(tmp_path):
 
 
 def test_an_imported_problem_generates_nothing():
-    p = ImportedProblem(id="x", grid_shape=(4, 4), side_dim=1, task="regression", target_range=(0.0, 1.0),
-                        side_low=(0.0,), side_high=(1.0,), spec="F10")
+    p = ImportedProblem(
+        id="x", grid_shape=(4, 4), side_dim=1, task="regression", target_range=(0.0, 1.0), side_low=(0.0,), side_high=(1.0,), spec="F10"
+    )
     with pytest.raises(UserError, match="imported data and has no generator"):
         p.generate(3, np.random.default_rng(0))
 
@@ -234,8 +288,22 @@ def imported(tmp_path, monkeypatch, capsys):
         folder = tmp_path / name.removesuffix(".h5")
         folder.mkdir()
         main, side, target = toy_arrays(n, seed)
-        code, _, err = run(monkeypatch, capsys, "import", *save(folder, main, side, target), "--task", "classification",
-                           "--name", "toy", "--side-range", "0,1", "--side-range", "-3,5", "--out", str(tmp_path / name))
+        code, _, err = run(
+            monkeypatch,
+            capsys,
+            "import",
+            *save(folder, main, side, target),
+            "--task",
+            "classification",
+            "--name",
+            "toy",
+            "--side-range",
+            "0,1",
+            "--side-range",
+            "-3,5",
+            "--out",
+            str(tmp_path / name),
+        )
         assert code == 0, err
         paths.append((tmp_path / name, target))
     return paths
@@ -244,8 +312,9 @@ def imported(tmp_path, monkeypatch, capsys):
 def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsys, imported):
     (data, target), (test, test_target) = imported
     common = ["--arch", "mixin", "--steps", "4", "--eval-every", "2", "--no-progress"]
-    code, stdout, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-size", "50", "--val-size", "50", *common,
-                            "--out", str(tmp_path / "a"))
+    code, stdout, err = run(
+        monkeypatch, capsys, "train", "--data", str(data), "--test-size", "50", "--val-size", "50", *common, "--out", str(tmp_path / "a")
+    )
     assert code == 0, err
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert summary["problem"] == "toy" and summary["paper_error"] is None and summary["steps"] == 4
@@ -254,8 +323,20 @@ def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsy
     # The held-out pool is the file's last test_size rows.
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "predictions.npz")["target"], target[-50:])
     # --test-data: the whole test file is the pool.
-    code, _, err = run(monkeypatch, capsys, "train", "--data", str(data), "--test-data", str(test), "--val-size", "50", *common,
-                       "--out", str(tmp_path / "b"))
+    code, _, err = run(
+        monkeypatch,
+        capsys,
+        "train",
+        "--data",
+        str(data),
+        "--test-data",
+        str(test),
+        "--val-size",
+        "50",
+        *common,
+        "--out",
+        str(tmp_path / "b"),
+    )
     assert code == 0, err
     np.testing.assert_array_equal(np.load(tmp_path / "b" / "predictions.npz")["target"], test_target)
 
@@ -272,8 +353,18 @@ def test_train_mistakes_on_an_imported_file(tmp_path, monkeypatch, capsys, impor
     other = tmp_path / "other"
     other.mkdir()
     main, side, target = toy_arrays(30, shape=(5, 5))
-    code, _, err = run(monkeypatch, capsys, "import", *save(other, main, side, target), "--task", "classification",
-                       "--name", "toy", "--out", str(tmp_path / "small.h5"))
+    code, _, err = run(
+        monkeypatch,
+        capsys,
+        "import",
+        *save(other, main, side, target),
+        "--task",
+        "classification",
+        "--name",
+        "toy",
+        "--out",
+        str(tmp_path / "small.h5"),
+    )
     assert code == 0, err
     with pytest.raises(UserError, match=r"small.h5 holds toy \(5x5 grid, side 2, classification, 2 classes\), which does not fit"):
         resolve_problem(None, None, data, tmp_path / "small.h5")
@@ -283,9 +374,24 @@ def test_train_mistakes_on_an_imported_file(tmp_path, monkeypatch, capsys, impor
 def test_compare_on_an_imported_file_says_there_is_no_paper_cell(tmp_path, monkeypatch, capsys, imported):
     (data, _), _ = imported
     out = tmp_path / "cmp"
-    code, stdout, err = run(monkeypatch, capsys, "compare", "--data", str(data), "--arch", "baseline",
-                            "--arch", "activation:hidden=10", "--steps", "3", "--no-progress", "--threads", "1",
-                            "--out", str(out))
+    code, stdout, err = run(
+        monkeypatch,
+        capsys,
+        "compare",
+        "--data",
+        str(data),
+        "--arch",
+        "baseline",
+        "--arch",
+        "activation:hidden=10",
+        "--steps",
+        "3",
+        "--no-progress",
+        "--threads",
+        "1",
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     report = (out / "report.md").read_text()
     assert "No paper cell exists: toy is not one of the paper's problems" in report
@@ -365,16 +471,26 @@ def _dist(site: Path, name: str, entry_points: str, modules: dict[str, str]) -> 
 
 def test_plugins_are_listed_and_trainable_and_a_broken_one_is_one_line(tmp_path):
     site = tmp_path / "site"
-    _dist(site, "sc_plugin", """
+    _dist(
+        site,
+        "sc_plugin",
+        """
         [sidechannel.problems]
         fuller = sc_plugin.problems
         [sidechannel.models]
         plug-linear = sc_plugin.models:Linear
-        """, {"sc_plugin/__init__.py": "", "sc_plugin/problems.py": PLUGIN_PROBLEMS, "sc_plugin/models.py": PLUGIN_MODELS})
-    _dist(site, "sc_broken", """
+        """,
+        {"sc_plugin/__init__.py": "", "sc_plugin/problems.py": PLUGIN_PROBLEMS, "sc_plugin/models.py": PLUGIN_MODELS},
+    )
+    _dist(
+        site,
+        "sc_broken",
+        """
         [sidechannel.problems]
         broken = sc_broken_missing.problems
-        """, {})
+        """,
+        {},
+    )
     # One process runs every command (each process pays torch's import once): the plugins
     # load in it, and in the fresh process compare trains each run in.
     script = f"""
@@ -414,18 +530,20 @@ print(json.dumps(out))
     assert json.loads((tmp_path / "cmp" / "table.json").read_text())["rows"][0]["arch"] == "plug-linear"
     broken = [line for line in done.stderr.splitlines() if "broken" in line]
     # Reported once per process that loads plugins: this one and compare's run process.
-    assert broken and all(line.startswith("sidechannel: plugin 'broken' (sc_broken_missing.problems from sc_broken")
-                          and "ModuleNotFoundError" in line for line in broken), done.stderr
+    assert broken and all(
+        line.startswith("sidechannel: plugin 'broken' (sc_broken_missing.problems from sc_broken") and "ModuleNotFoundError" in line
+        for line in broken
+    ), done.stderr
     assert len(broken) == 2, done.stderr
 
 
 def test_the_readme_example_imports_as_described(tmp_path, monkeypatch, capsys):
     readme = (SRC.parent / "README.md").read_text()
-    section = readme[readme.index("## Your own data"):]
-    snippet = section[section.index("```python\n") + len("```python\n"):section.index("```\n", section.index("```python"))]
+    section = readme[readme.index("## Your own data") :]
+    snippet = section[section.index("```python\n") + len("```python\n") : section.index("```\n", section.index("```python"))]
     monkeypatch.chdir(tmp_path)
     exec(compile(snippet, "README snippet", "exec"), {})
-    commands = section[section.index("```sh\n") + len("```sh\n"):].split("```")[0].splitlines()
+    commands = section[section.index("```sh\n") + len("```sh\n") :].split("```")[0].splitlines()
     import shlex
 
     args = shlex.split(next(c for c in commands if c.startswith("sidechannel import")))[1:]

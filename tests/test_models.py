@@ -171,9 +171,16 @@ def test_parameter_count_by_hand():
     # main 1x10x10, side 2, 3 outputs, spec C3/4-M2-F8:
     # conv 1*9*4 + 4 = 40; 8x8 -> pool -> 4x4, flat 64; F8: 64*8 + 8 = 520; out 8*3 + 3 = 27.
     kw = dict(main_shape=(1, 10, 10), side_dim=2, out_dim=3, spec="C3/4-M2-F8")
-    count = {a: sum(p.numel() for p in build_model(a, **kw, **o).parameters()) for a, o in {
-        "baseline": {}, "mixin": {}, "stack": {}, "activation": {"hidden": 5, "depth": 1}, "kernel": {"hidden": 3},
-    }.items()}
+    count = {
+        a: sum(p.numel() for p in build_model(a, **kw, **o).parameters())
+        for a, o in {
+            "baseline": {},
+            "mixin": {},
+            "stack": {},
+            "activation": {"hidden": 5, "depth": 1},
+            "kernel": {"hidden": 3},
+        }.items()
+    }
     assert count["baseline"] == 40 + 520 + 27
     assert count["mixin"] == 40 + (66 * 8 + 8) + 27  # flat 64 + side 2
     assert count["stack"] == (3 * 9 * 4 + 4) + 520 + 27  # 1 + 2 input channels
@@ -183,10 +190,7 @@ def test_parameter_count_by_hand():
 
 def test_stacking_memory_grows_with_side_dim():
     """The paper's O((c + d) h w): each extra side input adds one saved h x w float map."""
-    sizes = {
-        d: model_size(build_model("stack", main_shape=(1, 20, 20), side_dim=d, out_dim=2, spec="C3/8-M2-F16"))
-        for d in (2, 6)
-    }
+    sizes = {d: model_size(build_model("stack", main_shape=(1, 20, 20), side_dim=d, out_dim=2, spec="C3/8-M2-F16")) for d in (2, 6)}
     extra = sizes[6].activation_bytes_per_example - sizes[2].activation_bytes_per_example
     assert extra == pytest.approx(4 * 20 * 20 * 4, rel=0.02)
     mix = {d: model_size(build_model("mixin", main_shape=(1, 20, 20), side_dim=d, out_dim=2, spec="C3/8-M2-F16")) for d in (2, 6)}

@@ -44,7 +44,13 @@ def test_deconv_plan_by_hand(spatial, code, doublings):
 
 @pytest.mark.parametrize(
     "main_shape,spec",
-    [((1, 52, 52, 34), "C3/2-M4-F4"), ((1, 100, 100), "C3/2-M4-F4"), ((1, 20, 20, 20), "C3/2-F4"), ((2, 12, 10), "C3/2-F4"), ((1, 3, 2), "C2/2-F4")],
+    [
+        ((1, 52, 52, 34), "C3/2-M4-F4"),
+        ((1, 100, 100), "C3/2-M4-F4"),
+        ((1, 20, 20, 20), "C3/2-F4"),
+        ((2, 12, 10), "C3/2-F4"),
+        ((1, 3, 2), "C2/2-F4"),
+    ],
 )
 def test_deconv_map_has_the_main_channel_shape(main_shape, spec):
     torch.manual_seed(0)

@@ -48,8 +48,9 @@ def test_paths_are_exactly_valid_and_as_complete_as_exact_checks(pid):
                 assert not any(_dense_collides(scene.grid, a, b) for a, b in zip(path[:-1], path[1:])), (pid, i, name)
             assert res.learned_checks > 0
         if exact.success:
-            assert all(pl.path_is_valid(scene, pl.plan(scene, c, predict=MODELS["coin"], seed=i, nodes=30, rounds=2).points())
-                       for c in pl.CHECKERS)
+            assert all(
+                pl.path_is_valid(scene, pl.plan(scene, c, predict=MODELS["coin"], seed=i, nodes=30, rounds=2).points()) for c in pl.CHECKERS
+            )
 
 
 def test_a_perfect_model_needs_exact_checks_only_on_the_path():
@@ -115,12 +116,24 @@ def test_cli_plan_prints_the_comparison_and_draws(tmp_path):
 
     from sidechannel.cli import app
 
-    cfg = TrainConfig(problem="2d-block-v1", arch="mixin", spec="C3/4-M2-F8", train_size=200, test_size=50, batch_size=16,
-                      steps=4, eval_every=4, eval_subset=50, smooth=1, device="cpu")
+    cfg = TrainConfig(
+        problem="2d-block-v1",
+        arch="mixin",
+        spec="C3/4-M2-F8",
+        train_size=200,
+        test_size=50,
+        batch_size=16,
+        steps=4,
+        eval_every=4,
+        eval_subset=50,
+        smooth=1,
+        device="cpu",
+    )
     train(cfg, tmp_path / "run", progress=False)
     png, out = tmp_path / "plan.png", tmp_path / "plan.json"
-    result = CliRunner().invoke(app, ["plan", str(tmp_path / "run"), "--scenes", "3", "--nodes", "20", "--rounds", "2",
-                                      "--picture", str(png), "--json", str(out)])
+    result = CliRunner().invoke(
+        app, ["plan", str(tmp_path / "run"), "--scenes", "3", "--nodes", "20", "--rounds", "2", "--picture", str(png), "--json", str(out)]
+    )
     assert result.exit_code == 0, result.output
     assert "Lazy PRM on 3 2D Block scenes" in result.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -24,16 +24,30 @@ from sidechannel.stats import error_interval
 from sidechannel.streams import STREAM_TEST_SET, seeded
 from sidechannel.train import train
 
-TINY = TrainConfig(problem="toy-lookup-v1", arch="mixin", train_size=600, test_size=300, batch_size=32, steps=40,
-                   eval_every=20, eval_subset=100, smooth=2, device="cpu", precision="fp32")
+TINY = TrainConfig(
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=600,
+    test_size=300,
+    batch_size=32,
+    steps=40,
+    eval_every=20,
+    eval_subset=100,
+    smooth=2,
+    device="cpu",
+    precision="fp32",
+)
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("runs")
     out = {}
-    for name, cfg in {"cls": TINY, "reg": replace(TINY, problem="toy-distance-v1"),
-                      "block": replace(TINY, problem="2d-block-v1", spec="C3/4-M2-F8", steps=3, train_size=100, test_size=50)}.items():
+    for name, cfg in {
+        "cls": TINY,
+        "reg": replace(TINY, problem="toy-distance-v1"),
+        "block": replace(TINY, problem="2d-block-v1", spec="C3/4-M2-F8", steps=3, train_size=100, test_size=50),
+    }.items():
         train(cfg, root / name, progress=False)
         out[name] = root / name
     return out
@@ -128,7 +142,9 @@ def test_cli_predict_writes_the_predictors_outputs(tmp_path, runs):
     batch = problem.generate(500, np.random.default_rng(3))
     data = save_batch(tmp_path / "d.h5", problem, batch)
     out = tmp_path / "pred.h5"
-    result = CliRunner().invoke(app, ["predict", str(runs["cls"]), "--data", str(data), "--out", str(out), "--device", "cpu", "--batch-size", "64"])
+    result = CliRunner().invoke(
+        app, ["predict", str(runs["cls"]), "--data", str(data), "--out", str(out), "--device", "cpu", "--batch-size", "64"]
+    )
     assert result.exit_code == 0, result.output
     want = Predictor.from_run(runs["cls"], device="cpu")(batch.main, batch.side)
     with h5py.File(out) as f:

@@ -49,9 +49,11 @@ def broken(doc: str | None = None, **methods) -> Good:
 
 def as_batch(**change):
     """A `generate` that returns Good's batch with some fields changed."""
+
     def generate(self, n, rng):
         b = Good.generate(self, n, rng)
         return Batch(**{"main": b.main, "side": b.side, "target": b.target, **{k: f(b) for k, f in change.items()}})
+
     return generate
 
 
@@ -77,8 +79,11 @@ def test_good_passes():
         (broken(generate=as_batch(side=lambda b: b.side * 10)), "side-in-range", "outside"),
         (broken(generate=as_batch(side=lambda b: np.where(b.side > 1, np.nan, b.side).astype(np.float32))), "side-in-range", "non-finite"),
         (broken(generate=as_batch(target=lambda b: b.target + 1)), "target-in-range", "outside target_range"),
-        (broken(generate=lambda self, n, rng: Good.generate(self, n, np.random.default_rng(np.random.randint(9)))),
-         "determinism", "seed 0 differ"),
+        (
+            broken(generate=lambda self, n, rng: Good.generate(self, n, np.random.default_rng(np.random.randint(9)))),
+            "determinism",
+            "seed 0 differ",
+        ),
         (broken(generate=lambda self, n, rng: Good.generate(self, n, np.random.default_rng(0))), "seeds-differ", "same grids"),
     ],
 )
@@ -101,8 +106,11 @@ def test_symmetry_rules():
         (("flip", "identity"), flip, "first element must be 'identity'"),
         (("identity", "identity"), flip, "unique names"),
         (("identity", "flip"), lambda self, b, e: flip(self, b, 1 - e), "identity changes main"),
-        (("identity", "flip"), lambda self, b, e: Batch(b.main, np.where((e == 1)[:, None], 9 * b.side, b.side), b.target),
-         "transform by flip: side"),
+        (
+            ("identity", "flip"),
+            lambda self, b, e: Batch(b.main, np.where((e == 1)[:, None], 9 * b.side, b.side), b.target),
+            "transform by flip: side",
+        ),
     ]
 
     def in_place(self, b, e):
@@ -152,7 +160,9 @@ def test_variant_file_round_trip(tmp_path):
     path = write_dataset(tmp_path / "v.h5", problem, 50, seed=0, workers=1, progress=False)
     with open_dataset(path, "2d-block-paperbase") as ds:
         assert ds.problem == problem and ds.problem.id == "2d-block-paperbase-v1"
-        np.testing.assert_array_equal(ds.load().target, problem.generate(50, np.random.default_rng(np.random.SeedSequence(0).spawn(1)[0])).target)
+        np.testing.assert_array_equal(
+            ds.load().target, problem.generate(50, np.random.default_rng(np.random.SeedSequence(0).spawn(1)[0])).target
+        )
 
 
 def test_variant_of_unknown_parameter_is_refused():

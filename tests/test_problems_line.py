@@ -207,7 +207,9 @@ def test_bad_parameters_are_user_errors():
     with pytest.raises(UserError, match="no parameter"):
         get_problem("3d-block-v1", radius=3)
     assert parse_params("2d-block", ["num_boxes=3", "box_size=1,4", "endpoints_free=false"]) == {
-        "num_boxes": 3, "box_size": (1, 4), "endpoints_free": False,
+        "num_boxes": 3,
+        "box_size": (1, 4),
+        "endpoints_free": False,
     }
     with pytest.raises(UserError, match="type int"):
         parse_params("2d-block", ["num_boxes=many"])

@@ -226,9 +226,7 @@ def test_pictures(tmp_path):
     assert out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize(
-    "params", [{"num_triangles": -1}, {"radius": (5.0, 2.0)}, {"jitter": 60.0}, {"max_events": 0}]
-)
+@pytest.mark.parametrize("params", [{"num_triangles": -1}, {"radius": (5.0, 2.0)}, {"jitter": 60.0}, {"max_events": 0}])
 def test_bad_parameters_are_user_errors(params):
     from sidechannel.errors import UserError
 

@@ -81,8 +81,9 @@ def test_col2d_v_times_are_invariant(g):
     vel = batch.side[:, 2:].astype(float) @ SQUARE_MATRICES[g].T
     np.testing.assert_allclose(moved.side[:, :2], pos, atol=2**-17)  # float32 rounding of 100 - x
     np.testing.assert_array_equal(moved.side[:, 2:], vel)
-    t = _first_hit_times(moved.side[:, :2].astype(float), moved.side[:, 2:].astype(float), centers, radii, 100.0,
-                         problem.walls, problem.max_time)
+    t = _first_hit_times(
+        moved.side[:, :2].astype(float), moved.side[:, 2:].astype(float), centers, radii, 100.0, problem.walls, problem.max_time
+    )
     np.testing.assert_allclose(t, moved.target, atol=1e-3)
     assert (moved.target == batch.target).all()
 

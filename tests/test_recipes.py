@@ -12,15 +12,30 @@ from sidechannel.recipes import recipe_comparison, recipe_overrides
 
 def test_recipes_are_what_they_say():
     block, fixed = get_problem("2d-block"), get_problem("col2d-f")
-    assert recipe_overrides("paper", block, 100) == {"precision": "fp32", "online": False, "augment": False, "schedule": "constant", "warmup": 0}
+    assert recipe_overrides("paper", block, 100) == {
+        "precision": "fp32",
+        "online": False,
+        "augment": False,
+        "schedule": "constant",
+        "warmup": 0,
+    }
     fast = recipe_overrides("fast", block, 100)
     assert fast["online"] and fast["augment"] and fast["schedule"] == "cosine" and fast["warmup"] == 2
     assert recipe_overrides("fast", fixed, 100)["augment"] is False  # no symmetry group: no augmentation
 
 
 def test_a_recipe_comparison_writes_its_report(tmp_path):
-    path = recipe_comparison("2d-block", tmp_path / "r", archs=["mixin"], seconds=2, batch_size=32, spec="C3/4-M2-F16",
-                              train_size=2000, test_size=300, isolate=False)
+    path = recipe_comparison(
+        "2d-block",
+        tmp_path / "r",
+        archs=["mixin"],
+        seconds=2,
+        batch_size=32,
+        spec="C3/4-M2-F16",
+        train_size=2000,
+        test_size=300,
+        isolate=False,
+    )
     text = path.read_text()
     assert text.count("| paper | mixin | 0 |") == 1 and text.count("| fast | mixin | 0 |") == 1
     assert (tmp_path / "r" / "recipes.png").stat().st_size > 0

@@ -43,7 +43,9 @@ def test_the_old_construction_collided_and_the_new_one_does_not():
     # seed 0's online batch of step 1 was seed 6 * 2**32's training set; [0, 2] and [0, 2, 0] were alike.
     assert old(0, streams.STREAM_ONLINE, 1) == old(streams.STREAM_ONLINE * 2**32, 1)
     assert old(0, 2) == old(0, 2, 0)
-    assert _fingerprint(seeded(0, streams.STREAM_ONLINE, 1)) != _fingerprint(seeded(streams.STREAM_ONLINE * 2**32, streams.STREAM_TRAIN_SET))
+    assert _fingerprint(seeded(0, streams.STREAM_ONLINE, 1)) != _fingerprint(
+        seeded(streams.STREAM_ONLINE * 2**32, streams.STREAM_TRAIN_SET)
+    )
     assert _fingerprint(seeded(0, 2)) != _fingerprint(seeded(0, 2, 1))
 
 
@@ -79,8 +81,18 @@ def test_two_runs_never_share_a_scene(tmp_path, seeds):
     sets: dict[str, set[bytes]] = {}
     for seed in seeds:
         for online in (False, True):
-            cfg = TrainConfig(problem="2d-block", arch="mixin", seed=seed, train_size=300, val_size=200, test_size=200,
-                              batch_size=50, online=online, device="cpu", spec="C3/4-M2-F16")
+            cfg = TrainConfig(
+                problem="2d-block",
+                arch="mixin",
+                seed=seed,
+                train_size=300,
+                val_size=200,
+                test_size=200,
+                batch_size=50,
+                online=online,
+                device="cpu",
+                spec="C3/4-M2-F16",
+            )
             run = Run(cfg, tmp_path / f"r{seed}{online}", resume=False)
             try:
                 if online:
@@ -99,16 +111,22 @@ def test_two_runs_never_share_a_scene(tmp_path, seeds):
 def test_a_data_file_is_cut_into_train_validation_and_test(tmp_path):
     problem = get_problem("2d-block")
     data = write_dataset(tmp_path / "d.h5", problem, 600, seed=3, progress=False)
-    run = Run(TrainConfig(problem="2d-block", arch="mixin", data=str(data), val_size=100, test_size=150, device="cpu",
-                          spec="C3/4-M2-F16"), tmp_path / "run", resume=False)
+    run = Run(
+        TrainConfig(problem="2d-block", arch="mixin", data=str(data), val_size=100, test_size=150, device="cpu", spec="C3/4-M2-F16"),
+        tmp_path / "run",
+        resume=False,
+    )
     assert list(run.train_source.examples.rows) == list(range(350))
     assert list(run.val_set.rows) == list(range(350, 450)) and list(run.test_set.rows) == list(range(450, 600))
     parts = [_hashes(_all(run.train_source.examples)), _hashes(_all(run.val_set)), _hashes(_all(run.test_set))]
     assert all(not a & b for a, b in itertools.combinations(parts, 2))
     # With a test file, the validation rows are the data file's last.
     test = write_dataset(tmp_path / "t.h5", problem, 80, seed=4, progress=False)
-    run = Run(TrainConfig(problem="2d-block", arch="mixin", data=str(data), test_data=str(test), val_size=100, device="cpu",
-                          spec="C3/4-M2-F16"), tmp_path / "run2", resume=False)
+    run = Run(
+        TrainConfig(problem="2d-block", arch="mixin", data=str(data), test_data=str(test), val_size=100, device="cpu", spec="C3/4-M2-F16"),
+        tmp_path / "run2",
+        resume=False,
+    )
     assert list(run.train_source.examples.rows) == list(range(500)) and list(run.val_set.rows) == list(range(500, 600))
     assert len(run.test_set) == 80
 
@@ -138,6 +156,7 @@ def test_the_choice_never_reads_the_test_set(tmp_path):
     for ra, rb in zip(ta["rows"], tb["rows"]):
         assert ra["val_error"] == rb["val_error"] and ra["smoothed_val_error"] == rb["smoothed_val_error"]
         assert ra["test_error"] == pytest.approx(1 - rb["test_error"])  # the flipped test labels show in the test error only
+
     def curve(folder: Path) -> list[dict]:
         rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
         return [{k: v for k, v in r.items() if k not in ("time", "cpu_time")} for r in rows]
@@ -189,8 +208,11 @@ def test_paired_regression_test_against_enumeration():
     w_plus = ranks[d > 0].sum()
     total = ranks.sum()
     observed = min(w_plus, total - w_plus)
-    count = sum(1 for signs in itertools.product((0, 1), repeat=10)
-                if min(s := sum(r for r, g in zip(ranks, signs) if g), total - s) <= observed + 1e-9)
+    count = sum(
+        1
+        for signs in itertools.product((0, 1), repeat=10)
+        if min(s := sum(r for r, g in zip(ranks, signs) if g), total - s) <= observed + 1e-9
+    )
     t = paired_squared(pred_a, pred_b, target)
     assert t.p == pytest.approx(count / 2**10, rel=1e-9)
     assert (t.only_a_worse, t.only_b_worse) == (int(np.sum(d > 0)), int(np.sum(d < 0)))

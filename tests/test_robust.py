@@ -38,10 +38,23 @@ from sidechannel.train import train
 
 BLOCK = get_problem("2d-block-v1")
 TOY = TrainConfig(
-    problem="toy-lookup-v1", arch="mixin", train_size=600, test_size=100, batch_size=32,
-    steps=20, eval_every=10, eval_subset=50, smooth=2, checkpoint_every=10, device="cpu",
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=600,
+    test_size=100,
+    batch_size=32,
+    steps=20,
+    eval_every=10,
+    eval_subset=50,
+    smooth=2,
+    checkpoint_every=10,
+    device="cpu",
 )
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"), os.environ.get("PYTHONPATH", "")]), "OMP_NUM_THREADS": "1"}
+ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"), os.environ.get("PYTHONPATH", "")]),
+    "OMP_NUM_THREADS": "1",
+}
 
 
 def cli(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess:
@@ -104,9 +117,26 @@ def test_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path, workers):
     out = tmp_path / "d.h5"
     out.write_bytes(b"the old file")
     result = subprocess.run(
-        [sys.executable, "-c", _FULL_DISK, "300000", "generate", "2d-block", "--n", "100000", "--out", str(out),
-         "--workers", workers, "--chunk", "4096", "--no-progress"],
-        capture_output=True, text=True, env=ENV,
+        [
+            sys.executable,
+            "-c",
+            _FULL_DISK,
+            "300000",
+            "generate",
+            "2d-block",
+            "--n",
+            "100000",
+            "--out",
+            str(out),
+            "--workers",
+            workers,
+            "--chunk",
+            "4096",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
     )
     assert one_line_error(result) == f"error: cannot write {out}: File too large (errno 27)"
     assert out.read_bytes() == b"the old file"
@@ -154,7 +184,9 @@ def test_a_read_only_folder_is_one_line(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
     # ... and for real by sysfs, which refuses new files even to root.
     if Path("/sys/kernel").is_dir() and _sysfs_refuses():
-        with pytest.raises(UserError, match=r"^cannot write /sys/kernel/d\.h5: (Permission denied \(errno 13\)|Read-only file system \(errno 30\))$"):
+        with pytest.raises(
+            UserError, match=r"^cannot write /sys/kernel/d\.h5: (Permission denied \(errno 13\)|Read-only file system \(errno 30\))$"
+        ):
             write_dataset("/sys/kernel/d.h5", BLOCK, 10, 0, workers=1, progress=False)
 
 
@@ -186,8 +218,26 @@ def test_a_second_writer_is_refused_until_the_first_dies(tmp_path):
     holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(run)], stdout=subprocess.PIPE, text=True, env=ENV)
     try:
         assert holder.stdout.readline() == "locked\n"
-        args = ["train", "--problem", "2d-block", "--train-size", "300", "--test-size", "50", "--steps", "4",
-                "--eval-every", "2", "--eval-subset", "20", "--device", "cpu", "--no-progress", "--out", str(run)]
+        args = [
+            "train",
+            "--problem",
+            "2d-block",
+            "--train-size",
+            "300",
+            "--test-size",
+            "50",
+            "--steps",
+            "4",
+            "--eval-every",
+            "2",
+            "--eval-subset",
+            "20",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--out",
+            str(run),
+        ]
         message = one_line_error(cli(*args, cwd=tmp_path))
         assert message == (
             f"error: {run} is in use by another sidechannel process (it holds the lock {run / '.lock'}); "
@@ -237,9 +287,22 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_generate_workers_die_with_their_parent(tmp_path):
     parent = subprocess.Popen(
-        [sys.executable, "-m", "sidechannel", "generate", "2d-block", "--n", "100000000", "--out", str(tmp_path / "d.h5"),
-         "--workers", "2", "--no-progress"],
-        env=ENV, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "sidechannel",
+            "generate",
+            "2d-block",
+            "--n",
+            "100000000",
+            "--out",
+            str(tmp_path / "d.h5"),
+            "--workers",
+            "2",
+            "--no-progress",
+        ],
+        env=ENV,
+        stderr=subprocess.DEVNULL,
     )
     workers = []
     for _ in range(1200):  # bounded: up to 2 minutes for torch and numba to import on a busy machine
@@ -317,8 +380,16 @@ def test_a_malicious_pickle_is_one_line_and_never_runs(tmp_path):
 
 
 def test_the_digest_sees_every_byte_and_no_order():
-    a = {"model": {"x": torch.arange(6.0).reshape(2, 3), "y": torch.zeros(2, dtype=torch.bfloat16)}, "step": 3, "extra": [1.5, None, (2, "a")]}
-    b = {"step": 3, "extra": [1.5, None, (2, "a")], "model": {"y": torch.zeros(2, dtype=torch.bfloat16), "x": torch.arange(6.0).reshape(2, 3)}}
+    a = {
+        "model": {"x": torch.arange(6.0).reshape(2, 3), "y": torch.zeros(2, dtype=torch.bfloat16)},
+        "step": 3,
+        "extra": [1.5, None, (2, "a")],
+    }
+    b = {
+        "step": 3,
+        "extra": [1.5, None, (2, "a")],
+        "model": {"y": torch.zeros(2, dtype=torch.bfloat16), "x": torch.arange(6.0).reshape(2, 3)},
+    }
     assert checkpoints.state_digest(a) == checkpoints.state_digest(b)
     for change in (
         lambda s: s["model"]["x"].view(-1)[4].add_(1e-6),
@@ -381,7 +452,9 @@ def test_grid_values_other_than_0_and_1_are_refused(tmp_path):
 
 
 def test_generated_data_that_cannot_fit_in_memory_is_refused_up_front(tmp_path):
-    with pytest.raises(UserError, match=r"^train_size \+ val_size \+ test_size: 1,000,000,007,000 examples of 2d-block-v1 need .* GiB in memory"):
+    with pytest.raises(
+        UserError, match=r"^train_size \+ val_size \+ test_size: 1,000,000,007,000 examples of 2d-block-v1 need .* GiB in memory"
+    ):
         train(TrainConfig(train_size=10**12, device="cpu"), tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
     with pytest.raises(UserError, match=r"^generator chunks in flight .*use a smaller chunk or fewer workers$"):
@@ -416,18 +489,33 @@ def test_generator_parameters_are_bounded(pid, params, message):
     "args, message",
     [
         (["generate", "2d-block", "--n", "0", "--out", "x.h5"], "error: --n must be >= 1 and <= 1,000,000,000,000, got 0"),
-        (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--seed", "-1"], "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -1"),
+        (
+            ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--seed", "-1"],
+            "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -1",
+        ),
         (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--workers", "0"], "error: --workers must be >= 1 and <= 256, got 0"),
         (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--chunk", "0"], "error: --chunk must be >= 1 and <= 1,048,576, got 0"),
-        (["generate", "2d-block", "--n", "5", "--out", "/dev/null"], "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it"),
-        (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=5000"], "error: num_boxes must be in [0, 1000], got 5000"),
+        (
+            ["generate", "2d-block", "--n", "5", "--out", "/dev/null"],
+            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+        ),
+        (
+            ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=5000"],
+            "error: num_boxes must be in [0, 1000], got 5000",
+        ),
         (["show", "2d-block", "--n", "0"], "error: --n must be >= 1 and <= 64, got 0"),
         (["show", "2d-block", "--n", "65"], "error: --n must be >= 1 and <= 64, got 65"),
         (["show", "2d-block", "--seed", "-3"], "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -3"),
-        (["show", "2d-block", "--out", "/dev/null"], "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it"),
+        (
+            ["show", "2d-block", "--out", "/dev/null"],
+            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+        ),
         (["models", "--main", "1x20x20", "--side", "0", "--spec", "F10"], "error: --side must be >= 1 and <= 1,000,000, got 0"),
         (["models", "--problem", "2d-block", "--out-dim", "0"], "error: --out-dim must be >= 1 and <= 1,000,000, got 0"),
-        (["models", "--problem", "2d-block", "--json", "/dev/null"], "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it"),
+        (
+            ["models", "--problem", "2d-block", "--json", "/dev/null"],
+            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+        ),
     ],
 )
 def test_arguments_out_of_range_are_one_line_before_any_file(tmp_path, args, message):
@@ -482,11 +570,38 @@ def test_a_new_field_becomes_an_option_with_no_code():
     sub = typer.Typer()
     sub.command()(with_parameters(command, config_parameters(_NewConfig, rename={"params": "param"})))
     runner = CliRunner()
-    result = runner.invoke(sub, ["--precision", "bf16", "--online", "--warmup", "5", "--weight-decay", "0.1",
-                                 "--schedule", "cosine", "--levels", "0.1", "--levels", "0.2", "--param", "a=1", "--param", "b=2"])
+    result = runner.invoke(
+        sub,
+        [
+            "--precision",
+            "bf16",
+            "--online",
+            "--warmup",
+            "5",
+            "--weight-decay",
+            "0.1",
+            "--schedule",
+            "cosine",
+            "--levels",
+            "0.1",
+            "--levels",
+            "0.2",
+            "--param",
+            "a=1",
+            "--param",
+            "b=2",
+        ],
+    )
     assert result.exit_code == 0, result.output
-    assert seen == {"precision": "bf16", "online": True, "warmup": 5, "weight_decay": 0.1, "schedule": "cosine",
-                    "levels": [0.1, 0.2], "params": ["a=1", "b=2"]}
+    assert seen == {
+        "precision": "bf16",
+        "online": True,
+        "warmup": 5,
+        "weight_decay": 0.1,
+        "schedule": "cosine",
+        "levels": [0.1, 0.2],
+        "params": ["a=1", "b=2"],
+    }
     assert runner.invoke(sub, ["--precision", "fp8"]).exit_code == 2
     text = " ".join(runner.invoke(sub, ["--help"], terminal_width=300).output.replace("│", " ").split())
     assert "Learning-rate schedule, spread over two lines." in text and "AdamW weight decay." in text

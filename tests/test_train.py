@@ -26,8 +26,18 @@ from sidechannel.train import train
 
 TESTS = Path(__file__).parent
 BASE = TrainConfig(
-    problem="toy-lookup-v1", arch="mixin", train_size=5000, test_size=400, batch_size=32,
-    steps=300, eval_every=25, eval_subset=200, smooth=4, checkpoint_every=100, device="cpu", precision="fp32",
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=5000,
+    test_size=400,
+    batch_size=32,
+    steps=300,
+    eval_every=25,
+    eval_subset=200,
+    smooth=4,
+    checkpoint_every=100,
+    device="cpu",
+    precision="fp32",
 )
 
 
@@ -148,9 +158,7 @@ def _free_port() -> int:
 
 def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     cfg = replace(BASE, steps=20, batch_size=16, eval_every=10, checkpoint_every=10)
-    torch.multiprocessing.spawn(
-        toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True
-    )
+    torch.multiprocessing.spawn(toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
     train(cfg, tmp_path / "single", progress=False)
     wa, wb = weights(tmp_path / "ddp"), weights(tmp_path / "single")
     for k in wa:
@@ -164,10 +172,31 @@ def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
 def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sidechannel", "train", "--problem", "2d-block", "--arch", "mixin", "--steps", "100000",
-         "--train-size", "1000", "--test-size", "100", "--checkpoint-every", "20", "--no-progress", "--device", "cpu",
-         "--out", str(run)],
-        stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "sidechannel",
+            "train",
+            "--problem",
+            "2d-block",
+            "--arch",
+            "mixin",
+            "--steps",
+            "100000",
+            "--train-size",
+            "1000",
+            "--test-size",
+            "100",
+            "--checkpoint-every",
+            "20",
+            "--no-progress",
+            "--device",
+            "cpu",
+            "--out",
+            str(run),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.time() + 120
     while not (run / "checkpoint.pt").exists():

@@ -18,8 +18,18 @@ from sidechannel.problems import get_problem
 from sidechannel.train import lr_at, train
 
 BASE = TrainConfig(
-    problem="toy-lookup-v1", arch="mixin", train_size=2000, test_size=300, batch_size=32,
-    steps=60, eval_every=20, eval_subset=100, smooth=2, checkpoint_every=30, device="cpu", precision="fp32",
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=2000,
+    test_size=300,
+    batch_size=32,
+    steps=60,
+    eval_every=20,
+    eval_subset=100,
+    smooth=2,
+    checkpoint_every=30,
+    device="cpu",
+    precision="fp32",
 )
 
 
@@ -69,6 +79,7 @@ def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
     plain = train(replace(BASE, steps=40), tmp_path / "a", progress=False)
     decayed = train(replace(BASE, steps=40, weight_decay=50.0, lr=1e-2), tmp_path / "b", progress=False)
     assert plain and decayed
+
     def norm(run):
         return sum(float((v.float() ** 2).sum()) for k, v in load_checkpoint(run / "checkpoint.pt")["model"].items() if "weight" in k)
 

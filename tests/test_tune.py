@@ -80,8 +80,11 @@ def test_the_test_set_is_never_read_before_the_end(tmp_path, monkeypatch):
     tune("toy-distance", tmp_path / "s", trials=4, steps=60, overrides=SMALL, progress=False, isolate=False)
     trials = _study(tmp_path / "s", "toy-distance-v1").trials
     assert all(np.isfinite(t.value) for t in trials if t.value is not None)
-    summaries = {t.number: json.loads((tmp_path / "s" / "trials" / f"{t.number:04d}" / "run" / "summary.json").read_text())
-                 for t in trials if t.state.name == "COMPLETE"}
+    summaries = {
+        t.number: json.loads((tmp_path / "s" / "trials" / f"{t.number:04d}" / "run" / "summary.json").read_text())
+        for t in trials
+        if t.state.name == "COMPLETE"
+    }
     best = min((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value).number
     assert np.isfinite(summaries[best]["test_error"])
     assert all(s["test_error"] is None for n, s in summaries.items() if n != best)
@@ -154,8 +157,17 @@ def test_ray_executor_on_a_local_instance_gives_a_valid_study(tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        report = tune("2d-block", tmp_path / "s", trials=3, steps=20, jobs=2, executor="ray", progress=False,
-                      overrides={**SMALL, "eval_every": 10, "eval_subset": 100, "train_size": 500}, threads=1)
+        report = tune(
+            "2d-block",
+            tmp_path / "s",
+            trials=3,
+            steps=20,
+            jobs=2,
+            executor="ray",
+            progress=False,
+            overrides={**SMALL, "eval_every": 10, "eval_subset": 100, "train_size": 500},
+            threads=1,
+        )
     finally:
         ray.shutdown()
     trials = _study(tmp_path / "s", "2d-block-v1").trials
@@ -165,7 +177,7 @@ def test_ray_executor_on_a_local_instance_gives_a_valid_study(tmp_path):
 
 def test_every_trial_failing_is_recorded_and_reported(tmp_path):
     space = tmp_path / "space.toml"
-    space.write_text('[arch.stack]\nat = [9]\n[train]\nlr = [0.001]\n')  # stack after a 9th pooling layer: none has one
+    space.write_text("[arch.stack]\nat = [9]\n[train]\nlr = [0.001]\n")  # stack after a 9th pooling layer: none has one
     report = tune("toy-lookup", tmp_path / "s", trials=2, steps=20, space=space, overrides=SMALL, progress=False, isolate=False)
     trials = _study(tmp_path / "s").trials
     assert [t.state.name for t in trials] == ["FAIL", "FAIL"] and all("stack" in t.user_attrs["error"] for t in trials)
@@ -177,18 +189,21 @@ def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[arch.nope]\n", "unknown architecture 'nope'"),
-    ("[arch.activation]\nwidth = [3]\n", "activation has no option width"),
-    ("[arch.mixin]\n[train]\nsteps = [5]\n", "cannot search steps"),
-    ("[arch.mixin]\n[train]\nlr = {low = 0.01, high = 0.001}\n", "needs low < high"),
-    ("[arch.mixin]\n[train]\nlr = {low = 0.0, high = 0.1, log = true}\n", "log scale needs low > 0"),
-    ("[arch.mixin]\n[train]\nbatch_size = [0]\n", "batch_size must be a whole number >= 1"),
-    ("[arch.mixin]\n[train]\nlr = []\n", "empty list"),
-    ("[arch.activation]\nhidden = ['many']\n", "hidden"),
-    ("arch = 3 4\n", "not a TOML file"),
-    ("[train]\nlr = [0.001]\n", "no architecture"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[arch.nope]\n", "unknown architecture 'nope'"),
+        ("[arch.activation]\nwidth = [3]\n", "activation has no option width"),
+        ("[arch.mixin]\n[train]\nsteps = [5]\n", "cannot search steps"),
+        ("[arch.mixin]\n[train]\nlr = {low = 0.01, high = 0.001}\n", "needs low < high"),
+        ("[arch.mixin]\n[train]\nlr = {low = 0.0, high = 0.1, log = true}\n", "log scale needs low > 0"),
+        ("[arch.mixin]\n[train]\nbatch_size = [0]\n", "batch_size must be a whole number >= 1"),
+        ("[arch.mixin]\n[train]\nlr = []\n", "empty list"),
+        ("[arch.activation]\nhidden = ['many']\n", "hidden"),
+        ("arch = 3 4\n", "not a TOML file"),
+        ("[train]\nlr = [0.001]\n", "no architecture"),
+    ],
+)
 def test_bad_space_files_are_one_line(tmp_path, text, message):
     (tmp_path / "space.toml").write_text(text)
     res = run_cli("tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s", cwd=tmp_path)
@@ -207,8 +222,19 @@ def test_bad_storage_and_another_problems_study_are_one_line(tmp_path):
 
 
 def test_train_command_and_best_json_round_trip(tmp_path):
-    cfg = TrainConfig(problem="2d-block-v1", arch="activation:hidden=57,depth=1", spec="C3/4-M2-F16", lr=0.0004, online=True,
-                      steps=30, train_size=500, val_size=100, test_size=100, eval_every=10, eval_subset=50)
+    cfg = TrainConfig(
+        problem="2d-block-v1",
+        arch="activation:hidden=57,depth=1",
+        spec="C3/4-M2-F16",
+        lr=0.0004,
+        online=True,
+        steps=30,
+        train_size=500,
+        val_size=100,
+        test_size=100,
+        eval_every=10,
+        eval_subset=50,
+    )
     line = train_command(cfg)
     assert line.startswith("sidechannel train --problem 2d-block-v1 --arch activation:hidden=57,depth=1")
     assert "--online" in line and "--lr 0.0004" in line

@@ -123,6 +123,4 @@ def load(path: str | Path) -> dict:
             step = read(prev).get("step")
         except UserError:
             raise UserError(f"{err}; the earlier one, {prev}, is damaged too") from None
-        raise UserError(
-            f"{err}; the last good checkpoint is {prev} (step {step}): copy it over {path.name} to resume from there"
-        ) from None
+        raise UserError(f"{err}; the last good checkpoint is {prev} (step {step}): copy it over {path.name} to resume from there") from None

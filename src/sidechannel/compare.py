@@ -69,14 +69,29 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
     return archs
 
 
-
 # ----------------------------------------------------------------------------- checks
 
 EXECUTORS = ("local", "ray")
 
 # The fields a comparison sets; a run folder already there must agree on them.
-_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "val_size", "test_size",
-                   "eval_every", "eval_subset", "smooth", "time_limit", "clock")
+_PLANNED_FIELDS = (
+    "problem",
+    "arch",
+    "spec",
+    "data",
+    "seed",
+    "lr",
+    "steps",
+    "batch_size",
+    "train_size",
+    "val_size",
+    "test_size",
+    "eval_every",
+    "eval_subset",
+    "smooth",
+    "time_limit",
+    "clock",
+)
 _POSITIVE_INTS = ("steps", "batch_size", "train_size", "val_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
 
 
@@ -95,8 +110,10 @@ def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
     for item in items:
         item = item.strip()
         if not re.fullmatch(r"\d+", item):
-            raise UserError(f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
-                            "give integers >= 0 separated by commas, e.g. 0,1,2")
+            raise UserError(
+                f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
+                "give integers >= 0 separated by commas, e.g. 0,1,2"
+            )
         seeds.append(int(item))
     if len(set(seeds)) != len(seeds):
         raise UserError(f"--seeds {','.join(map(str, seeds))}: a seed is repeated; give each seed once")
@@ -241,7 +258,9 @@ def plan(
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
     module = type(problem).__module__
-    runs = [PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds]
+    runs = [
+        PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds
+    ]
     for run in runs:
         _check_existing(run)
     meta = {
@@ -346,8 +365,10 @@ class _Board:
         finished = counts["done"] + counts["reused"] + counts["failed"]
         left = len(self.runs) - finished - counts["running"]
         self.progress.update(
-            self.total, completed=finished,
-            state="", err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
+            self.total,
+            completed=finished,
+            state="",
+            err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
         )
 
     def close(self) -> None:
@@ -539,8 +560,9 @@ def compare(
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
     isolate: train each run in a fresh process (measures its own peak memory)."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
-    meta, runs = plan(problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds,
-                      data=data, overrides=overrides, device=device)
+    meta, runs = plan(
+        problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds, data=data, overrides=overrides, device=device
+    )
     _write_meta(Path(out), meta)
     outcomes = execute(runs, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
     write_report(Path(out))

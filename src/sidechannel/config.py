@@ -94,7 +94,17 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Check every value on its own (before any work): one UserError naming the first bad one."""
-        positive_ints = ("train_size", "val_size", "test_size", "batch_size", "steps", "eval_every", "eval_subset", "smooth", "checkpoint_every")
+        positive_ints = (
+            "train_size",
+            "val_size",
+            "test_size",
+            "batch_size",
+            "steps",
+            "eval_every",
+            "eval_subset",
+            "smooth",
+            "checkpoint_every",
+        )
         for name in positive_ints:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -114,7 +124,9 @@ class TrainConfig:
             if getattr(self, name) not in allowed:
                 raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.online and (self.data is not None or self.test_data is not None):
-            raise UserError("online draws fresh examples from the problem's generator; it cannot be combined with a dataset file (--data/--test-data)")
+            raise UserError(
+                "online draws fresh examples from the problem's generator; it cannot be combined with a dataset file (--data/--test-data)"
+            )
         if self.online and self.epochs is not None:
             raise UserError("epochs counts passes over a fixed training set; an online run has none: give steps instead")
         if self.test_data is not None and self.data is None:

@@ -98,7 +98,9 @@ def available_memory() -> int | None:
     return None
 
 
-def check_memory(problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`") -> None:
+def check_memory(
+    problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`"
+) -> None:
     """Refuse up front to hold `n` examples of `problem` in memory when they need more
     than half of the available memory (a generator also makes temporaries of a few
     times its output)."""
@@ -167,7 +169,9 @@ def write_dataset(
     workers = min(workers, count)  # more would idle
 
     check_file_target(path)
-    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers")
+    check_memory(
+        problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers"
+    )
 
     def fill(f: h5py.File, check) -> None:
         _create(f, problem, n, chunk, {"seed": seed})
@@ -406,7 +410,9 @@ class DatasetFile:
                 raise UserError(f"{self.path}: cannot read rows ({_reason(err)}); the file is corrupted") from None
             if not self._packed and main.size and main.max() > 1:
                 row = start + int(np.argwhere(main.reshape(len(main), -1) > 1)[0, 0])
-                raise UserError(f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)")
+                raise UserError(
+                    f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)"
+                )
             bad = ~np.isfinite(side).all(axis=1)
             if bad.any():
                 row = start + int(np.argmax(bad))
@@ -645,7 +651,9 @@ def config_problem(cfg) -> Problem:
 def _check_fits(path, test: Problem, train: Problem) -> None:
     same = (test.id, test.grid_shape, test.side_dim, test.task) == (train.id, train.grid_shape, train.side_dim, train.task)
     if not same or (train.task.classification and test.num_classes > train.num_classes):
-        raise UserError(f"{path} holds {test.id} ({_shape_words(test)}), which does not fit the training problem {train.id} ({_shape_words(train)})")
+        raise UserError(
+            f"{path} holds {test.id} ({_shape_words(test)}), which does not fit the training problem {train.id} ({_shape_words(train)})"
+        )
 
 
 def _shape_words(p: Problem) -> str:
@@ -657,8 +665,9 @@ def _shape_words(p: Problem) -> str:
 # --- importing the user's own arrays ----------------------------------------------------
 
 
-def load_arrays(main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None,
-                npz: str | Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_arrays(
+    main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None, npz: str | Path | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(main, side, target) from three .npy files, or from one .npz holding arrays with
     those names; a missing or unreadable file is a UserError."""
     if npz is not None:
@@ -670,8 +679,10 @@ def load_arrays(main: str | Path | None = None, side: str | Path | None = None, 
         with z:
             missing = [k for k in ("main", "side", "target") if k not in z.files]
             if missing:
-                raise UserError(f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
-                                "(save with np.savez(FILE, main=..., side=..., target=...))")
+                raise UserError(
+                    f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
+                    "(save with np.savez(FILE, main=..., side=..., target=...))"
+                )
             return z["main"], z["side"], z["target"]
     if any(p is None for p in (main, side, target)):
         raise UserError("give all of --main, --side and --target (.npy files), or --npz")
@@ -694,8 +705,7 @@ def _load(path: str | Path):
         raise UserError(f"{path}: not a NumPy .npy/.npz file of numbers ({_reason(err)})") from None
 
 
-def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str,
-                  **describe) -> ImportedProblem:
+def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str, **describe) -> ImportedProblem:
     """Check the user's arrays, describe them (`problems.imported.from_arrays`, whose
     keyword arguments `describe` takes) and write a self-describing dataset file.
 

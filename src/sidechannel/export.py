@@ -62,8 +62,17 @@ def _write_onnx(predictor: Predictor, path: Path, optimize: bool) -> None:
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(
-                predictor.net, example, str(path), input_names=["main", "side"], output_names=[output_name(predictor)],
-                dynamic_shapes=({0: batch}, {0: batch}), dynamo=True, optimize=optimize, external_data=False, verbose=False, report=False,
+                predictor.net,
+                example,
+                str(path),
+                input_names=["main", "side"],
+                output_names=[output_name(predictor)],
+                dynamic_shapes=({0: batch}, {0: batch}),
+                dynamo=True,
+                optimize=optimize,
+                external_data=False,
+                verbose=False,
+                report=False,
             )
     finally:
         log.setLevel(level)

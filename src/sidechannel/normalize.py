@@ -61,7 +61,9 @@ class Normalizer:
 _EVAL_CELLS = 2**21
 
 
-def predict(model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int | None = None) -> np.ndarray:
+def predict(
+    model, examples: Examples, idx: np.ndarray, norm: Normalizer, precision: str = "fp32", batch_size: int | None = None
+) -> np.ndarray:
     """Predictions in problem units for examples[idx], in inference mode under `precision`."""
     if batch_size is None:
         batch_size = int(max(1, min(500, _EVAL_CELLS // math.prod(model.main_shape))))

@@ -94,8 +94,13 @@ def scenes(problem: Problem, n: int, seed: int) -> list[Scene]:
     dims = problem.side_dim // 2
     tris = getattr(batch, "triangles", None)
     return [
-        Scene(problem, batch.main[i], batch.side[i, :dims].astype(np.float64), batch.side[i, dims:].astype(np.float64),
-              None if tris is None else tris[i])
+        Scene(
+            problem,
+            batch.main[i],
+            batch.side[i, :dims].astype(np.float64),
+            batch.side[i, dims:].astype(np.float64),
+            None if tris is None else tris[i],
+        )
         for i in range(n)
     ]
 
@@ -179,8 +184,16 @@ def _node_path(edges: np.ndarray, edge_path: list[int]) -> list[int]:
     return nodes
 
 
-def plan(scene: Scene, checker: str, *, predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
-         seed: int = 0, nodes: int = 50, neighbors: int = 10, rounds: int = 3) -> Plan:
+def plan(
+    scene: Scene,
+    checker: str,
+    *,
+    predict: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    seed: int = 0,
+    nodes: int = 50,
+    neighbors: int = 10,
+    rounds: int = 3,
+) -> Plan:
     """Plan from scene.start to scene.goal with the given checker (see the module docstring).
 
     predict(grid, a, b) -> (m,) bool "free" for the learned checker. The same seed gives the
@@ -257,10 +270,18 @@ def plan(scene: Scene, checker: str, *, predict: Callable[[np.ndarray, np.ndarra
     return Plan(
         success=result is not None,
         path=_node_path(edges, edge_path) if result is not None else [],
-        nodes=pts, edges=edges, known={key_id[k]: v for k, v in known.items() if k in key_id}, predicted=predicted,
-        exact_checks=counts["exact"], learned_checks=counts["learned"], wrong_free=counts["wrong_free"],
-        wrong_blocked=counts["wrong_blocked"], seconds=time.perf_counter() - t0, exact_seconds=counts["t_exact"],
-        learned_seconds=counts["t_learned"], rounds=r + 1,
+        nodes=pts,
+        edges=edges,
+        known={key_id[k]: v for k, v in known.items() if k in key_id},
+        predicted=predicted,
+        exact_checks=counts["exact"],
+        learned_checks=counts["learned"],
+        wrong_free=counts["wrong_free"],
+        wrong_blocked=counts["wrong_blocked"],
+        seconds=time.perf_counter() - t0,
+        exact_seconds=counts["t_exact"],
+        learned_seconds=counts["t_learned"],
+        rounds=r + 1,
     )
 
 

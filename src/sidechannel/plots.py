@@ -1,8 +1,8 @@
 """The paper's figures, drawn from run folders.
 
-    learning curves                    Fig. 9   plot_curves
-    learned activation maps            Figs. 11-14  plot_maps (any model with activation_map)
-    prediction vs truth and error CDF  Fig. 10  plot_regression
+learning curves                    Fig. 9   plot_curves
+learned activation maps            Figs. 11-14  plot_maps (any model with activation_map)
+prediction vs truth and error CDF  Fig. 10  plot_regression
 """
 
 from __future__ import annotations

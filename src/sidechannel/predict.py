@@ -64,13 +64,14 @@ class Prediction:
 class Predictor:
     """A trained model as a function of numpy arrays in problem units.
 
-        pred = Predictor.from_run("runs/my_run")
-        out = pred(main, side)      # main (n, *grid) 0/1, side (n, d)
-        out.value                   # (n,) classes or values; out.probabilities (n, C)
+    pred = Predictor.from_run("runs/my_run")
+    out = pred(main, side)      # main (n, *grid) 0/1, side (n, d)
+    out.value                   # (n,) classes or values; out.probabilities (n, C)
     """
 
-    def __init__(self, model: nn.Module, problem: Problem, cfg: TrainConfig, norm: Normalizer, *,
-                 precision: str = "fp32", batch_size: int = 1024):
+    def __init__(
+        self, model: nn.Module, problem: Problem, cfg: TrainConfig, norm: Normalizer, *, precision: str = "fp32", batch_size: int = 1024
+    ):
         check_inference_precision(precision)
         if batch_size < 1:
             raise UserError(f"batch_size must be >= 1, got {batch_size}")

@@ -46,7 +46,9 @@ class Preset:
         return replace(self.default, **changes)
 
 
-_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
+_QUICK = Budget(
+    steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0
+)
 
 # The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
 # one thread each) in about an hour on the reference 2-core Xeon (AMX) when it is otherwise
@@ -58,27 +60,56 @@ _QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000,
 # more (benchmarks/preset_steps.py has fp32 times measured on a loaded machine).
 _CPU_SAFETY = 1200.0
 _CPU_BUDGETS = {
-    "2d-block": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "2d-indep": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "3d-block": dict(steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "simulation": dict(steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-f": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-v": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col-arm": dict(steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY),
+    "2d-block": dict(
+        steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "2d-indep": dict(
+        steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "3d-block": dict(
+        steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "simulation": dict(
+        steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "col2d-f": dict(
+        steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "col2d-v": dict(
+        steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY
+    ),
+    "col-arm": dict(
+        steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY
+    ),
 }
 
 PRESETS = {
     "quick": Preset(
-        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
-        _QUICK, activation_widths=(10, 1000),
+        "quick",
+        "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
+        _QUICK,
+        activation_widths=(10, 1000),
     ),
     "cpu": Preset(
-        "cpu", "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
-        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
+        "cpu",
+        "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
+        _QUICK,
+        activation_widths=(10, 1000, 2000),
+        per_problem=_CPU_BUDGETS,
     ),
     "paper": Preset(
-        "paper", "long budgets for a GPU, as in the paper's Table II",
-        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
+        "paper",
+        "long budgets for a GPU, as in the paper's Table II",
+        Budget(
+            steps=100_000,
+            batch_size=100,
+            train_size=1_000_000,
+            test_size=20_000,
+            eval_every=500,
+            eval_subset=1000,
+            smooth=20,
+            time_limit=None,
+        ),
         activation_widths=(10, 1000, 2000),
     ),
 }

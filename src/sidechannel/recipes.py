@@ -58,7 +58,13 @@ def recipe_overrides(name: str, problem, steps: int) -> dict:
     if name == "paper":
         return {"precision": "fp32", "online": False, "augment": False, "schedule": "constant", "warmup": 0}
     if name == "fast":
-        return {"precision": "auto", "online": True, "augment": bool(problem.symmetries), "schedule": "cosine", "warmup": max(1, steps // 50)}
+        return {
+            "precision": "auto",
+            "online": True,
+            "augment": bool(problem.symmetries),
+            "schedule": "cosine",
+            "warmup": max(1, steps // 50),
+        }
     raise UserError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
 
 
@@ -97,10 +103,25 @@ def _folder(out: Path, recipe: str, arch: str) -> Path:
     return out / recipe / arch.replace(":", "_")
 
 
-def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], seconds: float, seeds: list[int] = (0,),
-                      clock: str = "cpu", batch_size: int = 100, spec: str | None = None, train_size: int = PAPER_TRAIN_SIZE,
-                      val_size: int = 5_000, test_size: int = 5_000, threads: int | None = 1, jobs: int = 1,
-                      overrides: dict | None = None, progress: bool = False, isolate: bool = True) -> Path:
+def recipe_comparison(
+    problem_id: str,
+    out: str | Path,
+    *,
+    archs: list[str],
+    seconds: float,
+    seeds: list[int] = (0,),
+    clock: str = "cpu",
+    batch_size: int = 100,
+    spec: str | None = None,
+    train_size: int = PAPER_TRAIN_SIZE,
+    val_size: int = 5_000,
+    test_size: int = 5_000,
+    threads: int | None = 1,
+    jobs: int = 1,
+    overrides: dict | None = None,
+    progress: bool = False,
+    isolate: bool = True,
+) -> Path:
     """Train `archs` on `problem_id` under each recipe and seed for `seconds` each; returns recipes.md.
 
     overrides: TrainConfig fields every run of both recipes takes (e.g. {"lr": 3e-4});
@@ -119,9 +140,18 @@ def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], sec
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder")
-    common = {"batch_size": batch_size, "val_size": val_size, "test_size": test_size, "eval_subset": min(500, val_size),
-              "smooth": 10, "time_limit": float(seconds), "clock": clock, "device": "cpu", **({"spec": spec} if spec else {}),
-              **(overrides or {})}
+    common = {
+        "batch_size": batch_size,
+        "val_size": val_size,
+        "test_size": test_size,
+        "eval_subset": min(500, val_size),
+        "smooth": 10,
+        "time_limit": float(seconds),
+        "clock": clock,
+        "device": "cpu",
+        **({"spec": spec} if spec else {}),
+        **(overrides or {}),
+    }
     plan_file = out / "plan.json"  # the measured costs, fixed once so that a re-run resumes
     saved = json.loads(plan_file.read_text()) if plan_file.exists() else {}
     if saved and (saved.get("seconds"), saved.get("clock")) != (seconds, clock):
@@ -145,7 +175,9 @@ def recipe_comparison(problem_id: str, out: str | Path, *, archs: list[str], sec
                 fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
             else:
                 fields.update(steps=n, checkpoint_every=max(10, n // 10))
-            planned.append(plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu"))
+            planned.append(
+                plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
+            )
     out.mkdir(parents=True, exist_ok=True)
     plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
     for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
@@ -161,7 +193,7 @@ def _runs(out: Path, problem_id: str, recipe: str, arch: str, seeds: list[int]) 
 
 
 def verdict(intervals: list[tuple[float, float]], target: float) -> str:
-    """"beats" when every seed's interval lies below the paper's cell, "reaches" when every
+    """ "beats" when every seed's interval lies below the paper's cell, "reaches" when every
     seed's interval reaches down to it (or below), else "misses"."""
     if all(high < target for _, high in intervals):
         return "beats"
@@ -179,7 +211,8 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     clock = budget["clock"]
     meta = json.loads((_folder(out, RECIPES[0], archs[0]) / "compare.json").read_text())
     lines = [
-        f"# Training recipes on {problem.name} ({problem.id})", "",
+        f"# Training recipes on {problem.name} ({problem.id})",
+        "",
         f"Same architectures, same budget per run: {budget['seconds']:g} s on the {clock} clock "
         + ("(CPU seconds of the run's process, all threads)" if clock == "cpu" else "(wall seconds)")
         + f"; seeds {', '.join(map(str, seeds))}. `paper`: a fixed training set of {meta['config']['train_size']:,}, constant Adam, fp32. "
@@ -188,7 +221,8 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         "at the end; test: the full test set, once per run, with its 95% Wilson interval"
         + ("" if task.classification else " (RMSE: the MSE's normal interval through the square root)")
         + f". Paper's best Table II cell: {task.format(best_paper)}.",
-        f"Machine: {meta['machine']}; torch {meta['torch']}.", "",
+        f"Machine: {meta['machine']}; torch {meta['torch']}.",
+        "",
         f"| recipe | arch | seed | steps | examples seen | {clock} s | wall s | validation | test | 95% interval | train | first reached paper's best ({clock} s, smoothed validation) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -213,12 +247,20 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
                 reached = next((r for r in rows if best_paper is not None and r["smoothed_error"] <= best_paper), None)
                 used = summary["cpu_seconds"] if clock == "cpu" else summary["seconds"]
                 first = "-" if reached is None else f"{reached['cpu_time' if clock == 'cpu' else 'time']:.0f}"
-                lines.append(f"| {recipe} | {arch} | {seed} | {summary['steps']:,} | {summary['examples_seen']:,} | {used:.0f} | "
-                             f"{summary['seconds']:.0f} | {task.format(summary['val_error'])} | {task.format(err)} | "
-                             f"[{task.format(lo)}, {task.format(hi)}] | {task.format(summary['train_error'])} | {first} |")
+                lines.append(
+                    f"| {recipe} | {arch} | {seed} | {summary['steps']:,} | {summary['examples_seen']:,} | {used:.0f} | "
+                    f"{summary['seconds']:.0f} | {task.format(summary['val_error'])} | {task.format(err)} | "
+                    f"[{task.format(lo)}, {task.format(hi)}] | {task.format(summary['train_error'])} | {first} |"
+                )
                 t_key = "cpu_time" if clock == "cpu" else "time"
-                ax.plot([r[t_key] for r in rows], np.array([r["smoothed_error"] for r in rows]) * scale, ls=ls, lw=1,
-                        color=colors[i % 10], label=f"{arch} ({recipe})" if seed == seeds[0] else None)
+                ax.plot(
+                    [r[t_key] for r in rows],
+                    np.array([r["smoothed_error"] for r in rows]) * scale,
+                    ls=ls,
+                    lw=1,
+                    color=colors[i % 10],
+                    label=f"{arch} ({recipe})" if seed == seeds[0] else None,
+                )
             if tests:
                 summary_rows.append((recipe, arch, tests, vals, intervals))
         for seed in seeds:
@@ -226,16 +268,26 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
             if a is not None and b is not None and len(a[1]) == len(b[1]) and (a[1] == b[1]).all():
                 t = task.paired(a[0], b[0], a[1])
                 paired_lines.append(f"| {arch} | {seed} | {t.only_a_worse:,} | {t.only_b_worse:,} | {format_p(t.p)} |")
-    lines += ["", "Over the seeds (mean ± sample standard deviation; the verdict against the paper's best cell reads every seed's "
-              "interval: beats = all below it, reaches = all reach it):", "",
-              "| recipe | arch | seeds | validation | test | against the paper's best cell |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Over the seeds (mean ± sample standard deviation; the verdict against the paper's best cell reads every seed's "
+        "interval: beats = all below it, reaches = all reach it):",
+        "",
+        "| recipe | arch | seeds | validation | test | against the paper's best cell |",
+        "|---|---|---|---|---|---|",
+    ]
     for recipe, arch, tests, vals, intervals in summary_rows:
         v = verdict(intervals, best_paper) if best_paper is not None else "-"
         lines.append(f"| {recipe} | {arch} | {len(tests)} | {_mean_std(vals, task)} | {_mean_std(tests, task)} | {v} |")
     if paired_lines:
         worse, name = task.worse, task.paired_name
-        lines += ["", f"Fast against paper, same seed, same test examples ({name}, two-sided):", "",
-                  f"| arch | seed | only fast {worse} | only paper {worse} | p |", "|---|---|---|---|---|"] + paired_lines
+        lines += [
+            "",
+            f"Fast against paper, same seed, same test examples ({name}, two-sided):",
+            "",
+            f"| arch | seed | only fast {worse} | only paper {worse} | p |",
+            "|---|---|---|---|---|",
+        ] + paired_lines
     if best_paper is not None:
         ax.axhline(best_paper * scale, color="k", lw=0.8, ls=":", label="paper's best cell")
     ax.set_xlabel(f"{clock} time (s)")
@@ -249,11 +301,28 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     lines += ["", "![validation curves against time](recipes.png)", ""]
     path = out / "recipes.md"
     path.write_text("\n".join(lines))
-    (out / "recipes.json").write_text(json.dumps(
-        {"budget": budget, "seeds": list(seeds), "paper_best": best_paper,
-         "rows": [{"recipe": r, "arch": a, "test": t, "val": v, "intervals": iv,
-                   "verdict": verdict(iv, best_paper) if best_paper is not None else None}
-                  for r, a, t, v, iv in summary_rows]}, indent=2) + "\n")
+    (out / "recipes.json").write_text(
+        json.dumps(
+            {
+                "budget": budget,
+                "seeds": list(seeds),
+                "paper_best": best_paper,
+                "rows": [
+                    {
+                        "recipe": r,
+                        "arch": a,
+                        "test": t,
+                        "val": v,
+                        "intervals": iv,
+                        "verdict": verdict(iv, best_paper) if best_paper is not None else None,
+                    }
+                    for r, a, t, v, iv in summary_rows
+                ],
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     return path
 
 
@@ -261,4 +330,3 @@ def _mean_std(values: list[float], task) -> str:
     if len(values) < 2:
         return task.format(values[0]) if values else "-"
     return f"{task.format(float(np.mean(values)))} ± {task.format(float(np.std(values, ddof=1)))}"
-

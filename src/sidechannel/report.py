@@ -215,7 +215,9 @@ def write_report(folder: Path) -> Path:
     best, basis = choose_best(table)
     paired = paired_rows(folder, table, records, problem.task, best) if best is not None else []
     choice = {"best": None if best is None else best["arch"], "chosen_on": basis}
-    (folder / "table.json").write_text(json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n")
+    (folder / "table.json").write_text(
+        json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n"
+    )
     with open(folder / "table.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([key for key, _ in COLUMNS] + [f"{k}_std" for k in ERRORS] + ["seeds"])
@@ -259,9 +261,11 @@ def write_report(folder: Path) -> Path:
     lines += ["| " + " | ".join(_cell(k, r) for k, _ in COLUMNS) + " |" for r in table]
     lines += [
         "",
-        ("The paper's column is its Table II cell for the architecture family (for the activation map, its best width). "
-         if problem.paper_errors
-         else f"No paper cell exists: {problem.id} is not one of the paper's problems, so its Table II has nothing to compare with. ")
+        (
+            "The paper's column is its Table II cell for the architecture family (for the activation map, its best width). "
+            if problem.paper_errors
+            else f"No paper cell exists: {problem.id} is not one of the paper's problems, so its Table II has nothing to compare with. "
+        )
         + "Validation: the curve and its smoothed last value, and the full validation set at the end; it chooses "
         "the best architecture. Test: the full test set, evaluated once per run on its final weights. "
         "Time to error is wall time until the smoothed validation error first reached each level; "
@@ -270,11 +274,17 @@ def write_report(folder: Path) -> Path:
     ]
     lines += paired_section(paired, problem.task, best, basis)
     if len(seeds) > 1:
-        lines += ["Full-test-set error of each seed:", "", "| architecture | " + " | ".join(f"seed {s}" for s in seeds) + " |",
-                  "|" + "---|" * (len(seeds) + 1)]
+        lines += [
+            "Full-test-set error of each seed:",
+            "",
+            "| architecture | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+            "|" + "---|" * (len(seeds) + 1),
+        ]
         for r in table:
             by_seed = dict(zip(r["seeds"], r["values"]["test_error"]))
-            cells = ["failed" if str(s) in r["errors"] else "-" if by_seed.get(s) is None else problem.task.format(by_seed[s]) for s in seeds]
+            cells = [
+                "failed" if str(s) in r["errors"] else "-" if by_seed.get(s) is None else problem.task.format(by_seed[s]) for s in seeds
+            ]
             lines.append(f"| {r['arch']} | " + " | ".join(cells) + " |")
         lines.append("")
     failures = [rec for rec in records if rec["state"] == "failed"]
@@ -317,17 +327,21 @@ def paired_section(rows: list[dict], task: Task, best: dict | None, basis: str) 
     lines = [
         f"Best architecture, chosen on the {basis} error: **{best['arch']}**"
         + (" (these runs predate the validation split, so the choice read the test set)." if basis == "test" else "."),
-        f"Each architecture against it on the same test examples ({name}, two-sided); "
-        f"95% intervals ({task.interval_name}):",
+        f"Each architecture against it on the same test examples ({name}, two-sided); 95% intervals ({task.interval_name}):",
         "",
         f"| architecture | seed | test error | 95% interval | examples only it gets {worse} | only the best gets {worse} | p |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["test"]
-        paired = ["-", "-", "(best)" if r["arch"] == best["arch"] else "-"] if t is None else [
-            f"{t['only_this_worse']:,}", f"{t['only_best_worse']:,}", format_p(t["p"])]
-        lines.append(f"| {r['arch']} | {r['seed']} | {fmt(r['test_error'])} | [{fmt(r['low'])}, {fmt(r['high'])}] | " + " | ".join(paired) + " |")
+        paired = (
+            ["-", "-", "(best)" if r["arch"] == best["arch"] else "-"]
+            if t is None
+            else [f"{t['only_this_worse']:,}", f"{t['only_best_worse']:,}", format_p(t["p"])]
+        )
+        lines.append(
+            f"| {r['arch']} | {r['seed']} | {fmt(r['test_error'])} | [{fmt(r['low'])}, {fmt(r['high'])}] | " + " | ".join(paired) + " |"
+        )
     return lines + [""]
 
 
@@ -350,7 +364,11 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         "Each cell: ours (paper). Classification: test error rate; regression: RMSE. "
         "Ours is the full-test-set error (evaluated once per run) of the family's architecture with the lowest "
         "validation error"
-        + (", mean ± standard deviation over seeds " + "; ".join(", ".join(map(str, s)) for s in seeds) if any(len(s) > 1 for s in seeds) else "")
+        + (
+            ", mean ± standard deviation over seeds " + "; ".join(", ".join(map(str, s)) for s in seeds)
+            if any(len(s) > 1 for s in seeds)
+            else ""
+        )
         + ". Budget: steps x batch, training examples, time cap per run, precision.",
         "",
         f"Machine: {metas[0]['machine'] if metas else '-'}; torch {metas[0]['torch'] if metas else '-'}.",

@@ -108,8 +108,14 @@ class Task:
 
 
 CLASSIFICATION = Task("classification", "error rate", np.dtype(np.int64), "Wilson", "exact McNemar", "wrong")
-REGRESSION = Task("regression", "RMSE", np.dtype(np.float32), "MSE interval through the square root",
-                  "Wilcoxon signed-rank on squared errors", "larger squared error")
+REGRESSION = Task(
+    "regression",
+    "RMSE",
+    np.dtype(np.float32),
+    "MSE interval through the square root",
+    "Wilcoxon signed-rank on squared errors",
+    "larger squared error",
+)
 TASKS = {t.name: t for t in (CLASSIFICATION, REGRESSION)}
 
 

@@ -234,7 +234,11 @@ class Run:
         return loss.detach()
 
     def diverged(self, value: float, step: int):
-        last = f"its last good checkpoint (step {_ckpt_step(self.ckpt_path)}) is kept in {self.ckpt_path}" if self.ckpt_path.exists() else "no checkpoint was written yet"
+        last = (
+            f"its last good checkpoint (step {_ckpt_step(self.ckpt_path)}) is kept in {self.ckpt_path}"
+            if self.ckpt_path.exists()
+            else "no checkpoint was written yet"
+        )
         raise TrainingDiverged(f"loss became {value} at step {step} of {self.cfg.arch} on {self.problem.id}; {last}. Try a smaller --lr.")
 
     def predict(self, examples: Examples, idx: np.ndarray) -> np.ndarray:
@@ -274,8 +278,15 @@ class _LossMeter:
         return value
 
 
-def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, progress: bool = True,
-          on_evaluation: Callable[[dict], None] | None = None, test: bool = True) -> dict:
+def train(
+    cfg: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_evaluation: Callable[[dict], None] | None = None,
+    test: bool = True,
+) -> dict:
     """Run `cfg`, writing the run folder `out`; returns the summary.
 
     on_evaluation(row) sees every metrics row as it is logged (a tuner's pruner; an

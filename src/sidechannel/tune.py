@@ -102,8 +102,10 @@ class Space:
     train: tuple[Param, ...]
 
     def describe(self) -> dict:
-        return {"arch": {f: {p.name.split(".", 1)[1]: p.describe() for p in ps} for f, ps in self.families.items()},
-                "train": {p.name: p.describe() for p in self.train}}
+        return {
+            "arch": {f: {p.name.split(".", 1)[1]: p.describe() for p in ps} for f, ps in self.families.items()},
+            "train": {p.name: p.describe() for p in self.train},
+        }
 
     def sample(self, trial) -> tuple[str, dict]:
         """(architecture string, TrainConfig fields) of a trial."""
@@ -153,8 +155,12 @@ _NOT_BY_DEFAULT = ("baseline",)  # sees the grid only: the reference of compare,
 def default_space_dict(problem, data: str | None) -> dict:
     """The default space for a problem, in the space file's form."""
     families = {f: _DEFAULT_OPTIONS.get(f, {}) for f in list_models() if f not in _NOT_BY_DEFAULT}
-    train = {"lr": {"low": 1e-4, "high": 3e-3, "log": True}, "batch_size": [50, 100, 200],
-             "weight_decay": [0.0, 1e-5, 1e-4, 1e-3], "schedule": ["constant", "cosine"]}
+    train = {
+        "lr": {"low": 1e-4, "high": 3e-3, "log": True},
+        "batch_size": [50, 100, 200],
+        "weight_decay": [0.0, 1e-5, 1e-4, 1e-3],
+        "schedule": ["constant", "cosine"],
+    }
     if data is None:
         train["online"] = [False, True]  # fresh examples need the problem's generator
     if problem.symmetries:
@@ -274,9 +280,12 @@ def _sampler(seed: int, number: int, trials: int):
 
 def _open_study(setup: Setup, trials: int, number: int = 0):
     optuna = _optuna()
-    return optuna.load_study(study_name=setup.study, storage=_storage(setup.storage),
-                             sampler=_sampler(setup.seed, number, trials),
-                             pruner=_pruner(setup.pruner, setup.base["steps"], setup.base["eval_every"]))
+    return optuna.load_study(
+        study_name=setup.study,
+        storage=_storage(setup.storage),
+        sampler=_sampler(setup.seed, number, trials),
+        pruner=_pruner(setup.pruner, setup.base["steps"], setup.base["eval_every"]),
+    )
 
 
 def _trial_dir(setup: Setup, number: int) -> Path:
@@ -339,7 +348,14 @@ def _objective(setup: Setup, trial, problem) -> float:
     return float(summary["val_error"])
 
 
-def run_trials(setup: Setup, trials: int, deadline: float | None, threads: int | None, module: str = "sidechannel.problems", max_trials: int | None = None) -> int:
+def run_trials(
+    setup: Setup,
+    trials: int,
+    deadline: float | None,
+    threads: int | None,
+    module: str = "sidechannel.problems",
+    max_trials: int | None = None,
+) -> int:
     """Claim and run trials until the study has `trials` (or `max_trials` ran here, or the
     deadline passed); returns how many ran here. Used by every executor."""
     import importlib
@@ -384,10 +400,27 @@ def _ray_trial(setup_dict: dict, trials: int, deadline: float | None, threads: i
     return run_trials(Setup(**setup_dict), trials, deadline, threads, module, max_trials=1)
 
 
-def tune(problem_id: str | None, out: str | Path, *, trials: int, data: str | None = None, steps: int | None = None,
-         timeout: float | None = None, jobs: int = 1, threads: int | None = None, executor: str = "local",
-         storage: str | None = None, study: str | None = None, space: str | Path | dict | None = None, pruner: str = "median",
-         seed: int = 0, preset: str = "quick", overrides: dict | None = None, progress: bool = True, isolate: bool = True) -> Path:
+def tune(
+    problem_id: str | None,
+    out: str | Path,
+    *,
+    trials: int,
+    data: str | None = None,
+    steps: int | None = None,
+    timeout: float | None = None,
+    jobs: int = 1,
+    threads: int | None = None,
+    executor: str = "local",
+    storage: str | None = None,
+    study: str | None = None,
+    space: str | Path | dict | None = None,
+    pruner: str = "median",
+    seed: int = 0,
+    preset: str = "quick",
+    overrides: dict | None = None,
+    progress: bool = True,
+    isolate: bool = True,
+) -> Path:
     """Run (or continue) the study until it holds `trials` trials, then evaluate the best on
     the test set once and write the report; returns report.md.
 
@@ -451,10 +484,19 @@ def tune(problem_id: str | None, out: str | Path, *, trials: int, data: str | No
 
 
 def _check_same(saved: dict, wanted: dict, name: str) -> None:
-    for key, label in (("problem", "problem"), ("data", "data file"), ("base", "budget"), ("space", "search space"), ("pruner", "pruner"), ("seed", "seed")):
+    for key, label in (
+        ("problem", "problem"),
+        ("data", "data file"),
+        ("base", "budget"),
+        ("space", "search space"),
+        ("pruner", "pruner"),
+        ("seed", "seed"),
+    ):
         if saved.get(key) != wanted.get(key):
-            raise UserError(f"study {name!r} was started with another {label} ({_short(saved.get(key))}, not {_short(wanted.get(key))}); "
-                            "use another --study or --out")
+            raise UserError(
+                f"study {name!r} was started with another {label} ({_short(saved.get(key))}, not {_short(wanted.get(key))}); "
+                "use another --study or --out"
+            )
 
 
 def _short(value) -> str:
@@ -511,8 +553,14 @@ class _Board:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.progress = Progress(TextColumn("study {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
-                                 TimeElapsedColumn(), console=Console(stderr=True))
+        self.progress = Progress(
+            TextColumn("study {task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[note]}"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        )
         self.task = self.progress.add_task(setup.study, total=trials, note="")
         self.progress.start()
 
@@ -525,8 +573,10 @@ class _Board:
             return
         states = [t.state.name for t in ts if not t.user_attrs.get("interrupted")]
         values = [t.value for t in ts if t.state.name == "COMPLETE"]
-        note = (f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
-                f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else ""))
+        note = (
+            f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
+            f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else "")
+        )
         self.progress.update(self.task, completed=sum(counted(t) for t in ts), note=note)
 
     def close(self) -> None:

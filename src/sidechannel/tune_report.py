@@ -42,8 +42,12 @@ def _figures(setup, study, out: Path) -> tuple[list[Path], list[str]]:
         warnings.simplefilter("ignore")  # the matplotlib backend is marked experimental
         plots = [
             ("history", lambda: vis.plot_optimization_history(study, target_name="validation error")),
-            ("importances", lambda: vis.plot_param_importances(study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
-                                                               target_name="validation error")),
+            (
+                "importances",
+                lambda: vis.plot_param_importances(
+                    study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(), target_name="validation error"
+                ),
+            ),
             ("parallel", lambda: vis.plot_parallel_coordinate(study, target_name="validation error")),
         ]
         for name, draw in plots:
@@ -104,13 +108,17 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
     steps_run = sum(int(t.user_attrs.get("steps") or (t.last_step or 0)) for t in trials if counted(t))
     b = setup.base
     lines = [
-        f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})", "",
+        f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})",
+        "",
         f"{len(states)} trials counted: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned "
-        f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed" + (f"; {interrupted} interrupted and run again" if interrupted else "")
+        f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed"
+        + (f"; {interrupted} interrupted and run again" if interrupted else "")
         + f". Each trial: at most {b['steps']:,} steps, {b['train_size']:,} training examples"
-        + (f" from {setup.data}" if setup.data else "") + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
+        + (f" from {setup.data}" if setup.data else "")
+        + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
         f"{steps_run:,} steps run in all. TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
-        "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.", "",
+        "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.",
+        "",
     ]
     figures, notes = _figures(setup, study, out)
     if best is not None:
@@ -121,21 +129,33 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         lines += [
             f"Best trial: **{best.number}**, `{cfg.arch}`, validation error {task.format(best.value)}, "
             f"test error {task.format(err)} [{task.format(lo)}, {task.format(hi)}] (95%, "
-            + task.interval_name + f"; {len(target):,} examples).", "",
-            "Train it again (or give `best.json` to `sidechannel train --config best.json`):", "",
-            "```sh", train_command(cfg), "```", "",
+            + task.interval_name
+            + f"; {len(target):,} examples).",
+            "",
+            "Train it again (or give `best.json` to `sidechannel train --config best.json`):",
+            "",
+            "```sh",
+            train_command(cfg),
+            "```",
+            "",
         ]
     else:
         lines += ["No trial completed: no best trial, and the test set was not read.", ""]
     ranked = sorted((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value)[:10]
     if ranked:
-        lines += ["Leading trials (validation error):", "", "| trial | architecture | lr | batch | schedule | online | augment | validation | ms/step | parameters |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "Leading trials (validation error):",
+            "",
+            "| trial | architecture | lr | batch | schedule | online | augment | validation | ms/step | parameters |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for t in ranked:
             c = t.user_attrs.get("config", {})
-            lines.append(f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
-                         f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
-                         f"{t.user_attrs.get('params', 0):,} |")
+            lines.append(
+                f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
+                f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
+                f"{t.user_attrs.get('params', 0):,} |"
+            )
         lines.append("")
     failed = [t for t in trials if t.state.name == "FAIL" and not t.user_attrs.get("interrupted")]
     if failed:
@@ -143,7 +163,12 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
     lines += [f"![{f.stem}]({f.name})" for f in figures] + ([""] + [f"- {n}" for n in notes] if notes else [])
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
-    (out / "tune_trials.json").write_text(json.dumps(
-        [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs}
-         for t in trials], indent=2, default=str) + "\n")
+    (out / "tune_trials.json").write_text(
+        json.dumps(
+            [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs} for t in trials],
+            indent=2,
+            default=str,
+        )
+        + "\n"
+    )
     return path

@@ -59,14 +59,26 @@ _REPRODUCE_SKIP = _COMPARE_SKIP + ("test_data", "problem_params")
 
 def compare(
     ctx: typer.Context,
-    problem: Annotated[Optional[str], typer.Argument(help="Problem id, e.g. 2d-block; may be left out with --data (the file's problem).")] = None,
+    problem: Annotated[
+        Optional[str], typer.Argument(help="Problem id, e.g. 2d-block; may be left out with --data (the file's problem).")
+    ] = None,
     preset: Annotated[str, typer.Option(help=f"Budget: {_PRESETS_HELP}. Every TrainConfig option given below overrides it.")] = "quick",
-    arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=1000 (repeatable); 'paper' (default) is the paper's set, 'all' adds every other registered one.")] = None,
-    out: Annotated[Optional[Path], typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset and overrides}__{seeds}. Running again resumes it.")] = None,
+    arch: Annotated[
+        Optional[list[str]],
+        typer.Option(
+            help="Architectures with options, e.g. activation:hidden=1000 (repeatable); 'paper' (default) is the paper's set, 'all' adds every other registered one."
+        ),
+    ] = None,
+    out: Annotated[
+        Optional[Path],
+        typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset and overrides}__{seeds}. Running again resumes it."),
+    ] = None,
     seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP)] = "1",
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
-    data: Annotated[Optional[str], typer.Option(help="Dataset file to train on instead of generating (e.g. from `sidechannel import`).")] = None,
+    data: Annotated[
+        Optional[str], typer.Option(help="Dataset file to train on instead of generating (e.g. from `sidechannel import`).")
+    ] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
@@ -83,16 +95,34 @@ def compare(
     pid = resolve_problem(problem, None, data, fields["test_data"]).id
     overrides = _overrides(ctx, fields, pid)
     out = out or Path("runs") / comparison_name(pid, preset, seed_list, overrides)
-    run_compare(pid, out, preset=preset, archs=arch, seeds=seed_list, data=data, overrides=overrides, device=device,
-                progress=progress, threads=threads, jobs=n_jobs, executor=executor)
+    run_compare(
+        pid,
+        out,
+        preset=preset,
+        archs=arch,
+        seeds=seed_list,
+        data=data,
+        overrides=overrides,
+        device=device,
+        progress=progress,
+        threads=threads,
+        jobs=n_jobs,
+        executor=executor,
+    )
     typer.echo(f"wrote {out / 'report.md'}")
 
 
 def reproduce(
     ctx: typer.Context,
-    problems: Annotated[Optional[str], typer.Option(help="Comma-separated problem ids; default the seven of Table II, in its order.")] = None,
-    preset: Annotated[str, typer.Option(help=f"Budget for every problem: {_PRESETS_HELP}. Every TrainConfig option given below overrides it.")] = "quick",
-    out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset and overrides}__{seeds}. Running again resumes it.")] = None,
+    problems: Annotated[
+        Optional[str], typer.Option(help="Comma-separated problem ids; default the seven of Table II, in its order.")
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help=f"Budget for every problem: {_PRESETS_HELP}. Every TrainConfig option given below overrides it.")
+    ] = "quick",
+    out: Annotated[
+        Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset and overrides}__{seeds}. Running again resumes it.")
+    ] = None,
     seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP + " The runs of all problems share the jobs.")] = "1",
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
@@ -111,8 +141,18 @@ def reproduce(
     ids = parse_problems(problems if problems is not None else ",".join(PAPER_PROBLEMS))
     overrides = _overrides(ctx, fields)
     out = out or Path("runs") / f"reproduce__{budget_label(preset, overrides)}__{'-'.join(map(str, seed_list))}"
-    path = run_reproduce(ids, out, preset=preset, seeds=seed_list, overrides=overrides,
-                         device=device, progress=progress, threads=threads, jobs=n_jobs, executor=executor)
+    path = run_reproduce(
+        ids,
+        out,
+        preset=preset,
+        seeds=seed_list,
+        overrides=overrides,
+        device=device,
+        progress=progress,
+        threads=threads,
+        jobs=n_jobs,
+        executor=executor,
+    )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
 

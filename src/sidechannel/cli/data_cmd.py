@@ -34,7 +34,9 @@ def generate(
     out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).")],
     seed: Annotated[int, typer.Option(help="Seed (>= 0); the file depends only on problem, parameters, seed and chunk.")] = 0,
     workers: Annotated[int, typer.Option(help=f"Generator processes (1 to {WORKERS_MAX}).")] = 2,
-    chunk: Annotated[int, typer.Option(help=f"Examples per generator chunk, 1 to {CHUNK_MAX:,} (each chunk has its own derived seed).")] = 4096,
+    chunk: Annotated[
+        int, typer.Option(help=f"Examples per generator chunk, 1 to {CHUNK_MAX:,} (each chunk has its own derived seed).")
+    ] = 4096,
     param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
@@ -107,21 +109,34 @@ def import_(
     name: Annotated[str, typer.Option(help="Your problem's name (letters, digits, . _ -); not a registered problem's id.")],
     task: Annotated[str, typer.Option(help="classification (integer labels 0, 1, ...) or regression (values).")],
     out: Annotated[Path, typer.Option(help="HDF5 file to write (only once every check has passed).")],
-    main: Annotated[Optional[Path], typer.Option(help=".npy of occupancy grids, (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype.")] = None,
+    main: Annotated[
+        Optional[Path], typer.Option(help=".npy of occupancy grids, (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype.")
+    ] = None,
     side: Annotated[Optional[Path], typer.Option(help=".npy of side-channel vectors, (n, d).")] = None,
     target: Annotated[Optional[Path], typer.Option(help=".npy of targets, (n,): class labels or values.")] = None,
-    npz: Annotated[Optional[Path], typer.Option(help="One .npz holding arrays main, side and target, instead of the three .npy files.")] = None,
+    npz: Annotated[
+        Optional[Path], typer.Option(help="One .npz holding arrays main, side and target, instead of the three .npy files.")
+    ] = None,
     classes: Annotated[Optional[int], typer.Option(help="Number of classes (default: measured, largest label + 1).")] = None,
     target_range: Annotated[Optional[str], typer.Option(help="Regression target range LOW,HIGH (default: measured min and max).")] = None,
-    side_range: Annotated[Optional[list[str]], typer.Option(help="Side-channel range LOW,HIGH: once for every entry, or once per entry in order (default: measured). The network sees it mapped to [-1, 1].")] = None,
-    spec: Annotated[Optional[str], typer.Option(help="The problem's network in the paper's notation (default: derived from the grid shape, see sidechannel.problems.imported.default_spec).")] = None,
+    side_range: Annotated[
+        Optional[list[str]],
+        typer.Option(
+            help="Side-channel range LOW,HIGH: once for every entry, or once per entry in order (default: measured). The network sees it mapped to [-1, 1]."
+        ),
+    ] = None,
+    spec: Annotated[
+        Optional[str],
+        typer.Option(
+            help="The problem's network in the paper's notation (default: derived from the grid shape, see sidechannel.problems.imported.default_spec)."
+        ),
+    ] = None,
 ) -> None:
     """Write your own arrays as a self-describing dataset file, to train and compare on."""
     from sidechannel.datasets import import_arrays, load_arrays
 
     arrays = load_arrays(main, side, target, npz)
-    p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range,
-                      side_range=side_range, spec=spec)
+    p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range, side_range=side_range, spec=spec)
     kind = p.task.targets(p.num_classes, p.target_range)
     measured = f"; measured from the data: {', '.join(p.measured)}" if p.measured else ""
     typer.echo(

@@ -41,7 +41,9 @@ def models(
     side: Annotated[Optional[int], typer.Option(help="Side-channel size d.")] = None,
     spec: Annotated[Optional[str], typer.Option(help="Layers in the paper's notation, e.g. C3/50-M2-C4/30-M2-F100-F100.")] = None,
     out_dim: Annotated[int, typer.Option(help="Outputs: classes, or 1 for regression.")] = 2,
-    arch: Annotated[Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=10 (repeatable; default all).")] = None,
+    arch: Annotated[
+        Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=10 (repeatable; default all).")
+    ] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the table as JSON here.")] = None,
 ) -> None:
     """Print parameters, forward+backward FLOPs and activation memory per example."""
@@ -95,8 +97,15 @@ def problems() -> None:
     for pid in list_problems():
         p = get_problem(pid)
         lo, hi = p.target_range
-        table.add_row(pid, p.name, "x".join(map(str, p.grid_shape)), str(p.side_dim), p.task.name,
-                      f"{p.num_classes} classes" if p.task.classification else f"[{lo:g}, {hi:g}]", p.spec)
+        table.add_row(
+            pid,
+            p.name,
+            "x".join(map(str, p.grid_shape)),
+            str(p.side_dim),
+            p.task.name,
+            f"{p.num_classes} classes" if p.task.classification else f"[{lo:g}, {hi:g}]",
+            p.spec,
+        )
     console().print(table)
 
 

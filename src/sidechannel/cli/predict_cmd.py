@@ -64,12 +64,21 @@ def predict(
                 if prob is not None:
                     prob[start:stop] = p.probabilities
                 check()  # stop at the first failed write (a full disk)
-            f.attrs.update(format="sidechannel-predictions", problem_id=problem.id, arch=predictor.arch, run=str(run),
-                           data=str(data), precision=precision, n=n)
+            f.attrs.update(
+                format="sidechannel-predictions",
+                problem_id=problem.id,
+                arch=predictor.arch,
+                run=str(run),
+                data=str(data),
+                precision=precision,
+                n=n,
+            )
 
         atomic_h5(out, fill)
     seconds = time.perf_counter() - t0
-    typer.echo(f"wrote {n:,} predictions of {predictor.arch} on {problem.id} to {out} in {seconds:.1f} s ({n / max(seconds, 1e-9):,.0f} examples/s)")
+    typer.echo(
+        f"wrote {n:,} predictions of {predictor.arch} on {problem.id} to {out} in {seconds:.1f} s ({n / max(seconds, 1e-9):,.0f} examples/s)"
+    )
 
 
 @app.command()
@@ -165,25 +174,61 @@ def plan(
             results[checker].append(res)
     rows = _plan_table(results)
     direct = float(np.mean([s.exact(s.start[None], s.goal[None])[0] for s in queries]))
-    table = Table(title=f"Lazy PRM on {scenes} {predictor.problem.name} scenes ({predictor.arch}, {nodes} nodes x up to "
-                        f"{rounds} rounds, {neighbors} neighbours; direct edge free in {100 * direct:.0f}%)")
-    heads = ("checker", "success", "ms/query (mean)", "ms/query (median)", "exact checks", "learned checks",
-             "ms exact", "ms learned", "wrong free", "wrong blocked")
+    table = Table(
+        title=f"Lazy PRM on {scenes} {predictor.problem.name} scenes ({predictor.arch}, {nodes} nodes x up to "
+        f"{rounds} rounds, {neighbors} neighbours; direct edge free in {100 * direct:.0f}%)"
+    )
+    heads = (
+        "checker",
+        "success",
+        "ms/query (mean)",
+        "ms/query (median)",
+        "exact checks",
+        "learned checks",
+        "ms exact",
+        "ms learned",
+        "wrong free",
+        "wrong blocked",
+    )
     for h in heads:
         table.add_column(h, justify="left" if h == "checker" else "right")
     for r in rows:
-        table.add_row(r["checker"], f"{100 * r['success']:.1f}%", f"{r['ms_mean']:.2f}", f"{r['ms_median']:.2f}",
-                      f"{r['exact_checks']:.1f}", f"{r['learned_checks']:.1f}", f"{r['ms_exact']:.2f}", f"{r['ms_learned']:.2f}",
-                      f"{r['wrong_free']:.2f}", f"{r['wrong_blocked']:.2f}")
+        table.add_row(
+            r["checker"],
+            f"{100 * r['success']:.1f}%",
+            f"{r['ms_mean']:.2f}",
+            f"{r['ms_median']:.2f}",
+            f"{r['exact_checks']:.1f}",
+            f"{r['learned_checks']:.1f}",
+            f"{r['ms_exact']:.2f}",
+            f"{r['ms_learned']:.2f}",
+            f"{r['wrong_free']:.2f}",
+            f"{r['wrong_blocked']:.2f}",
+        )
     console().print(table)
-    typer.echo("per query means; every returned path was re-checked exactly and is valid. wrong free: path edges the model "
-               "called free that collide (repaired); wrong blocked: edges it called blocked that were free (found by the fallback)")
+    typer.echo(
+        "per query means; every returned path was re-checked exactly and is valid. wrong free: path edges the model "
+        "called free that collide (repaired); wrong blocked: edges it called blocked that were free (found by the fallback)"
+    )
     shown = _draw_plan(picture, queries, results, predictor)
     summary = finished_summary(run)
-    payload = {"run": str(run), "problem": predictor.problem.id, "arch": predictor.arch, "spec": predictor.cfg.spec,
-               "model_test_error": summary.get("test_error"), "scenes": scenes, "seed": seed,
-               "nodes": nodes, "neighbors": neighbors, "rounds": rounds, "precision": precision, "device": str(predictor.device),
-               "direct_edge_free": direct, "drawn_scene": shown, "checkers": rows}
+    payload = {
+        "run": str(run),
+        "problem": predictor.problem.id,
+        "arch": predictor.arch,
+        "spec": predictor.cfg.spec,
+        "model_test_error": summary.get("test_error"),
+        "scenes": scenes,
+        "seed": seed,
+        "nodes": nodes,
+        "neighbors": neighbors,
+        "rounds": rounds,
+        "precision": precision,
+        "device": str(predictor.device),
+        "direct_edge_free": direct,
+        "drawn_scene": shown,
+        "checkers": rows,
+    }
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(payload, indent=2) + "\n")
     typer.echo(f"wrote {picture} (scene {shown}) and {json_out}")
@@ -193,18 +238,20 @@ def _plan_table(results: dict[str, list]) -> list[dict]:
     rows = []
     for checker, res in results.items():
         ms = np.array([r.seconds for r in res]) * 1e3
-        rows.append({
-            "checker": checker,
-            "success": float(np.mean([r.success for r in res])),
-            "ms_mean": float(ms.mean()),
-            "ms_median": float(np.median(ms)),
-            "exact_checks": float(np.mean([r.exact_checks for r in res])),
-            "learned_checks": float(np.mean([r.learned_checks for r in res])),
-            "ms_exact": float(np.mean([r.exact_seconds for r in res]) * 1e3),
-            "ms_learned": float(np.mean([r.learned_seconds for r in res]) * 1e3),
-            "wrong_free": float(np.mean([r.wrong_free for r in res])),
-            "wrong_blocked": float(np.mean([r.wrong_blocked for r in res])),
-        })
+        rows.append(
+            {
+                "checker": checker,
+                "success": float(np.mean([r.success for r in res])),
+                "ms_mean": float(ms.mean()),
+                "ms_median": float(np.median(ms)),
+                "exact_checks": float(np.mean([r.exact_checks for r in res])),
+                "learned_checks": float(np.mean([r.learned_checks for r in res])),
+                "ms_exact": float(np.mean([r.exact_seconds for r in res]) * 1e3),
+                "ms_learned": float(np.mean([r.learned_seconds for r in res]) * 1e3),
+                "wrong_free": float(np.mean([r.wrong_free for r in res])),
+                "wrong_blocked": float(np.mean([r.wrong_blocked for r in res])),
+            }
+        )
     return rows
 
 
@@ -225,8 +272,10 @@ def _draw_plan(path: Path, queries, results, predictor) -> int:
         ax = fig.add_subplot(1, 2, k + 1, **predictor.problem.axes_kwargs())
         r = results[checker][pick]
         pl.draw(ax, scene, r, f"{checker}: {r.exact_checks} exact, {r.learned_checks} learned checks, {r.seconds * 1e3:.1f} ms")
-    fig.suptitle(f"{predictor.problem.name}, scene {pick}: roadmap (grey checked free, red checked blocked, "
-                 f"blue predicted free), path green", fontsize=9)
+    fig.suptitle(
+        f"{predictor.problem.name}, scene {pick}: roadmap (grey checked free, red checked blocked, blue predicted free), path green",
+        fontsize=9,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return pick

@@ -16,9 +16,30 @@ from sidechannel.errors import UserError
 # sets (steps, epochs, time_limit, clock, eval_every, checkpoint_every), the options below
 # (arch, seed, batch size, sizes, spec) and what a recipe comparison fixes (its generated
 # data, on the CPU it measured) are not options here.
-_SKIP = ("problem", "arch", "seed", "steps", "epochs", "time_limit", "clock", "eval_every", "checkpoint_every", "online",
-         "augment", "schedule", "warmup", "precision", "data", "test_data", "device", "batch_size", "spec", "train_size",
-         "val_size", "test_size")
+_SKIP = (
+    "problem",
+    "arch",
+    "seed",
+    "steps",
+    "epochs",
+    "time_limit",
+    "clock",
+    "eval_every",
+    "checkpoint_every",
+    "online",
+    "augment",
+    "schedule",
+    "warmup",
+    "precision",
+    "data",
+    "test_data",
+    "device",
+    "batch_size",
+    "spec",
+    "train_size",
+    "val_size",
+    "test_size",
+)
 
 
 def recipes(
@@ -26,7 +47,9 @@ def recipes(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block.")],
     arch: Annotated[list[str], typer.Option(help="Architecture (repeatable), e.g. --arch kernel --arch activation-deconv.")],
     seconds: Annotated[float, typer.Option(help="Budget of every run, in seconds on --clock.")] = 300.0,
-    clock: Annotated[str, typer.Option(help="What the budget counts: cpu (CPU seconds of the run's process; load-independent) or wall.")] = "cpu",
+    clock: Annotated[
+        str, typer.Option(help="What the budget counts: cpu (CPU seconds of the run's process; load-independent) or wall.")
+    ] = "cpu",
     seeds: Annotated[str, typer.Option(help="Seeds, e.g. 0,1,2: every recipe and architecture once per seed.")] = "0",
     jobs: Annotated[int, typer.Option(help="Runs at once.")] = 1,
     train_size: Annotated[int, typer.Option(help="The paper recipe's fixed training set (the paper preset's 1,000,000).")] = 1_000_000,
@@ -53,13 +76,33 @@ def recipes(
         overrides["error_levels"] = tuple(overrides["error_levels"])
     for a in arch:
         parse_arch(a)
-    for name, value in (("batch_size", batch_size), ("test_size", test_size), ("val_size", val_size), ("train_size", train_size),
-                        ("threads", threads), ("jobs", jobs)):
+    for name, value in (
+        ("batch_size", batch_size),
+        ("test_size", test_size),
+        ("val_size", val_size),
+        ("train_size", train_size),
+        ("threads", threads),
+        ("jobs", jobs),
+    ):
         if value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    path = recipe_comparison(p.id, out or Path("runs") / f"recipes__{p.id}", archs=arch, seconds=seconds, seeds=parse_seeds(seeds),
-                             clock=clock, batch_size=batch_size, spec=spec, train_size=train_size, val_size=val_size,
-                             test_size=test_size, threads=threads, jobs=jobs, overrides=overrides, progress=True)
+    path = recipe_comparison(
+        p.id,
+        out or Path("runs") / f"recipes__{p.id}",
+        archs=arch,
+        seconds=seconds,
+        seeds=parse_seeds(seeds),
+        clock=clock,
+        batch_size=batch_size,
+        spec=spec,
+        train_size=train_size,
+        val_size=val_size,
+        test_size=test_size,
+        threads=threads,
+        jobs=jobs,
+        overrides=overrides,
+        progress=True,
+    )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
 

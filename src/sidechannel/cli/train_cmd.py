@@ -26,7 +26,10 @@ def _problem_params(problem, items: list[str] | None) -> dict:
 
 def train_command(
     ctx: typer.Context,
-    config: Annotated[Optional[Path], typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values.")] = None,
+    config: Annotated[
+        Optional[Path],
+        typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values."),
+    ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder; default runs/{problem}__{arch}__{seed}__{time}.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -44,8 +47,9 @@ def train_command(
         if key not in given:
             fields[key] = value
     # Without --problem: the --data file's problem, else the config's default one.
-    problem = resolve_problem(fields["problem"] or (None if fields["data"] else TrainConfig.problem), None,
-                              fields["data"], fields["test_data"])
+    problem = resolve_problem(
+        fields["problem"] or (None if fields["data"] else TrainConfig.problem), None, fields["data"], fields["test_data"]
+    )
     fields["problem"] = problem.id
     if "problem_params" in given or "problem_params" not in saved:
         fields["problem_params"] = _problem_params(problem, fields["problem_params"])
@@ -92,8 +96,10 @@ def _read_config(path: Path) -> dict:
 def _train_parameters() -> list:
     """TrainConfig's fields as options; --problem may be left out when --data names one."""
     params = config_parameters(TrainConfig, rename={"problem_params": "param"})
-    problem_help = (f"Problem id (see `sidechannel problems`); default: the --data file's problem, else {TrainConfig.problem}. "
-                    "The latest version if given without one.")
+    problem_help = (
+        f"Problem id (see `sidechannel problems`); default: the --data file's problem, else {TrainConfig.problem}. "
+        "The latest version if given without one."
+    )
     option = Annotated[Optional[str], typer.Option("--problem", help=problem_help)]
     return [p.replace(default=None, annotation=option) if p.name == "problem" else p for p in params]
 

@@ -45,9 +45,7 @@ class SideChannelNet(nn.Module):
             if not t.is_floating_point():
                 raise UserError(f"{name}: {label} must be a floating tensor, got {t.dtype}")
         if main.dim() != len(self.main_shape) + 1 or tuple(main.shape[1:]) != self.main_shape:
-            raise UserError(
-                f"{name}: main has shape {tuple(main.shape)}, expected (B, {', '.join(map(str, self.main_shape))})"
-            )
+            raise UserError(f"{name}: main has shape {tuple(main.shape)}, expected (B, {', '.join(map(str, self.main_shape))})")
         if side.dim() != 2 or side.shape[1] != self.side_dim:
             raise UserError(f"{name}: side has shape {tuple(side.shape)}, expected (B, {self.side_dim})")
         if side.shape[0] != main.shape[0]:

@@ -75,8 +75,7 @@ def parse_spec(spec: str) -> list[Layer]:
             raise UserError(f"layer token {token!r} in spec {spec!r} has a zero size")
         if layers and isinstance(layers[-1], FC) and not isinstance(layer, FC):
             raise UserError(
-                f"layer token {token!r} in spec {spec!r} comes after a fully connected "
-                "layer; convolutions and pools must all come first"
+                f"layer token {token!r} in spec {spec!r} comes after a fully connected layer; convolutions and pools must all come first"
             )
         layers.append(layer)
     return layers
@@ -118,10 +117,7 @@ def _expand(size: tuple[int, ...], rank: int, token: str, shape: tuple[int, ...]
     if len(size) == 1:
         return size * rank
     if len(size) != rank:
-        raise UserError(
-            f"layer {token!r} gives a {len(size)}-tuple but its input {shape} has "
-            f"{rank} spatial axes"
-        )
+        raise UserError(f"layer {token!r} gives a {len(size)}-tuple but its input {shape} has {rank} spatial axes")
     return size
 
 
@@ -132,9 +128,7 @@ def resolve_spec(spec: str | list[Layer], main_shape: tuple[int, ...]) -> Resolv
     larger than its input or a tuple has the wrong rank."""
     layers = parse_spec(spec) if isinstance(spec, str) else list(spec)
     if len(main_shape) not in (3, 4):
-        raise UserError(
-            f"main-channel shape {tuple(main_shape)} must be (c, h, w) or (c, l, w, h)"
-        )
+        raise UserError(f"main-channel shape {tuple(main_shape)} must be (c, h, w) or (c, l, w, h)")
     rank = len(main_shape) - 1
     shape = tuple(int(v) for v in main_shape)
     shapes = [shape]

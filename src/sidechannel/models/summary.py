@@ -32,7 +32,9 @@ class ModelSize:
 _torch_conv_backward_flop = conv_backward_flop.__wrapped__  # the formula on shapes
 
 
-def _conv_backward_flop(grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups, output_mask, out_shape, **kwargs) -> int:
+def _conv_backward_flop(
+    grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups, output_mask, out_shape, **kwargs
+) -> int:
     args = (grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups)
     total = _torch_conv_backward_flop(*args, output_mask, out_shape=out_shape)
     weight_term = _torch_conv_backward_flop(*args, [False, output_mask[1], False], out_shape=out_shape)

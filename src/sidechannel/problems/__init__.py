@@ -33,6 +33,13 @@ def _register_plugin(ep, obj) -> None:
 _load_plugins(_GROUP, _register_plugin)  # last: a plugin imports the names above
 
 __all__ = [
-    "Batch", "Problem", "ProblemCheckError", "Task", "check_problem", "get_problem", "list_problems", "register_problem",
+    "Batch",
+    "Problem",
+    "ProblemCheckError",
+    "Task",
+    "check_problem",
+    "get_problem",
+    "list_problems",
+    "register_problem",
     "register_variant",
 ]

@@ -135,8 +135,7 @@ class Problem:
         if not self.symmetries:
             with_group = [pid for pid, cls in _REGISTRY.items() if cls.symmetries]
             raise UserError(
-                f"problem {self.id} has no symmetry group to augment with; "
-                f"problems with one: {', '.join(with_group) or '(none)'}"
+                f"problem {self.id} has no symmetry group to augment with; problems with one: {', '.join(with_group) or '(none)'}"
             )
 
     def params(self) -> dict:
@@ -200,9 +199,7 @@ def _resolve(problem_id: str) -> str:
     versions = sorted(k for k in _REGISTRY if k.rsplit("-v", 1)[0] == problem_id)
     if versions:
         return versions[-1]
-    raise UserError(
-        f"unknown problem {problem_id!r}; known problems: {', '.join(_REGISTRY) or '(none)'}"
-    )
+    raise UserError(f"unknown problem {problem_id!r}; known problems: {', '.join(_REGISTRY) or '(none)'}")
 
 
 def problem_class(problem_id: str) -> type[Problem]:
@@ -218,8 +215,7 @@ def get_problem(problem_id: str, **params) -> Problem:
     unknown = sorted(set(params) - fields)
     if unknown:
         raise UserError(
-            f"problem {cls.id} has no parameter {', '.join(unknown)}; "
-            f"its parameters are: {', '.join(sorted(fields)) or '(none)'}"
+            f"problem {cls.id} has no parameter {', '.join(unknown)}; its parameters are: {', '.join(sorted(fields)) or '(none)'}"
         )
     return cls(**params)
 
@@ -239,10 +235,6 @@ def parse_params(problem_id: str, items: list[str]) -> dict:
         if not sep or not key:
             raise UserError(f"parameter {item!r} is not of the form key=value")
         if key not in defaults:
-            raise UserError(
-                f"problem {cls.id} has no parameter {key}; "
-                f"its parameters are: {', '.join(sorted(defaults)) or '(none)'}"
-            )
+            raise UserError(f"problem {cls.id} has no parameter {key}; its parameters are: {', '.join(sorted(defaults)) or '(none)'}")
         params[key] = parse_value(f"parameter {key}", text, defaults[key])
     return params
-

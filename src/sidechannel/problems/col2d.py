@@ -167,7 +167,11 @@ class Col2DF(_Col2D):
     side_dim: ClassVar[int] = 2
     target_range: ClassVar[tuple[float, float]] = (0.0, 331.0)
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 16.8, "mixin": 14.8, "stack": 19.5, "kernel": None, "baseline": 72.2,
+        "activation": 16.8,
+        "mixin": 14.8,
+        "stack": 19.5,
+        "kernel": None,
+        "baseline": 72.2,
     }
     path_steps: ClassVar[int] = 332  # fixed with the range, not a parameter
 
@@ -189,8 +193,7 @@ class Col2DF(_Col2D):
         _check_range("radius", self.radius, 0.0)
         if not 0 <= self.path_wobble < self.path_radius or self.path_radius + self.path_wobble > _SIZE / 2:
             raise UserError(
-                "the path must stay in the workspace: need 0 <= path_wobble < path_radius and "
-                f"path_radius + path_wobble <= {_SIZE // 2}"
+                f"the path must stay in the workspace: need 0 <= path_wobble < path_radius and path_radius + path_wobble <= {_SIZE // 2}"
             )
 
     @property
@@ -325,7 +328,11 @@ class Col2DV(_Col2D):
     side_dim: ClassVar[int] = 4
     target_range: ClassVar[tuple[float, float]] = (0.0, 100.0)
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 2.20, "mixin": 2.82, "stack": 2.25, "kernel": None, "baseline": 5.72,
+        "activation": 2.20,
+        "mixin": 2.82,
+        "stack": 2.25,
+        "kernel": None,
+        "baseline": 5.72,
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
     max_time: ClassVar[float] = 100.0  # fixed with the range, not a parameter
@@ -385,9 +392,7 @@ class Col2DV(_Col2D):
         sign = np.where(rng.random((n, 2)) < 0.5, -1.0, 1.0)
         vel = (magnitude * sign).astype(np.float32)
         # Times from the stored float32 side channel, so a file's rows are exactly consistent.
-        t = _first_hit_times(
-            pos.astype(np.float64), vel.astype(np.float64), centers, radii, float(_SIZE), self.walls, self.max_time
-        )
+        t = _first_hit_times(pos.astype(np.float64), vel.astype(np.float64), centers, radii, float(_SIZE), self.walls, self.max_time)
         return np.concatenate([pos, vel], axis=1), t.astype(np.float32)
 
     def draw(self, ax, batch: Batch, i: int) -> None:
@@ -395,8 +400,7 @@ class Col2DV(_Col2D):
         x, y, vx, vy = batch.side[i].astype(np.float64)
         t = float(batch.target[i])
         ax.plot([x, x + t * vx], [y, y + t * vy], color="tab:red", lw=2)
-        ax.annotate("", xy=(x + 3 * vx, y + 3 * vy), xytext=(x, y),
-                    arrowprops=dict(arrowstyle="->", color="tab:red", lw=2))
+        ax.annotate("", xy=(x + 3 * vx, y + 3 * vy), xytext=(x, y), arrowprops=dict(arrowstyle="->", color="tab:red", lw=2))
         ax.plot(x, y, "o", mfc="none", mec="tab:red", mew=2, ms=10)
         ax.plot(x + t * vx, y + t * vy, "x", color="tab:blue", mew=2, ms=9)
         ax.set_title(f"t = {t:.1f} to collision")

@@ -434,7 +434,11 @@ class ColArm(Problem):
     target_range: ClassVar[tuple[float, float]] = (0.0, float(STEPS - 1))
     spec: ClassVar[str] = "C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500"
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 84.0, "mixin": 139.0, "stack": 280.0, "kernel": None, "baseline": 104.0,
+        "activation": 84.0,
+        "mixin": 139.0,
+        "stack": 280.0,
+        "kernel": None,
+        "baseline": 104.0,
     }
     no_collision: ClassVar[float] = float(STEPS - 1)
 
@@ -502,16 +506,31 @@ class ColArm(Problem):
         the cylinders (n, K, 4) are never hit."""
         g = self.geometry()
         return _label_batch(
-            np.ascontiguousarray(ks, dtype=np.int64), np.ascontiguousarray(cyl, dtype=np.float64),
-            np.ascontiguousarray(count, dtype=np.int64), g.p0, g.p1, g.radii, g.box_lo, g.box_hi, BLOCK,
+            np.ascontiguousarray(ks, dtype=np.int64),
+            np.ascontiguousarray(cyl, dtype=np.float64),
+            np.ascontiguousarray(count, dtype=np.int64),
+            g.p0,
+            g.p1,
+            g.radii,
+            g.box_lo,
+            g.box_hi,
+            BLOCK,
         )
 
     def grids(self, ks: np.ndarray, cyl: np.ndarray, count: np.ndarray) -> np.ndarray:
         """Occupancy (n, 52, 52, 34) uint8 of the robot at steps ks and the cylinders."""
         g = self.geometry()
         occ = np.zeros((len(ks), *GRID), dtype=np.uint8)
-        _paint(occ, np.asarray(ks, dtype=np.int64), g.vox_offsets, g.vox_index,
-               np.ascontiguousarray(cyl, dtype=np.float64), np.asarray(count, dtype=np.int64), ORIGIN, VOXEL)
+        _paint(
+            occ,
+            np.asarray(ks, dtype=np.int64),
+            g.vox_offsets,
+            g.vox_index,
+            np.ascontiguousarray(cyl, dtype=np.float64),
+            np.asarray(count, dtype=np.int64),
+            ORIGIN,
+            VOXEL,
+        )
         return occ
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:

@@ -89,9 +89,7 @@ class ImportedProblem(Problem):
         return np.asarray(self.side_low, dtype=np.float32), np.asarray(self.side_high, dtype=np.float32)
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
-        raise UserError(
-            f"problem {self.id} is imported data and has no generator; train on its dataset file (--data FILE)"
-        )
+        raise UserError(f"problem {self.id} is imported data and has no generator; train on its dataset file (--data FILE)")
 
     def draw(self, ax, batch: Batch, i: int) -> None:
         """The grid (3D: occupied cells along the last axis, counted), the target in the
@@ -265,7 +263,9 @@ def from_arrays(
     measured = []
     if side_range:
         if len(side_range) not in (1, side.shape[1]):
-            raise UserError(f"--side-range is given {len(side_range)} times; give it once (every entry) or {side.shape[1]} times (one per entry)")
+            raise UserError(
+                f"--side-range is given {len(side_range)} times; give it once (every entry) or {side.shape[1]} times (one per entry)"
+            )
         ranges = [_range_arg(t, "--side-range") for t in side_range] * (side.shape[1] if len(side_range) == 1 else 1)
         low, high = (np.array(r, dtype=np.float32) for r in zip(*ranges))
         out = (side < low) | (side > high)

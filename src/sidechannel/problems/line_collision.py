@@ -24,7 +24,9 @@ from sidechannel.tasks import CLASSIFICATION, Task
 _SPEC = "C3/50-M2-C4/30-M2-F100-F100"  # Table I, shared by the three problems
 
 
-def _box_corners(n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _box_corners(
+    n: int, rng: np.random.Generator, shape: tuple[int, ...], count: int, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """`count` axis-aligned boxes per grid, as cell index ranges lo <= index < hi per axis
     ((n, count, D) int64 each): side lengths (in cells, per axis) uniform in [size[0],
     size[1]], position uniform among those that fit in the grid."""
@@ -140,8 +142,7 @@ class _LineCollision(Problem):
                 getattr(ax, f"set_{axis}lim")(0, size)
             ax.set_box_aspect((1, 1, 1))
             ax.set_zticks([])
-            ax.text2D(0.5, 0.0, "\u25cf start (top)   \u25a0 goal (bottom)", transform=ax.transAxes,
-                      ha="center", fontsize=8, color="0.4")
+            ax.text2D(0.5, 0.0, "\u25cf start (top)   \u25a0 goal (bottom)", transform=ax.transAxes, ha="center", fontsize=8, color="0.4")
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title("collides" if hit else "free", color=color)
@@ -210,7 +211,11 @@ class Block2D(_LineCollision2D):
     id: ClassVar[str] = "2d-block-v1"
     name: ClassVar[str] = "2D Block"
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 0.017, "mixin": 0.058, "stack": 0.038, "kernel": 0.046, "baseline": 0.272,
+        "activation": 0.017,
+        "mixin": 0.058,
+        "stack": 0.038,
+        "kernel": 0.046,
+        "baseline": 0.272,
     }
 
     num_boxes: int = 6
@@ -231,10 +236,15 @@ class Block2D(_LineCollision2D):
 
 
 Block2DPaperBase = register_variant(
-    Block2D, "Block2DPaperBase", "2d-block-paperbase-v1", name="2D Block (paper Base)",
-    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
-          "much as the paper's Base cell, 27.2%: more rectangles make a collision likelier, so the grid "
-          "alone tells more."),
+    Block2D,
+    "Block2DPaperBase",
+    "2d-block-paperbase-v1",
+    name="2D Block (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+        "much as the paper's Base cell, 27.2%: more rectangles make a collision likelier, so the grid "
+        "alone tells more."
+    ),
     num_boxes=16,
 )
 
@@ -272,7 +282,11 @@ class Indep2D(_LineCollision2D):
     id: ClassVar[str] = "2d-indep-v1"
     name: ClassVar[str] = "2D Indep"
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 0.068, "mixin": 0.226, "stack": 0.183, "kernel": None, "baseline": 0.338,
+        "activation": 0.068,
+        "mixin": 0.226,
+        "stack": 0.183,
+        "kernel": None,
+        "baseline": 0.338,
     }
 
     density: float = 0.06
@@ -293,10 +307,15 @@ class Indep2D(_LineCollision2D):
 
 
 Indep2DPaperBase = register_variant(
-    Indep2D, "Indep2DPaperBase", "2d-indep-paperbase-v1", name="2D Indep (paper Base)",
-    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
-          "much as the paper's Base cell, 33.8%: denser cells make a collision likelier, so the grid "
-          "alone tells more."),
+    Indep2D,
+    "Indep2DPaperBase",
+    "2d-indep-paperbase-v1",
+    name="2D Indep (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+        "much as the paper's Base cell, 33.8%: denser cells make a collision likelier, so the grid "
+        "alone tells more."
+    ),
     density=0.1,
 )
 
@@ -339,7 +358,11 @@ class Block3D(_LineCollision):
     grid_shape: ClassVar[tuple[int, ...]] = (20, 20, 20)
     side_dim: ClassVar[int] = 6
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 0.044, "mixin": 0.054, "stack": 0.047, "kernel": None, "baseline": 0.252,
+        "activation": 0.044,
+        "mixin": 0.054,
+        "stack": 0.047,
+        "kernel": None,
+        "baseline": 0.252,
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
 
@@ -379,9 +402,14 @@ class Block3D(_LineCollision):
 
 
 Block3DPaperBase = register_variant(
-    Block3D, "Block3DPaperBase", "3d-block-paperbase-v1", name="3D Block (paper Base)",
-    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
-          "much as the paper's Base cell, 25.2%: more cuboids make a collision likelier, so the grid "
-          "alone tells more."),
+    Block3D,
+    "Block3DPaperBase",
+    "3d-block-paperbase-v1",
+    name="3D Block (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+        "much as the paper's Base cell, 25.2%: more cuboids make a collision likelier, so the grid "
+        "alone tells more."
+    ),
     num_boxes=25,
 )

@@ -211,7 +211,9 @@ def _simulate_batch(tris, count, walls, start, goal, max_events):
     return out
 
 
-def simulate(tris: np.ndarray, count: np.ndarray, start: np.ndarray, goal: np.ndarray, *, size: float = 100.0, max_events: int = 1000) -> np.ndarray:
+def simulate(
+    tris: np.ndarray, count: np.ndarray, start: np.ndarray, goal: np.ndarray, *, size: float = 100.0, max_events: int = 1000
+) -> np.ndarray:
     """Outcomes (REACHED / SETTLED / BUDGET) for a batch: tris (n, K, 3, 2) of which the
     first count[i] are used, start/goal (n, 2). The square [0, size]^2 is walled."""
     return _simulate_batch(
@@ -224,7 +226,9 @@ def simulate(tris: np.ndarray, count: np.ndarray, start: np.ndarray, goal: np.nd
     )
 
 
-def trajectory(tris: np.ndarray, start: np.ndarray, goal: np.ndarray, *, size: float = 100.0, max_events: int = 1000) -> tuple[int, np.ndarray]:
+def trajectory(
+    tris: np.ndarray, start: np.ndarray, goal: np.ndarray, *, size: float = 100.0, max_events: int = 1000
+) -> tuple[int, np.ndarray]:
     """One simulation with its trajectory: tris (k, 3, 2) -> (outcome, (points, 2))."""
     obst = np.concatenate([np.asarray(tris, dtype=np.float64).reshape(-1, 3, 2), _walls(size)])
     path = np.empty((max_events + 1, 2))
@@ -347,7 +351,11 @@ class Simulation(Problem):
     target_range: ClassVar[tuple[float, float]] = (0.0, 1.0)
     spec: ClassVar[str] = "C15/50-M2-C14/30-M3-C5/20-M2-F100-F100"
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 0.239, "mixin": 0.268, "stack": 0.350, "kernel": None, "baseline": 0.470,
+        "activation": 0.239,
+        "mixin": 0.268,
+        "stack": 0.350,
+        "kernel": None,
+        "baseline": 0.470,
     }
     symmetries: ClassVar[tuple[str, ...]] = SQUARE
     # An edge a -> b is a compliant motion, valid iff released at a, pulled toward b, the
@@ -463,10 +471,15 @@ class Simulation(Problem):
 
 
 SimulationPaperBase = register_variant(
-    Simulation, "SimulationPaperBase", "simulation-paperbase-v1", name="Simulation (paper Base)",
-    note=("Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
-          "much as the paper's Base cell, 47.0%: many small triangles make every grid look alike, so "
-          "the grid alone tells less."),
+    Simulation,
+    "SimulationPaperBase",
+    "simulation-paperbase-v1",
+    name="Simulation (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor errs about as "
+        "much as the paper's Base cell, 47.0%: many small triangles make every grid look alike, so "
+        "the grid alone tells less."
+    ),
     num_triangles=110,
     radius=(2.0, 5.0),
 )

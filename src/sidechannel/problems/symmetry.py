@@ -18,7 +18,14 @@ import numpy as np
 # Names and matrices of the eight elements; rotations are counter-clockwise, flip_x
 # mirrors x (x -> size - x), transpose swaps x and y.
 SQUARE: tuple[str, ...] = (
-    "identity", "rot90", "rot180", "rot270", "flip_x", "flip_y", "transpose", "antitranspose",
+    "identity",
+    "rot90",
+    "rot180",
+    "rot270",
+    "flip_x",
+    "flip_y",
+    "transpose",
+    "antitranspose",
 )
 SQUARE_MATRICES = np.array(
     [
@@ -74,7 +81,9 @@ def square_transform_grid(grids: np.ndarray, element: np.ndarray) -> np.ndarray:
     return out
 
 
-def square_transform_side(side: np.ndarray, element: np.ndarray, *, size: float, points: tuple[int, ...], vectors: tuple[int, ...] = ()) -> np.ndarray:
+def square_transform_side(
+    side: np.ndarray, element: np.ndarray, *, size: float, points: tuple[int, ...], vectors: tuple[int, ...] = ()
+) -> np.ndarray:
     """side (n, d): the columns points[i], points[i] + 1 are an (x, y) position in
     [0, size]^2, the columns vectors[i], vectors[i] + 1 an (x, y) vector; other columns
     are left as they are. element (n,) indices into SQUARE. Returns a new array, same dtype."""

@@ -75,9 +75,7 @@ CAPSULE_RADII = np.array([0.165, 0.168, 0.129, 0.123, 0.095, 0.050, 0.040])
 # link_6 flange (facts file section 2.4). Every other pair, including the link_2/link_4
 # false positive at |q3| > ~132 deg, is checked.
 SELF_COLLISION_IGNORED = frozenset({(i, i + 1) for i in range(6)} | {(4, 6)})
-SELF_COLLISION_PAIRS = tuple(
-    (i, j) for i in range(7) for j in range(i + 1, 7) if (i, j) not in SELF_COLLISION_IGNORED
-)
+SELF_COLLISION_PAIRS = tuple((i, j) for i in range(7) for j in range(i + 1, 7) if (i, j) not in SELF_COLLISION_IGNORED)
 
 
 def _rotation(axis: str, angle: np.ndarray) -> np.ndarray:
