@@ -20,9 +20,11 @@ $(BIN)/sidechannel: pyproject.toml
 demo: $(BIN)/sidechannel
 	$(BIN)/sidechannel compare 2d-block --preset quick
 
-# Two test processes (the CI machine has two cores); the Ray tests go to one of them.
-# Then the documentation site, strictly: a broken link or API reference fails the tests.
+# Lint and format first (seconds); then two test processes (the CI machine has two cores),
+# the Ray tests going to one of them; then the documentation site, strictly: a broken link
+# or API reference fails the tests.
 test: $(BIN)/sidechannel
+	$(BIN)/ruff check src tests benchmarks && $(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/pytest -q -n 2 --dist loadgroup
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
 

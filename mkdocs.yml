@@ -81,15 +81,19 @@ nav:
       - sidechannel.models: reference/models.md
       - sidechannel.problems: reference/problems.md
       - sidechannel.robots: reference/robots.md
+      - sidechannel.config: reference/config.md
       - sidechannel.train: reference/train.md
+      - sidechannel.normalize: reference/normalize.md
       - sidechannel.compare: reference/compare.md
       - sidechannel.report: reference/report.md
       - sidechannel.recipes: reference/recipes.md
       - sidechannel.tune: reference/tune.md
+      - sidechannel.tune_report: reference/tune_report.md
       - sidechannel.predict: reference/predict.md
       - sidechannel.export: reference/export.md
       - sidechannel.planner: reference/planner.md
-      - sidechannel.data: reference/data.md
+      - sidechannel.datasets: reference/datasets.md
+      - sidechannel.batches: reference/batches.md
       - sidechannel.runs: reference/runs.md
       - sidechannel.stats: reference/stats.md
       - sidechannel.streams: reference/streams.md

@@ -21,19 +21,22 @@ from pathlib import Path
 
 import torch
 
+from sidechannel.compare import default_archs, machine_description
 from sidechannel.models import build_model, parse_arch
+from sidechannel.presets import PRESETS
 from sidechannel.problems import get_problem, list_problems
-from sidechannel.compare import PRESETS, default_archs, machine_description
 
 
 def step_ms(problem, arch: str, batch: int, steps: int) -> float:
     name, options = parse_arch(arch)
     torch.manual_seed(0)
-    model = build_model(name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options)
+    model = build_model(
+        name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options
+    )
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     main = (torch.rand(batch, *problem.main_shape) < 0.3).float()
     side = torch.rand(batch, problem.side_dim) * 2 - 1
-    classify = problem.task == "classification"
+    classify = problem.task.classification
     target = torch.randint(0, problem.out_dim, (batch,)) if classify else torch.rand(batch, 1)
     loss_fn = torch.nn.CrossEntropyLoss() if classify else torch.nn.MSELoss()
     times = []

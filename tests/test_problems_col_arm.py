@@ -7,12 +7,12 @@ import os
 
 import numpy as np
 import pytest
+from file_checks import assert_two_worker_file_equals_one_worker
 
 from sidechannel.problems import col_arm, get_problem, list_problems
 from sidechannel.problems import geometry3d as g3
 from sidechannel.problems.col_arm import GRID, ORIGIN, STEPS, VOXEL, ColArm
 from sidechannel.robots import tx90l
-from file_checks import assert_two_worker_file_equals_one_worker
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -231,7 +231,7 @@ def test_people_stay_clear_of_the_base(batch):
 
 
 def test_dataset_file_round_trip(tmp_path, geom):
-    from sidechannel.data import open_dataset, write_dataset
+    from sidechannel.datasets import open_dataset, write_dataset
 
     p = ColArm()
     path = write_dataset(tmp_path / "arm.h5", p, 24, seed=1, chunk=16, workers=1, progress=False)

@@ -179,7 +179,7 @@ def test_balance_and_end_points_in_free_cells(pid):
     if d == 2:
         for p in (start, goal):
             assert (p % 1 != 0).all()
-            assert (batch.main[rows, *np.floor(p).astype(int).T] == 0).all()
+            assert (batch.main[(rows, *np.floor(p).astype(int).T)] == 0).all()
     else:
         assert (start[:, 2] == 20).all() and (goal[:, 2] == 0).all()
         i, j = np.floor(start[:, :2]).astype(int).T
@@ -207,7 +207,9 @@ def test_bad_parameters_are_user_errors():
     with pytest.raises(UserError, match="no parameter"):
         get_problem("3d-block-v1", radius=3)
     assert parse_params("2d-block", ["num_boxes=3", "box_size=1,4", "endpoints_free=false"]) == {
-        "num_boxes": 3, "box_size": (1, 4), "endpoints_free": False,
+        "num_boxes": 3,
+        "box_size": (1, 4),
+        "endpoints_free": False,
     }
     with pytest.raises(UserError, match="type int"):
         parse_params("2d-block", ["num_boxes=many"])

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
-
 import sim_reference
 from file_checks import assert_two_worker_file_equals_one_worker
+
 from sidechannel.problems import get_problem, list_problems
 from sidechannel.problems.simulation import (
     BUDGET,
@@ -199,7 +199,7 @@ def test_budget_never_runs_out(batch):
 
 
 def test_dataset_file_round_trip(tmp_path):
-    from sidechannel.data import open_dataset, write_dataset
+    from sidechannel.datasets import open_dataset, write_dataset
 
     p = Simulation()
     path = write_dataset(tmp_path / "sim.h5", p, 40, seed=3, chunk=16, workers=1, progress=False)
@@ -226,9 +226,7 @@ def test_pictures(tmp_path):
     assert out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize(
-    "params", [{"num_triangles": -1}, {"radius": (5.0, 2.0)}, {"jitter": 60.0}, {"max_events": 0}]
-)
+@pytest.mark.parametrize("params", [{"num_triangles": -1}, {"radius": (5.0, 2.0)}, {"jitter": 60.0}, {"max_events": 0}])
 def test_bad_parameters_are_user_errors(params):
     from sidechannel.errors import UserError
 

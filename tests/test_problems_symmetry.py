@@ -62,7 +62,7 @@ def test_indep_labels_are_invariant(g):
     e, i, j = np.nonzero(batch.main)
     centre = move_points(np.column_stack([i, j]) + 0.5, g, 20.0)
     grid = np.zeros_like(batch.main)
-    grid[e, *np.floor(centre).astype(int).T] = 1
+    grid[(e, *np.floor(centre).astype(int).T)] = 1
     np.testing.assert_array_equal(moved.main, grid)
     start = move_points(batch.side[:, :2].astype(float), g, 20.0)
     goal = move_points(batch.side[:, 2:].astype(float), g, 20.0)
@@ -81,8 +81,9 @@ def test_col2d_v_times_are_invariant(g):
     vel = batch.side[:, 2:].astype(float) @ SQUARE_MATRICES[g].T
     np.testing.assert_allclose(moved.side[:, :2], pos, atol=2**-17)  # float32 rounding of 100 - x
     np.testing.assert_array_equal(moved.side[:, 2:], vel)
-    t = _first_hit_times(moved.side[:, :2].astype(float), moved.side[:, 2:].astype(float), centers, radii, 100.0,
-                         problem.walls, problem.max_time)
+    t = _first_hit_times(
+        moved.side[:, :2].astype(float), moved.side[:, 2:].astype(float), centers, radii, 100.0, problem.walls, problem.max_time
+    )
     np.testing.assert_allclose(t, moved.target, atol=1e-3)
     assert (moved.target == batch.target).all()
 

@@ -20,104 +20,44 @@ import re
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from sidechannel.config import TrainConfig, config_from_dict
+from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.fsio import locks_folder
-from sidechannel.models import list_models, parse_arch, resolve_spec
+from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
+from sidechannel.precision import pick_device
+from sidechannel.presets import PRESETS, Preset
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
-from sidechannel.runs import PAPER_ARCHS, clear_failure, last_step, read_config, read_summary, run_name, write_failure
-from sidechannel.train import TrainConfig, config_from_dict, pick_device, train
-
-@dataclass(frozen=True)
-class Budget:
-    """What one run of a comparison gets: the TrainConfig fields a preset sets."""
-
-    steps: int
-    batch_size: int
-    train_size: int
-    test_size: int  # the validation set is as large (val_size)
-    eval_every: int
-    eval_subset: int
-    smooth: int
-    time_limit: float | None  # seconds of training per run, a safety net on slow machines
-
-    def config_fields(self) -> dict:
-        """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
-        set as large as the test set)."""
-        return {**asdict(self), "val_size": self.test_size, "checkpoint_every": max(self.eval_every, self.steps // 10)}
-
-
-@dataclass(frozen=True)
-class Preset:
-    """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
-    problem (looked up by its full id, then by the id without its `-vN` version)."""
-
-    name: str
-    description: str
-    default: Budget
-    activation_widths: tuple[int, ...]
-    per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-
-    def budget(self, problem_id: str) -> Budget:
-        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
-        return replace(self.default, **changes)
-
-
-_QUICK = Budget(steps=1500, batch_size=100, train_size=100_000, test_size=5_000, eval_every=50, eval_subset=500, smooth=10, time_limit=150.0)
-
-# The `cpu` preset: `reproduce --preset cpu --jobs 2` (7 problems x 7 runs, two at a time,
-# one thread each) in about an hour on the reference 2-core Xeon (AMX) when it is otherwise
-# idle. Budgets are in steps, so a cell does not depend on the machine's load; the
-# 20-minute time_limit is only a safety net. Measured ms per training step at these
-# batches, bf16 autocast and channels-last, one thread (benchmarks/train_speed.py, CPU
-# time): 20x20 networks 17-47, 3D Block 58-220, 100x100 networks about 145-500, Col Arm
-# 0.6-2.5 s (activation:hidden=2000 has 212M parameters there). fp32 costs 1.2-3.5x
-# more (benchmarks/preset_steps.py has fp32 times measured on a loaded machine).
-_CPU_SAFETY = 1200.0
-_CPU_BUDGETS = {
-    "2d-block": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "2d-indep": dict(steps=3000, batch_size=100, train_size=200_000, test_size=5000, eval_every=100, eval_subset=500, smooth=10, time_limit=_CPU_SAFETY),
-    "3d-block": dict(steps=600, batch_size=20, train_size=50_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "simulation": dict(steps=600, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-f": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col2d-v": dict(steps=400, batch_size=20, train_size=20_000, test_size=2000, eval_every=50, eval_subset=300, smooth=10, time_limit=_CPU_SAFETY),
-    "col-arm": dict(steps=100, batch_size=8, train_size=5_000, test_size=500, eval_every=25, eval_subset=200, smooth=4, time_limit=_CPU_SAFETY),
-}
-
-PRESETS = {
-    "quick": Preset(
-        "quick", "minutes on a laptop CPU; enough to rank the architectures on the 20x20 problems",
-        _QUICK, activation_widths=(10, 1000),
-    ),
-    "cpu": Preset(
-        "cpu", "the paper's set on all seven problems in about an hour on 2 CPU cores (--jobs 2)",
-        _QUICK, activation_widths=(10, 1000, 2000), per_problem=_CPU_BUDGETS,
-    ),
-    "paper": Preset(
-        "paper", "long budgets for a GPU, as in the paper's Table II",
-        Budget(steps=100_000, batch_size=100, train_size=1_000_000, test_size=20_000, eval_every=500, eval_subset=1000, smooth=20, time_limit=None),
-        activation_widths=(10, 1000, 2000),
-    ),
-}
-
-# Table II's rows, in the paper's order: `reproduce`'s default problems.
-PAPER_PROBLEMS = ("2d-block", "2d-indep", "3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
+from sidechannel.runs import (
+    clear_failure,
+    has_checkpoint,
+    has_config,
+    last_row,
+    last_step,
+    read_config,
+    read_summary,
+    run_name,
+    started_since,
+    write_failure,
+)
+from sidechannel.train import train
 
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
     """The paper's set for `problem` (activation at the preset's widths, stacking where the
     paper stacked); with `everything`, followed by every other registered architecture."""
     archs = []
-    for name in PAPER_ARCHS:
+    for name in PAPER_FAMILIES:
         if name == "activation":
             archs += [f"activation:hidden={w}" for w in preset.activation_widths]
         elif name == "stack" and getattr(problem, "paper_stack_at", 0):
@@ -125,9 +65,8 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
         else:
             archs.append(name)
     if everything:
-        archs += [name for name in list_models() if name not in PAPER_ARCHS]
+        archs += [name for name in list_models() if name not in PAPER_FAMILIES]
     return archs
-
 
 
 # ----------------------------------------------------------------------------- checks
@@ -135,8 +74,24 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
 EXECUTORS = ("local", "ray")
 
 # The fields a comparison sets; a run folder already there must agree on them.
-_PLANNED_FIELDS = ("problem", "arch", "spec", "data", "seed", "lr", "steps", "batch_size", "train_size", "val_size", "test_size",
-                   "eval_every", "eval_subset", "smooth", "time_limit", "clock")
+_PLANNED_FIELDS = (
+    "problem",
+    "arch",
+    "spec",
+    "data",
+    "seed",
+    "lr",
+    "steps",
+    "batch_size",
+    "train_size",
+    "val_size",
+    "test_size",
+    "eval_every",
+    "eval_subset",
+    "smooth",
+    "time_limit",
+    "clock",
+)
 _POSITIVE_INTS = ("steps", "batch_size", "train_size", "val_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
 
 
@@ -155,8 +110,10 @@ def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
     for item in items:
         item = item.strip()
         if not re.fullmatch(r"\d+", item):
-            raise UserError(f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
-                            "give integers >= 0 separated by commas, e.g. 0,1,2")
+            raise UserError(
+                f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
+                "give integers >= 0 separated by commas, e.g. 0,1,2"
+            )
         seeds.append(int(item))
     if len(set(seeds)) != len(seeds):
         raise UserError(f"--seeds {','.join(map(str, seeds))}: a seed is repeated; give each seed once")
@@ -228,8 +185,26 @@ class PlannedRun:
         return self.path.name
 
 
-def comparison_name(problem_id: str, preset: str, seeds: list[int]) -> str:
-    return f"compare__{problem_id}__{preset}__{'-'.join(map(str, seeds))}"
+def budget_label(preset: str, overrides: Mapping[str, Any] | None = None) -> str:
+    """The preset and the fields that override it, for a folder name: `quick`, `quick-steps50`,
+    `quick-batch_size20-online`; so that changing an override does not reuse the earlier folder."""
+    parts = [preset]
+    for key, value in sorted((overrides or {}).items()):
+        if isinstance(value, bool):
+            text = key if value else f"no_{key}"
+        elif isinstance(value, dict):
+            text = key + ",".join(f"{k}={v}" for k, v in sorted(value.items()))
+        elif isinstance(value, (list, tuple)):
+            text = key + ",".join(map(str, value))
+        else:
+            text = f"{key}{value}"
+        parts.append(re.sub(r"[^A-Za-z0-9=.,_-]+", "_", text))
+    return "-".join(parts)
+
+
+def comparison_name(problem_id: str, preset: str, seeds: list[int], overrides: Mapping[str, Any] | None = None) -> str:
+    """`compare__2d-block-v1__quick__0`, or `compare__2d-block-v1__quick-steps50__0` with overrides."""
+    return f"compare__{problem_id}__{budget_label(preset, overrides)}__{'-'.join(map(str, seeds))}"
 
 
 def plan(
@@ -283,7 +258,9 @@ def plan(
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
     module = type(problem).__module__
-    runs = [PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds]
+    runs = [
+        PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds
+    ]
     for run in runs:
         _check_existing(run)
     meta = {
@@ -302,7 +279,7 @@ def plan(
 
 def _check_existing(run: PlannedRun) -> None:
     """A run folder already there is resumed or reused only if it is of the same budget."""
-    if not (run.path / "config.json").exists():
+    if not has_config(run.path):
         return
     saved = read_config(run.path)
     wanted = asdict(run.config)
@@ -325,7 +302,7 @@ def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidec
     out_path = Path(out)
     clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
-    resume = (out_path / "checkpoint.pt").exists()
+    resume = has_checkpoint(out_path)
     return train(cfg, out_path, resume=resume, progress=False)
 
 
@@ -388,8 +365,10 @@ class _Board:
         finished = counts["done"] + counts["reused"] + counts["failed"]
         left = len(self.runs) - finished - counts["running"]
         self.progress.update(
-            self.total, completed=finished,
-            state="", err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
+            self.total,
+            completed=finished,
+            state="",
+            err=f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left",
         )
 
     def close(self) -> None:
@@ -399,11 +378,8 @@ class _Board:
 
 
 def _last_error(run_dir: Path) -> float | None:
-    try:
-        lines = [line for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
-        return json.loads(lines[-1])["smoothed_error"] if lines else None
-    except (OSError, ValueError, KeyError):
-        return None
+    row = last_row(run_dir)
+    return None if row is None else row.get("smoothed_error")
 
 
 def execute(
@@ -534,8 +510,7 @@ def _execute_ray(pending, threads, board, outcomes) -> None:
                 for ref in waiting:
                     run = refs[ref]
                     # Ray does not say when a task starts; train writes config.json when it does.
-                    config = run.path / "config.json"
-                    if board.state[run.path] == "queued" and config.exists() and config.stat().st_mtime >= submitted:
+                    if board.state[run.path] == "queued" and started_since(run.path, submitted):
                         board.set(run, "running")
                 board.refresh()
         except KeyboardInterrupt:
@@ -585,8 +560,9 @@ def compare(
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
     isolate: train each run in a fresh process (measures its own peak memory)."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
-    meta, runs = plan(problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds,
-                      data=data, overrides=overrides, device=device)
+    meta, runs = plan(
+        problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds, data=data, overrides=overrides, device=device
+    )
     _write_meta(Path(out), meta)
     outcomes = execute(runs, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
     write_report(Path(out))

@@ -26,23 +26,25 @@ exact.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import multiprocessing
-import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from sidechannel.compare import PRESETS, check_run_options, cpu_cores, machine_description
-from sidechannel.data import dataset_rows, resolve_problem
+from sidechannel.compare import check_run_options, cpu_cores, machine_description
+from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
+from sidechannel.datasets import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch
-from sidechannel.train import TrainConfig, config_from_dict, evaluate_test, train
+from sidechannel.presets import PRESETS
+from sidechannel.runs import finished_summary, has_checkpoint, load_config
+from sidechannel.train import evaluate_test, train
+from sidechannel.tune_report import counted, write_tune_report
 
 try:
     import tomllib
@@ -51,7 +53,6 @@ except ImportError:  # Python 3.10
 
 PRUNERS = ("median", "halving", "none")
 TRAIN_FIELDS = ("lr", "batch_size", "weight_decay", "online", "augment", "schedule", "warmup", "precision", "epochs")
-COUNTED = ("COMPLETE", "PRUNED", "FAIL")  # trial states that count toward --trials (FAIL: unless interrupted)
 
 
 def _optuna():
@@ -101,8 +102,10 @@ class Space:
     train: tuple[Param, ...]
 
     def describe(self) -> dict:
-        return {"arch": {f: {p.name.split(".", 1)[1]: p.describe() for p in ps} for f, ps in self.families.items()},
-                "train": {p.name: p.describe() for p in self.train}}
+        return {
+            "arch": {f: {p.name.split(".", 1)[1]: p.describe() for p in ps} for f, ps in self.families.items()},
+            "train": {p.name: p.describe() for p in self.train},
+        }
 
     def sample(self, trial) -> tuple[str, dict]:
         """(architecture string, TrainConfig fields) of a trial."""
@@ -152,8 +155,12 @@ _NOT_BY_DEFAULT = ("baseline",)  # sees the grid only: the reference of compare,
 def default_space_dict(problem, data: str | None) -> dict:
     """The default space for a problem, in the space file's form."""
     families = {f: _DEFAULT_OPTIONS.get(f, {}) for f in list_models() if f not in _NOT_BY_DEFAULT}
-    train = {"lr": {"low": 1e-4, "high": 3e-3, "log": True}, "batch_size": [50, 100, 200],
-             "weight_decay": [0.0, 1e-5, 1e-4, 1e-3], "schedule": ["constant", "cosine"]}
+    train = {
+        "lr": {"low": 1e-4, "high": 3e-3, "log": True},
+        "batch_size": [50, 100, 200],
+        "weight_decay": [0.0, 1e-5, 1e-4, 1e-3],
+        "schedule": ["constant", "cosine"],
+    }
     if data is None:
         train["online"] = [False, True]  # fresh examples need the problem's generator
     if problem.symmetries:
@@ -238,6 +245,9 @@ class Setup:
     study: str
     threads: int
 
+    def trial_dir(self, number: int) -> Path:
+        return Path(self.out) / "trials" / f"{number:04d}"
+
     def space_obj(self, problem) -> Space:
         return parse_space(self.space, problem, self.data, "the study's space")
 
@@ -270,18 +280,16 @@ def _sampler(seed: int, number: int, trials: int):
 
 def _open_study(setup: Setup, trials: int, number: int = 0):
     optuna = _optuna()
-    return optuna.load_study(study_name=setup.study, storage=_storage(setup.storage),
-                             sampler=_sampler(setup.seed, number, trials),
-                             pruner=_pruner(setup.pruner, setup.base["steps"], setup.base["eval_every"]))
-
-
-def counted(trial) -> bool:
-    """Whether a trial counts toward --trials (an interrupted one does not)."""
-    return trial.state.name in COUNTED and not trial.user_attrs.get("interrupted")
+    return optuna.load_study(
+        study_name=setup.study,
+        storage=_storage(setup.storage),
+        sampler=_sampler(setup.seed, number, trials),
+        pruner=_pruner(setup.pruner, setup.base["steps"], setup.base["eval_every"]),
+    )
 
 
 def _trial_dir(setup: Setup, number: int) -> Path:
-    return Path(setup.out) / "trials" / f"{number:04d}"
+    return setup.trial_dir(number)
 
 
 def _recover(study, setup: Setup) -> None:
@@ -332,7 +340,7 @@ def _objective(setup: Setup, trial, problem) -> float:
             raise optuna.TrialPruned(f"pruned at step {row['step']} (smoothed validation error {row['smoothed_error']:.4g})")
 
     run = _trial_dir(setup, trial.number) / "run"
-    resume = (run / "checkpoint.pt").exists()
+    resume = has_checkpoint(run)
     summary = train(cfg, run, resume=resume, progress=False, on_evaluation=report, test=False)
     trial.set_user_attr("steps", summary["steps"])
     trial.set_user_attr("ms_per_step", 1000 * summary["seconds_per_step"])
@@ -340,7 +348,14 @@ def _objective(setup: Setup, trial, problem) -> float:
     return float(summary["val_error"])
 
 
-def run_trials(setup: Setup, trials: int, deadline: float | None, threads: int | None, module: str = "sidechannel.problems", max_trials: int | None = None) -> int:
+def run_trials(
+    setup: Setup,
+    trials: int,
+    deadline: float | None,
+    threads: int | None,
+    module: str = "sidechannel.problems",
+    max_trials: int | None = None,
+) -> int:
     """Claim and run trials until the study has `trials` (or `max_trials` ran here, or the
     deadline passed); returns how many ran here. Used by every executor."""
     import importlib
@@ -385,10 +400,27 @@ def _ray_trial(setup_dict: dict, trials: int, deadline: float | None, threads: i
     return run_trials(Setup(**setup_dict), trials, deadline, threads, module, max_trials=1)
 
 
-def tune(problem_id: str | None, out: str | Path, *, trials: int, data: str | None = None, steps: int | None = None,
-         timeout: float | None = None, jobs: int = 1, threads: int | None = None, executor: str = "local",
-         storage: str | None = None, study: str | None = None, space: str | Path | dict | None = None, pruner: str = "median",
-         seed: int = 0, preset: str = "quick", overrides: dict | None = None, progress: bool = True, isolate: bool = True) -> Path:
+def tune(
+    problem_id: str | None,
+    out: str | Path,
+    *,
+    trials: int,
+    data: str | None = None,
+    steps: int | None = None,
+    timeout: float | None = None,
+    jobs: int = 1,
+    threads: int | None = None,
+    executor: str = "local",
+    storage: str | None = None,
+    study: str | None = None,
+    space: str | Path | dict | None = None,
+    pruner: str = "median",
+    seed: int = 0,
+    preset: str = "quick",
+    overrides: dict | None = None,
+    progress: bool = True,
+    isolate: bool = True,
+) -> Path:
     """Run (or continue) the study until it holds `trials` trials, then evaluate the best on
     the test set once and write the report; returns report.md.
 
@@ -452,10 +484,19 @@ def tune(problem_id: str | None, out: str | Path, *, trials: int, data: str | No
 
 
 def _check_same(saved: dict, wanted: dict, name: str) -> None:
-    for key, label in (("problem", "problem"), ("data", "data file"), ("base", "budget"), ("space", "search space"), ("pruner", "pruner"), ("seed", "seed")):
+    for key, label in (
+        ("problem", "problem"),
+        ("data", "data file"),
+        ("base", "budget"),
+        ("space", "search space"),
+        ("pruner", "pruner"),
+        ("seed", "seed"),
+    ):
         if saved.get(key) != wanted.get(key):
-            raise UserError(f"study {name!r} was started with another {label} ({_short(saved.get(key))}, not {_short(wanted.get(key))}); "
-                            "use another --study or --out")
+            raise UserError(
+                f"study {name!r} was started with another {label} ({_short(saved.get(key))}, not {_short(wanted.get(key))}); "
+                "use another --study or --out"
+            )
 
 
 def _short(value) -> str:
@@ -522,8 +563,14 @@ class _Board:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.progress = Progress(TextColumn("study {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
-                                 TimeElapsedColumn(), console=Console(stderr=True))
+        self.progress = Progress(
+            TextColumn("study {task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[note]}"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        )
         self.task = self.progress.add_task(setup.study, total=trials, note="")
         self.progress.start()
 
@@ -536,8 +583,10 @@ class _Board:
             return
         states = [t.state.name for t in ts if not t.user_attrs.get("interrupted")]
         values = [t.value for t in ts if t.state.name == "COMPLETE"]
-        note = (f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
-                f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else ""))
+        note = (
+            f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
+            f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else "")
+        )
         self.progress.update(self.task, completed=sum(counted(t) for t in ts), note=note)
 
     def close(self) -> None:
@@ -551,36 +600,15 @@ class _Board:
 
 def finish(setup: Setup, trials: int) -> Path:
     """Evaluate the best trial on the test set (once) and write best.json and the report."""
-    from sidechannel.tune_report import write_tune_report
-
     study = _open_study(setup, trials)
     complete = [t for t in study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
     best = min(complete, key=lambda t: (t.value, t.number)) if complete else None
+    run = None
     if best is not None:
         run = _trial_dir(setup, best.number) / "run"
         with waiting_lock(Path(setup.out) / ".claim.lock"):  # a second process finishing too evaluates nothing twice
-            if json.loads((run / "summary.json").read_text()).get("test_error") is None:
+            if finished_summary(run).get("test_error") is None:
                 evaluate_test(run)
-        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        cfg = load_config(run)
         (Path(setup.out) / "best.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    return write_tune_report(setup, study, best)
-
-
-def train_command(cfg: TrainConfig) -> str:
-    """The `sidechannel train` line that trains `cfg` (the fields that differ from the defaults)."""
-    default = TrainConfig()
-    parts = ["sidechannel train"]
-    for f in dataclasses.fields(TrainConfig):
-        value, base = getattr(cfg, f.name), getattr(default, f.name)
-        if f.name == "device" or (value == base and f.name not in ("problem", "arch")):
-            continue
-        flag = "--" + ("param" if f.name == "problem_params" else f.name).replace("_", "-")
-        if isinstance(value, bool):
-            parts.append(flag if value else "--no-" + flag[2:])
-        elif isinstance(value, dict):
-            parts += [f"{flag} {k}={v}" for k, v in value.items()]
-        elif isinstance(value, (tuple, list)):
-            parts += [f"{flag} {v}" for v in value]
-        else:
-            parts.append(f"{flag} {shlex.quote(str(value))}")
-    return " ".join(parts)
+    return write_tune_report(setup, study, best, run)

@@ -17,10 +17,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sidechannel.data import resolve_problem  # noqa: E402
-from sidechannel.runs import read_predictions  # noqa: E402
-from sidechannel.stats import error_interval  # noqa: E402
-from sidechannel.tasks import get_task  # noqa: E402
+from sidechannel.config import train_command  # noqa: E402
+from sidechannel.datasets import resolve_problem  # noqa: E402
+from sidechannel.runs import load_config, read_predictions  # noqa: E402
 
 
 def _save(ax, path: Path) -> Path | None:
@@ -43,8 +42,12 @@ def _figures(setup, study, out: Path) -> tuple[list[Path], list[str]]:
         warnings.simplefilter("ignore")  # the matplotlib backend is marked experimental
         plots = [
             ("history", lambda: vis.plot_optimization_history(study, target_name="validation error")),
-            ("importances", lambda: vis.plot_param_importances(study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
-                                                               target_name="validation error")),
+            (
+                "importances",
+                lambda: vis.plot_param_importances(
+                    study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(), target_name="validation error"
+                ),
+            ),
             ("parallel", lambda: vis.plot_parallel_coordinate(study, target_name="validation error")),
         ]
         for name, draw in plots:
@@ -95,53 +98,73 @@ def _draw_pareto(trials, path: Path) -> Path:
     return path
 
 
-def write_tune_report(setup, study, best) -> Path:
-    from sidechannel.train import config_from_dict
-    from sidechannel.tune import _trial_dir, counted, train_command
+COUNTED = ("COMPLETE", "PRUNED", "FAIL")  # trial states that count toward --trials (FAIL: unless interrupted)
 
+
+def counted(trial) -> bool:
+    """Whether a trial counts toward --trials (an interrupted one does not)."""
+    return trial.state.name in COUNTED and not trial.user_attrs.get("interrupted")
+
+
+def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
+    """report.md of the study in `setup.out`; `best_run` is the best trial's run folder."""
     out = Path(setup.out)
     problem = resolve_problem(setup.problem, None, setup.data)
-    task = get_task(problem.task)
+    task = problem.task
     trials = study.get_trials(deepcopy=False)
     states = [t.state.name for t in trials if counted(t)]
     interrupted = sum(bool(t.user_attrs.get("interrupted")) for t in trials)
     steps_run = sum(int(t.user_attrs.get("steps") or (t.last_step or 0)) for t in trials if counted(t))
     b = setup.base
     lines = [
-        f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})", "",
+        f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})",
+        "",
         f"{len(states)} trials counted: {states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned "
-        f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed" + (f"; {interrupted} interrupted and run again" if interrupted else "")
+        f"(pruner `{setup.pruner}`), {states.count('FAIL')} failed"
+        + (f"; {interrupted} interrupted and run again" if interrupted else "")
         + f". Each trial: at most {b['steps']:,} steps, "
         + (f"the training rows of {setup.data}" if setup.data else f"{b['train_size']:,} training examples (or online ones)")
         + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
         f"{steps_run:,} steps run in all. TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
-        "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.", "",
+        "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.",
+        "",
     ]
     figures, notes = _figures(setup, study, out)
     if best is not None:
-        run = _trial_dir(setup, best.number) / "run"
-        summary = json.loads((run / "summary.json").read_text())
-        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        run = best_run
+        cfg = load_config(run)
         pred, target = read_predictions(run)
-        err, lo, hi = error_interval(task.classification, pred, target)
+        err, lo, hi = task.interval(pred, target)
         lines += [
             f"Best trial: **{best.number}**, `{cfg.arch}`, validation error {task.format(best.value)}, "
             f"test error {task.format(err)} [{task.format(lo)}, {task.format(hi)}] (95%, "
-            + ("Wilson" if task.classification else "MSE interval through the square root") + f"; {len(target):,} examples).", "",
-            "Train it again (or give `best.json` to `sidechannel train --config best.json`):", "",
-            "```sh", train_command(cfg), "```", "",
+            + task.interval_name
+            + f"; {len(target):,} examples).",
+            "",
+            "Train it again (or give `best.json` to `sidechannel train --config best.json`):",
+            "",
+            "```sh",
+            train_command(cfg),
+            "```",
+            "",
         ]
     else:
         lines += ["No trial completed: no best trial, and the test set was not read.", ""]
     ranked = sorted((t for t in trials if t.state.name == "COMPLETE"), key=lambda t: t.value)[:10]
     if ranked:
-        lines += ["Leading trials (validation error):", "", "| trial | architecture | lr | batch | schedule | online | augment | validation | ms/step | parameters |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "Leading trials (validation error):",
+            "",
+            "| trial | architecture | lr | batch | schedule | online | augment | validation | ms/step | parameters |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for t in ranked:
             c = t.user_attrs.get("config", {})
-            lines.append(f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
-                         f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
-                         f"{t.user_attrs.get('params', 0):,} |")
+            lines.append(
+                f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
+                f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
+                f"{t.user_attrs.get('params', 0):,} |"
+            )
         lines.append("")
     failed = [t for t in trials if t.state.name == "FAIL" and not t.user_attrs.get("interrupted")]
     if failed:
@@ -149,7 +172,12 @@ def write_tune_report(setup, study, best) -> Path:
     lines += [f"![{f.stem}]({f.name})" for f in figures] + ([""] + [f"- {n}" for n in notes] if notes else [])
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
-    (out / "tune_trials.json").write_text(json.dumps(
-        [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs}
-         for t in trials], indent=2, default=str) + "\n")
+    (out / "tune_trials.json").write_text(
+        json.dumps(
+            [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs} for t in trials],
+            indent=2,
+            default=str,
+        )
+        + "\n"
+    )
     return path

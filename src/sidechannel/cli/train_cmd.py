@@ -11,8 +11,9 @@ import typer
 
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
-from sidechannel.train import TrainConfig
+
 
 def _problem_params(problem, items: list[str] | None) -> dict:
     from sidechannel.problems.base import parse_params
@@ -25,16 +26,20 @@ def _problem_params(problem, items: list[str] | None) -> dict:
 
 def train_command(
     ctx: typer.Context,
-    config: Annotated[Optional[Path], typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values.")] = None,
+    config: Annotated[
+        Optional[Path],
+        typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values."),
+    ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder; default runs/{problem}__{arch}__{seed}__{time}.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     **fields,
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
+    from sidechannel.config import config_from_dict
+    from sidechannel.datasets import resolve_problem
     from sidechannel.runs import run_name
-    from sidechannel.data import resolve_problem
-    from sidechannel.train import config_from_dict, train
+    from sidechannel.train import train
 
     saved = _read_config(config) if config is not None else {}
     given = {name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"}
@@ -42,8 +47,9 @@ def train_command(
         if key not in given:
             fields[key] = value
     # Without --problem: the --data file's problem, else the config's default one.
-    problem = resolve_problem(fields["problem"] or (None if fields["data"] else TrainConfig.problem), None,
-                              fields["data"], fields["test_data"])
+    problem = resolve_problem(
+        fields["problem"] or (None if fields["data"] else TrainConfig.problem), None, fields["data"], fields["test_data"]
+    )
     fields["problem"] = problem.id
     if "problem_params" in given or "problem_params" not in saved:
         fields["problem_params"] = _problem_params(problem, fields["problem_params"])
@@ -54,12 +60,23 @@ def train_command(
             raise UserError("--resume needs --out, the run folder to continue")
         out = Path("runs") / f"{run_name(problem.id, cfg.arch, cfg.seed)}__{int(time.time())}"
     summary = train(cfg, out, resume=resume, progress=progress)
-    typer.echo(json.dumps(summary, indent=2))
-    typer.echo(f"run folder: {out}")
+    typer.echo(summary_line(summary, out))
+
+
+def summary_line(summary: dict, out: Path) -> str:
+    """What a finished run reached, in one line for people (the whole record is summary.json)."""
+    from sidechannel.tasks import get_task
+
+    task = get_task(summary["task"])
+    return (
+        f"{summary['problem']} {summary['arch']}: validation {task.error_name} {task.format(summary['val_error'])}, "
+        f"test {task.format(summary['test_error'])}; {summary['steps']:,} steps ({summary['status']}) in {summary['seconds']:.1f} s, "
+        f"{summary['precision']} on {summary['device']}; wrote {out}"
+    )
 
 
 def _read_config(path: Path) -> dict:
-    from sidechannel.train import config_from_dict
+    from sidechannel.config import config_from_dict
 
     try:
         data = json.loads(path.read_text())
@@ -79,8 +96,10 @@ def _read_config(path: Path) -> dict:
 def _train_parameters() -> list:
     """TrainConfig's fields as options; --problem may be left out when --data names one."""
     params = config_parameters(TrainConfig, rename={"problem_params": "param"})
-    problem_help = (f"Problem id (see `sidechannel problems`); default: the --data file's problem, else {TrainConfig.problem}. "
-                    "The latest version if given without one.")
+    problem_help = (
+        f"Problem id (see `sidechannel problems`); default: the --data file's problem, else {TrainConfig.problem}. "
+        "The latest version if given without one."
+    )
     option = Annotated[Optional[str], typer.Option("--problem", help=problem_help)]
     return [p.replace(default=None, annotation=option) if p.name == "problem" else p for p in params]
 

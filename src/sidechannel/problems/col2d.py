@@ -22,6 +22,7 @@ from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
+from sidechannel.tasks import REGRESSION, Task
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
 _SIZE = 100
@@ -113,7 +114,7 @@ def _draw_grid(ax, grid: np.ndarray) -> None:
 
 class _Col2D(Problem):
     grid_shape: ClassVar[tuple[int, ...]] = (_SIZE, _SIZE)
-    task: ClassVar[str] = "regression"
+    task: ClassVar[Task] = REGRESSION
     spec: ClassVar[str] = _SPEC
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
@@ -166,7 +167,11 @@ class Col2DF(_Col2D):
     side_dim: ClassVar[int] = 2
     target_range: ClassVar[tuple[float, float]] = (0.0, 331.0)
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 16.8, "mixin": 14.8, "stack": 19.5, "kernel": None, "baseline": 72.2,
+        "activation": 16.8,
+        "mixin": 14.8,
+        "stack": 19.5,
+        "kernel": None,
+        "baseline": 72.2,
     }
     path_steps: ClassVar[int] = 332  # fixed with the range, not a parameter
 
@@ -188,8 +193,7 @@ class Col2DF(_Col2D):
         _check_range("radius", self.radius, 0.0)
         if not 0 <= self.path_wobble < self.path_radius or self.path_radius + self.path_wobble > _SIZE / 2:
             raise UserError(
-                "the path must stay in the workspace: need 0 <= path_wobble < path_radius and "
-                f"path_radius + path_wobble <= {_SIZE // 2}"
+                f"the path must stay in the workspace: need 0 <= path_wobble < path_radius and path_radius + path_wobble <= {_SIZE // 2}"
             )
 
     @property
@@ -324,7 +328,11 @@ class Col2DV(_Col2D):
     side_dim: ClassVar[int] = 4
     target_range: ClassVar[tuple[float, float]] = (0.0, 100.0)
     paper_errors: ClassVar[dict[str, float | None]] = {
-        "activation": 2.20, "mixin": 2.82, "stack": 2.25, "kernel": None, "baseline": 5.72,
+        "activation": 2.20,
+        "mixin": 2.82,
+        "stack": 2.25,
+        "kernel": None,
+        "baseline": 5.72,
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
     max_time: ClassVar[float] = 100.0  # fixed with the range, not a parameter
@@ -384,9 +392,7 @@ class Col2DV(_Col2D):
         sign = np.where(rng.random((n, 2)) < 0.5, -1.0, 1.0)
         vel = (magnitude * sign).astype(np.float32)
         # Times from the stored float32 side channel, so a file's rows are exactly consistent.
-        t = _first_hit_times(
-            pos.astype(np.float64), vel.astype(np.float64), centers, radii, float(_SIZE), self.walls, self.max_time
-        )
+        t = _first_hit_times(pos.astype(np.float64), vel.astype(np.float64), centers, radii, float(_SIZE), self.walls, self.max_time)
         return np.concatenate([pos, vel], axis=1), t.astype(np.float32)
 
     def draw(self, ax, batch: Batch, i: int) -> None:
@@ -394,8 +400,7 @@ class Col2DV(_Col2D):
         x, y, vx, vy = batch.side[i].astype(np.float64)
         t = float(batch.target[i])
         ax.plot([x, x + t * vx], [y, y + t * vy], color="tab:red", lw=2)
-        ax.annotate("", xy=(x + 3 * vx, y + 3 * vy), xytext=(x, y),
-                    arrowprops=dict(arrowstyle="->", color="tab:red", lw=2))
+        ax.annotate("", xy=(x + 3 * vx, y + 3 * vy), xytext=(x, y), arrowprops=dict(arrowstyle="->", color="tab:red", lw=2))
         ax.plot(x, y, "o", mfc="none", mec="tab:red", mew=2, ms=10)
         ax.plot(x + t * vx, y + t * vy, "x", color="tab:blue", mew=2, ms=9)
         ax.set_title(f"t = {t:.1f} to collision")

@@ -56,7 +56,6 @@ from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 from sidechannel.problems.imported import ImportedProblem, from_arrays
-from sidechannel.streams import STREAM_ONLINE, STREAM_ORDER, STREAM_TRAIN_EVAL, seeded
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
@@ -75,20 +74,16 @@ def _block_rows(problem: Problem, chunk: int) -> int:
     return max(1, min(rows, chunk, DEFAULT_CHUNK))
 
 
-def _target_dtype(problem: Problem) -> np.dtype:
-    return np.dtype(np.int64) if problem.task == "classification" else np.dtype(np.float32)
-
-
 def _file_bound(problem: Problem, n: int) -> int:
     """An upper bound on a dataset file's size: uncompressed packed rows (gzip at
     level 1 does not grow them by more than a little) plus 1 MB for metadata."""
-    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    row = math.ceil(_cells(problem) / 8) + 4 * problem.side_dim + problem.task.target_dtype.itemsize
     return int(n * row * 1.01) + 2**20
 
 
 def example_bytes(problem: Problem) -> int:
     """Bytes of one example in memory, unpacked (grid as uint8, side, target)."""
-    return _cells(problem) + 4 * problem.side_dim + _target_dtype(problem).itemsize
+    return _cells(problem) + 4 * problem.side_dim + problem.task.target_dtype.itemsize
 
 
 def available_memory() -> int | None:
@@ -103,7 +98,9 @@ def available_memory() -> int | None:
     return None
 
 
-def check_memory(problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`") -> None:
+def check_memory(
+    problem: Problem, n: int, what: str, hint: str = "use fewer examples, or a dataset file written by `sidechannel generate`"
+) -> None:
     """Refuse up front to hold `n` examples of `problem` in memory when they need more
     than half of the available memory (a generator also makes temporaries of a few
     times its output)."""
@@ -132,7 +129,7 @@ def _create(f: h5py.File, problem: Problem, n: int, chunk: int, attrs: dict) -> 
     main = f.create_dataset("main", shape=(n, packed), dtype=np.uint8, chunks=(rows, packed), **_COMPRESSION)
     main.attrs["packbits"] = 1
     f.create_dataset("side", shape=(n, problem.side_dim), dtype=np.float32, chunks=(rows, problem.side_dim), **_COMPRESSION)
-    f.create_dataset("target", shape=(n,), dtype=_target_dtype(problem), chunks=(rows,), **_COMPRESSION)
+    f.create_dataset("target", shape=(n,), dtype=problem.task.target_dtype, chunks=(rows,), **_COMPRESSION)
     f.attrs.update(
         {
             "format": "sidechannel-dataset",
@@ -172,7 +169,9 @@ def write_dataset(
     workers = min(workers, count)  # more would idle
 
     check_file_target(path)
-    check_memory(problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers")
+    check_memory(
+        problem, 2 * workers * min(chunk, n), "generator chunks in flight (2 x workers x chunk)", "use a smaller chunk or fewer workers"
+    )
 
     def fill(f: h5py.File, check) -> None:
         _create(f, problem, n, chunk, {"seed": seed})
@@ -275,9 +274,8 @@ class _progress:
     def __enter__(self):
         if not self.enabled:
             return lambda k: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
         from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         self.bar = Progress(
             TextColumn("{task.description}"),
@@ -319,7 +317,7 @@ def _check_batch(problem: Problem, batch: Batch) -> None:
     expect = {
         "main": ((n, *problem.grid_shape), np.dtype(np.uint8)),
         "side": ((n, problem.side_dim), np.dtype(np.float32)),
-        "target": ((n,), _target_dtype(problem)),
+        "target": ((n,), problem.task.target_dtype),
     }
     for name, (shape, dtype) in expect.items():
         array = getattr(batch, name)
@@ -393,7 +391,7 @@ class DatasetFile:
         if len(idx) and (idx.min() < 0 or idx.max() >= self._n):
             raise IndexError(f"row indices must be in [0, {self._n}), got {idx.min()}..{idx.max()}")
         rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
-        return _take(self._rows(rows), inverse)
+        return take_rows(self._rows(rows), inverse)
 
     def validate(self, block_rows: int = 65536) -> None:
         """Check every row's values against the problem before training on them:
@@ -412,12 +410,14 @@ class DatasetFile:
                 raise UserError(f"{self.path}: cannot read rows ({_reason(err)}); the file is corrupted") from None
             if not self._packed and main.size and main.max() > 1:
                 row = start + int(np.argwhere(main.reshape(len(main), -1) > 1)[0, 0])
-                raise UserError(f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)")
+                raise UserError(
+                    f"{self.path}: grid of row {row} has a cell value {int(main[row - start].max())}; grids hold 0 (free) or 1 (occupied)"
+                )
             bad = ~np.isfinite(side).all(axis=1)
             if bad.any():
                 row = start + int(np.argmax(bad))
                 raise UserError(f"{self.path}: side channel of row {row} is not finite ({side[row - start].tolist()})")
-            if p.task == "classification":
+            if p.task.classification:
                 bad = (target < 0) | (target >= p.num_classes)
                 allowed = f"one of the classes 0..{p.num_classes - 1} of {p.id}"
             else:
@@ -461,27 +461,27 @@ class DatasetFile:
             parts = [self.read(s, s + block) for s in np.sort(starts[order[g : g + per_buffer]])]
             if carry is not None:
                 parts.append(carry)
-            buffer = _concat(parts, self.problem)
+            buffer = concat_batches(parts, self.problem)
             if shuffle:
-                buffer = _take(buffer, rng.permutation(len(buffer)))
+                buffer = take_rows(buffer, rng.permutation(len(buffer)))
             full = len(buffer) // batch_size * batch_size
             for s in range(0, full, batch_size):
-                yield _take(buffer, slice(s, s + batch_size))
-            carry = _take(buffer, slice(full, None)) if full < len(buffer) else None
+                yield take_rows(buffer, slice(s, s + batch_size))
+            carry = take_rows(buffer, slice(full, None)) if full < len(buffer) else None
         if carry is not None and not drop_last:
             yield carry
 
 
-def _take(batch: Batch, index) -> Batch:
+def take_rows(batch: Batch, index) -> Batch:
     return Batch(batch.main[index], batch.side[index], batch.target[index])
 
 
-def _concat(parts: list[Batch], problem: Problem) -> Batch:
+def concat_batches(parts: list[Batch], problem: Problem) -> Batch:
     if not parts:
         return Batch(
             np.zeros((0, *problem.grid_shape), np.uint8),
             np.zeros((0, problem.side_dim), np.float32),
-            np.zeros(0, _target_dtype(problem)),
+            np.zeros(0, problem.task.target_dtype),
         )
     if len(parts) == 1:
         return parts[0]
@@ -522,7 +522,7 @@ def open_dataset(path: str | Path, problem_id: str | None = None, *, validate: b
 def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
     attrs = f.attrs
     if "format_version" not in attrs:
-        raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.data)")
+        raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.datasets)")
     if int(attrs["format_version"]) > FORMAT_VERSION:
         raise UserError(
             f"{path}: format version {int(attrs['format_version'])} is newer than this sidechannel reads "
@@ -570,13 +570,13 @@ def _described_problem(path: Path, attrs, problem_id: str | None) -> ImportedPro
 
 
 def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
-    target_dtype = _target_dtype(problem)
+    target_dtype = problem.task.target_dtype
     grid = ", ".join(str(s) for s in problem.grid_shape)
     layout = f"main (n, {grid}) uint8, side (n, {problem.side_dim}) float32, target (n,) {target_dtype}"
     for name in ("main", "side", "target"):
         if name not in f or not isinstance(f[name], h5py.Dataset):
             raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
-    main, side, target = f["main"], f["side"], f["target"]
+    main, target = f["main"], f["target"]
     n = target.shape[0] if target.ndim else -1
     packed = bool(main.attrs.get("packbits", 0))
     expect = {
@@ -593,102 +593,6 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
             raise UserError(f"{path}: {name} has dtype {ds.dtype}, expected {dtype} for {problem.id}")
     if "n" in f.attrs and int(f.attrs["n"]) != n:
         raise UserError(f"{path}: metadata says n = {int(f.attrs['n'])} but the datasets hold {n} rows")
-
-
-# --------------------------------------------------------------------------- data sources
-# What the trainer reads from: a fixed set of examples (in memory or a dataset file) for
-# evaluation, and a source of training mini-batches that answers `batch(step)`. Every
-# batch is a pure function of (seed, step), which is what makes a resumed run exact.
-
-
-class Examples:
-    """A fixed set of examples readable by index: an in-memory Batch, or rows of a dataset file."""
-
-    def __init__(self, source: Batch | DatasetFile, rows: np.ndarray | None = None):
-        self.source = source
-        self.rows = np.arange(len(source)) if rows is None else rows
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def get(self, idx: np.ndarray) -> Batch:
-        rows = self.rows[idx]
-        if isinstance(self.source, Batch):
-            return _take(self.source, rows)
-        return self.source.read_indices(rows)
-
-
-def batch_indices(seed: int, step: int, n: int, batch_size: int) -> np.ndarray:
-    """Indices of step `step`'s mini-batch: epoch-wise permutations, a pure function of
-    (seed, step), so a resumed run sees the same batches."""
-    per_epoch = max(1, n // batch_size)
-    epoch, pos = divmod(step, per_epoch)
-    perm = seeded(seed, STREAM_ORDER, epoch).permutation(n)
-    return perm[pos * batch_size : (pos + 1) * batch_size]
-
-
-class EpochBatches:
-    """Mini-batches drawn from a fixed training set in epoch-wise permutations (the paper's way)."""
-
-    def __init__(self, examples: Examples, seed: int, batch_size: int):
-        self.examples, self.seed, self.batch_size = examples, seed, batch_size
-        self.epoch_size: int | None = len(examples)
-
-    def batch(self, step: int) -> Batch:
-        return self.examples.get(batch_indices(self.seed, step, len(self.examples), self.batch_size))
-
-    def sample(self, n: int, step: int) -> Batch:
-        """Up to n training examples for the train-error measurement."""
-        return self.examples.get(seeded(self.seed, STREAM_TRAIN_EVAL).choice(len(self.examples), min(n, len(self.examples)), replace=False))
-
-    def close(self) -> None:
-        pass
-
-
-class OnlineBatches:
-    """Fresh examples every step, drawn from the problem's generator with the stream
-    (seed, step), so no example is seen twice and a resumed run sees the same batches.
-
-    A background thread prepares the next `prefetch` batches while the model trains (the
-    numba generators release the GIL, torch does too), so generation is hidden behind the
-    step wherever it is faster than the step and overlaps with it where it is not."""
-
-    def __init__(self, problem: Problem, seed: int, batch_size: int, prefetch: int = 2):
-        self.problem, self.seed, self.batch_size, self.prefetch = problem, seed, batch_size, prefetch
-        self.epoch_size: int | None = None
-        self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="online-batches") if prefetch else None
-        self._pending: dict[int, cf.Future] = {}
-
-    def _make(self, step: int) -> Batch:
-        return self.problem.generate(self.batch_size, seeded(self.seed, STREAM_ONLINE, step))
-
-    def batch(self, step: int) -> Batch:
-        if self._pool is None:
-            return self._make(step)
-        for s in list(self._pending):  # a jump (resume, another step) drops stale work
-            if s < step or s >= step + self.prefetch + 1:
-                self._pending.pop(s).cancel()
-        for s in range(step, step + self.prefetch + 1):
-            if s not in self._pending:
-                self._pending[s] = self._pool.submit(self._make, s)
-        return self._pending.pop(step).result()
-
-    def sample(self, n: int, step: int) -> Batch:
-        """The examples of the last steps before `step`, the ones trained on most recently
-        (each once): an online run has no other training set to measure a gap on."""
-        first = max(0, step - math.ceil(n / self.batch_size))
-        recent = _concat([self._make(s) for s in range(first, step)], self.problem)
-        return _take(recent, slice(max(0, len(recent.target) - n), None))
-
-    def close(self) -> None:
-        if self._pool is not None:
-            for fut in self._pending.values():
-                fut.cancel()
-            self._pool.shutdown(wait=True)
-            self._pending.clear()
-
-
-# --- which problem a run trains on ------------------------------------------------------
 
 
 def resolve_problem(
@@ -746,20 +650,24 @@ def config_problem(cfg) -> Problem:
 
 def _check_fits(path, test: Problem, train: Problem) -> None:
     same = (test.id, test.grid_shape, test.side_dim, test.task) == (train.id, train.grid_shape, train.side_dim, train.task)
-    if not same or (train.task == "classification" and test.num_classes > train.num_classes):
+    if not same or (train.task.classification and test.num_classes > train.num_classes):
         raise UserError(
-            f"{path} holds {test.id} ({'x'.join(map(str, test.grid_shape))} grid, side {test.side_dim}, {test.task}"
-            f"{f', {test.num_classes} classes' if test.task == 'classification' else ''}), which does not fit the "
-            f"training problem {train.id} ({'x'.join(map(str, train.grid_shape))}, side {train.side_dim}, {train.task}"
-            f"{f', {train.num_classes} classes' if train.task == 'classification' else ''})"
+            f"{path} holds {test.id} ({_shape_words(test)}), which does not fit the training problem {train.id} ({_shape_words(train)})"
         )
+
+
+def _shape_words(p: Problem) -> str:
+    """E.g. '20x20 grid, side 4, classification, 2 classes' (classes only for classification)."""
+    classes = f", {p.num_classes} classes" if p.task.classification else ""
+    return f"{'x'.join(map(str, p.grid_shape))} grid, side {p.side_dim}, {p.task}{classes}"
 
 
 # --- importing the user's own arrays ----------------------------------------------------
 
 
-def load_arrays(main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None,
-                npz: str | Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_arrays(
+    main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None, npz: str | Path | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(main, side, target) from three .npy files, or from one .npz holding arrays with
     those names; a missing or unreadable file is a UserError."""
     if npz is not None:
@@ -771,8 +679,10 @@ def load_arrays(main: str | Path | None = None, side: str | Path | None = None, 
         with z:
             missing = [k for k in ("main", "side", "target") if k not in z.files]
             if missing:
-                raise UserError(f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
-                                "(save with np.savez(FILE, main=..., side=..., target=...))")
+                raise UserError(
+                    f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
+                    "(save with np.savez(FILE, main=..., side=..., target=...))"
+                )
             return z["main"], z["side"], z["target"]
     if any(p is None for p in (main, side, target)):
         raise UserError("give all of --main, --side and --target (.npy files), or --npz")
@@ -795,8 +705,7 @@ def _load(path: str | Path):
         raise UserError(f"{path}: not a NumPy .npy/.npz file of numbers ({_reason(err)})") from None
 
 
-def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str,
-                  **describe) -> ImportedProblem:
+def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str, **describe) -> ImportedProblem:
     """Check the user's arrays, describe them (`problems.imported.from_arrays`, whose
     keyword arguments `describe` takes) and write a self-describing dataset file.
 
