@@ -73,6 +73,7 @@ nav:
       - The calibrated variants: results/paperbase.md
       - Every architecture: results/beyond-the-paper.md
       - Training recipes: results/recipes.md
+      - Tuning against comparing: results/tune.md
       - A learned checker in a planner: results/planner.md
   - Development: development.md
   - Reference:
