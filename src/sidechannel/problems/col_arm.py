@@ -388,7 +388,7 @@ class ColArm(Problem):
     |              | capsule at the current step                                            |
     | Side channel | (k,) float32: the current step index, in [0, 4725]                     |
     | Robot        | TX90L: ROS joint table, one capsule per link, base included            |
-    |              | (shared/robots/tx90l.md 1.1, 2.2)                                      |
+    |              | (docs/guides/robot.md: joint table, link capsules)                     |
     | Path         | 4726 steps of a closed joint-space curve, joint i = c + A sin(2 pi f u |
     |              | + phase) with integer f (`PATH_HARMONICS`), stepped so that the        |
     |              | robot's surface sweeps the same volume at every step (`arm_path`). J1  |

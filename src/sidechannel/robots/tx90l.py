@@ -1,7 +1,8 @@
 """Staubli TX90L kinematics and single-capsule link model (paper Section IV-d, Fig. 8b).
 
-Source: `shared/robots/tx90l.md`. The kinematic chain is the ROS-Industrial joint table
-(section 1.1 there, recommended reference): every joint origin has rpy = 0, so each
+Source: the robot's data sheet and the ROS-Industrial model, as the documentation's robot
+page gives them (docs/guides/robot.md). The kinematic chain is the ROS-Industrial joint
+table (the recommended reference): every joint origin has rpy = 0, so each
 link frame is its parent's frame translated by a fixed offset and rotated about one
 axis. At q = 0 the arm stands vertical ("candle") with all frames parallel to
 `base_link` (x forward, z up, origin on the J1 axis in the mounting plane z = 0).
