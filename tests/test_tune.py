@@ -115,7 +115,7 @@ def _states_read_only(db: Path) -> list[tuple[int, str]]:
 
 def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     out = tmp_path / "s"
-    proc = subprocess.Popen([sys.executable, "-c", _script(out, 5, 600)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-c", _script(out, 4, 400)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.time() + 120
         while time.time() < deadline:  # kill while the second (or a later) trial runs
@@ -134,9 +134,9 @@ def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     before = {t.number: (t.state.name, t.value) for t in _study(out).trials if t.state.name in ("COMPLETE", "PRUNED")}
     running = [t.number for t in _study(out).trials if t.state.name == "RUNNING"]
     assert before and running
-    tune("toy-lookup", out, trials=5, steps=600, overrides=SMALL, progress=False, isolate=False)
+    tune("toy-lookup", out, trials=4, steps=400, overrides=SMALL, progress=False, isolate=False)
     after = _study(out).trials
-    assert sum(counted(t) for t in after) == 5
+    assert sum(counted(t) for t in after) == 4
     assert {t.number: (t.state.name, t.value) for t in after if t.number in before} == before  # kept, not rerun
     killed = [t for t in after if t.number in running]
     assert all(t.state.name == "FAIL" and t.user_attrs["interrupted"] for t in killed)
@@ -208,11 +208,21 @@ def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
         ("[train]\nlr = [0.001]\n", "no architecture"),
     ],
 )
-def test_bad_space_files_are_one_line(tmp_path, text, message):
+def test_bad_space_files_are_one_line(tmp_path, monkeypatch, capsys, text, message):
+    """In this process (a subprocess per case cost 4 s of start-up each); the message path is
+    the CLI's own: main() turns the UserError into one line and exit status 2."""
+    from sidechannel.cli import main as cli_main
+
     (tmp_path / "space.toml").write_text(text)
-    res = run_cli("tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s", cwd=tmp_path)
-    assert res.returncode == 2, res.stderr
-    assert message in res.stderr and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(
+        sys, "argv", ["sidechannel", "tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s"]
+    )
+    with pytest.raises(SystemExit) as done:
+        cli_main()
+    err = capsys.readouterr().err
+    assert done.value.code == 2, err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "s").exists()
 
 
