@@ -24,7 +24,7 @@ demo: $(BIN)/sidechannel
 # the Ray tests going to one of them; then the documentation site, strictly: a broken link
 # or API reference fails the tests.
 test: $(BIN)/sidechannel
-	$(BIN)/ruff check src tests benchmarks && $(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .  # the whole tree: the Markdown pages' code blocks too
 	$(BIN)/pytest -q -n 2 --dist loadgroup
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
 
