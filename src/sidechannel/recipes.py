@@ -44,6 +44,7 @@ from sidechannel.config import CLOCKS, TrainConfig  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
+from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
 from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
 from sidechannel.train import Run, RunState  # noqa: E402
@@ -278,7 +279,9 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     ]
     for recipe, arch, tests, vals, intervals in summary_rows:
         v = verdict(intervals, best_paper) if best_paper is not None else "-"
-        lines.append(f"| {recipe} | {arch} | {len(tests)} | {_mean_std(vals, task)} | {_mean_std(tests, task)} | {v} |")
+        lines.append(
+            f"| {recipe} | {arch} | {len(tests)} | {fmt_mean_std(*mean_std(vals), task)} | {fmt_mean_std(*mean_std(tests), task)} | {v} |"
+        )
     if paired_lines:
         worse, name = task.worse, task.paired_name
         lines += [
@@ -324,9 +327,3 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         + "\n"
     )
     return path
-
-
-def _mean_std(values: list[float], task) -> str:
-    if len(values) < 2:
-        return task.format(values[0]) if values else "-"
-    return f"{task.format(float(np.mean(values)))} ± {task.format(float(np.std(values, ddof=1)))}"

@@ -483,8 +483,7 @@ def evaluate_test(out: str | Path) -> dict:
     if summary.get("test_error") is not None:
         raise UserError(f"{out}: the test set was already evaluated (test_error {summary['test_error']:g}); it is evaluated once")
     with folder_lock(out):
-        cfg = config_from_dict(load_checkpoint(runs.checkpoint_path(out))["config"])
-        run = Run(cfg, out, resume=True)
+        run = Run(runs.load_config(out), out, resume=True)  # loads the checkpoint once, and checks it against the config
         try:
             summary.update(test_error=_evaluate_test_set(run), test_size=len(run.test_set))
         finally:

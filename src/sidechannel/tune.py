@@ -26,6 +26,7 @@ exact.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing
@@ -88,11 +89,6 @@ class Param:
     def extremes(self) -> list:
         return list(self.choices) if self.choices is not None else [self.low, self.high]
 
-    def describe(self) -> Any:
-        if self.choices is not None:
-            return list(self.choices)
-        return {"low": self.low, "high": self.high, **({"log": True} if self.log else {})}
-
 
 @dataclass(frozen=True)
 class Space:
@@ -100,12 +96,6 @@ class Space:
 
     families: dict[str, tuple[Param, ...]]
     train: tuple[Param, ...]
-
-    def describe(self) -> dict:
-        return {
-            "arch": {f: {p.name.split(".", 1)[1]: p.describe() for p in ps} for f, ps in self.families.items()},
-            "train": {p.name: p.describe() for p in self.train},
-        }
 
     def sample(self, trial) -> tuple[str, dict]:
         """(architecture string, TrainConfig fields) of a trial."""
@@ -252,8 +242,11 @@ class Setup:
         return parse_space(self.space, problem, self.data, "the study's space")
 
 
+@functools.lru_cache(maxsize=8)
 def _storage(url: str):
-    """An Optuna storage for `url`; one that cannot be opened is a UserError."""
+    """An Optuna storage for `url`, one per process (every claim and progress refresh asks
+    for it; a new one would build an engine and check the schema each time); one that
+    cannot be opened is a UserError (not cached)."""
     optuna = _optuna()
     kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
     try:
