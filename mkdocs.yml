@@ -88,6 +88,7 @@ nav:
       - sidechannel.compare: reference/compare.md
       - sidechannel.report: reference/report.md
       - sidechannel.recipes: reference/recipes.md
+      - sidechannel.probe: reference/probe.md
       - sidechannel.tune: reference/tune.md
       - sidechannel.tune_report: reference/tune_report.md
       - sidechannel.predict: reference/predict.md

@@ -35,7 +35,7 @@ from sidechannel.errors import UserError
 from sidechannel.fsio import locks_folder
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
 from sidechannel.precision import pick_device
-from sidechannel.presets import PRESETS, Preset
+from sidechannel.presets import PRESETS, Preset, recipe_overrides
 from sidechannel.problems import Problem, get_problem
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import (
@@ -246,6 +246,8 @@ def plan(
         raise UserError(f"an architecture is named twice in {', '.join(archs)}")
     budget = p.budget(problem.id)
     base = TrainConfig(problem=problem.id, data=data, seed=seeds[0], device=device, **budget.config_fields())
+    if p.recipe is not None:
+        base = replace(base, **recipe_overrides(p.recipe, problem, overrides.get("steps", budget.steps)))
     if overrides:
         unknown = sorted(set(overrides) - set(asdict(base)))
         if unknown:
@@ -597,7 +599,26 @@ def reproduce(
     folders = [out / meta["problem"] for meta, _ in plans]
     for folder in folders:
         write_report(folder)
-    return write_table2(folders, out / "table2.md")
+    return write_table2(folders, out / "table2.md", sections=[_equal_time(folders, jobs, threads, executor, progress, isolate, device)])
+
+
+def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate, device) -> list[str]:
+    """Where a comparison ran on an efficient network, its best architecture on the Table I
+    network at equal CPU time (`sidechannel.equal_time`); the lines of Table II's section on it."""
+    from sidechannel.equal_time import equal_time_section, plan_table1
+
+    planned = [(folder, t) for folder in folders if (t := plan_table1(folder, threads=threads or 1, device=device)) is not None]
+    if not planned:
+        return []
+    for _, (meta, runs) in planned:
+        _write_meta(runs[0].path.parent, meta)
+    execute(
+        [r for _, (_, runs) in planned for r in runs], jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate
+    )
+    pairs = [(folder, runs[0].path.parent) for folder, (_, runs) in planned]
+    for _, t_folder in pairs:
+        write_report(t_folder)
+    return equal_time_section(pairs)
 
 
 def _write_meta(folder: Path, meta: dict) -> None:

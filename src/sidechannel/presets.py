@@ -1,5 +1,6 @@
 """The budgets of the comparison (paper Section V): what one run of each problem gets
-under each preset (`quick`, `cpu`, `paper`), and Table II's problems in its order.
+under each preset (`quick`, `cpu`, `fast`, `paper`), the training recipes a preset may
+take (`paper`, `fast`), and Table II's problems in its order.
 
 Plain data, imported by the command line to write its help without loading torch."""
 
@@ -9,6 +10,8 @@ import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
+
+from sidechannel.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,7 @@ class Budget:
     eval_subset: int
     smooth: int
     time_limit: float | None  # seconds of training per run, a safety net on slow machines
+    spec: str | None = None  # the network: a named network of the problem (`efficient`) or a layer string; None: Table I's
 
     def config_fields(self) -> dict:
         """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
@@ -33,17 +37,44 @@ class Budget:
 @dataclass(frozen=True)
 class Preset:
     """A budget per problem: `default`, with the fields of `per_problem[id]` replaced for a
-    problem (looked up by its full id, then by the id without its `-vN` version)."""
+    problem (looked up by its full id, then by the id without its `-vN` version, then
+    without its variant's `-paperbase`: a calibrated variant costs what its problem does)."""
 
     name: str
     description: str
     default: Budget
     activation_widths: tuple[int, ...]
     per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    recipe: str | None = None  # the training recipe of every run (`recipe_overrides`); None: the trainer's defaults
 
     def budget(self, problem_id: str) -> Budget:
-        changes = self.per_problem.get(problem_id) or self.per_problem.get(re.sub(r"-v\d+$", "", problem_id)) or {}
+        bare = re.sub(r"-v\d+$", "", problem_id)
+        changes = self.per_problem.get(problem_id) or self.per_problem.get(bare) or self.per_problem.get(bare.removesuffix("-paperbase")) or {}
         return replace(self.default, **changes)
+
+
+RECIPES = ("paper", "fast")
+
+
+def recipe_overrides(name: str, problem, steps: int) -> dict:
+    """The TrainConfig fields of a recipe for `problem` (its symmetry group decides the
+    augmentation) and a step budget (the warm-up is 2% of it).
+
+    paper: a fixed training set, constant-rate Adam, fp32 (Section III-F).
+    fast:  fresh examples every step, a random symmetry per example where the problem has
+           a group, linear warm-up then cosine decay, `auto` precision (bf16 only where the
+           hardware computes it natively)."""
+    if name == "paper":
+        return {"precision": "fp32", "online": False, "augment": False, "schedule": "constant", "warmup": 0}
+    if name == "fast":
+        return {
+            "precision": "auto",
+            "online": True,
+            "augment": bool(problem.symmetries),
+            "schedule": "cosine",
+            "warmup": max(1, steps // 50),
+        }
+    raise UserError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
 
 
 _QUICK = Budget(

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import json
 import math
-import tempfile
-import time
 from pathlib import Path
 
 import matplotlib
@@ -37,62 +35,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 from sidechannel.compare import check_run_options, execute, parse_seeds, plan  # noqa: E402
-from sidechannel.config import CLOCKS, TrainConfig  # noqa: E402
+from sidechannel.config import CLOCKS  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
+from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
+from sidechannel.probe import probe_costs  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
 from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
-from sidechannel.train import Run, RunState  # noqa: E402
 
-RECIPES = ("paper", "fast")
 EVALUATIONS = 60  # per run, about
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
-
-
-def recipe_overrides(name: str, problem, steps: int) -> dict:
-    """The TrainConfig fields of a recipe for `problem` and a step budget."""
-    if name == "paper":
-        return {"precision": "fp32", "online": False, "augment": False, "schedule": "constant", "warmup": 0}
-    if name == "fast":
-        return {
-            "precision": "auto",
-            "online": True,
-            "augment": bool(problem.symmetries),
-            "schedule": "cosine",
-            "warmup": max(1, steps // 50),
-        }
-    raise UserError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
-
-
-def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = 8) -> dict:
-    """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
-    fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
-    draws and augments its batches, in its prefetch thread, as the real run does)."""
-    if threads:
-        torch.set_num_threads(threads)
-    now = time.process_time if clock == "cpu" else time.perf_counter
-    with tempfile.TemporaryDirectory() as tmp:
-        small = {"train_size": 4 * fields["batch_size"], "val_size": fields["eval_subset"], "test_size": 10}
-        cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
-        run = Run(cfg, Path(tmp) / "probe", resume=False)
-        try:
-            for s in range(2):
-                run.train_step(s)
-            t0 = now()
-            for s in range(2, 2 + steps):
-                run.train_step(s)
-            step = (now() - t0) / steps
-            t0 = now()
-            run.evaluate(RunState(step=2 + steps), 0.0)
-            evaluation = now() - t0
-        finally:
-            run.train_source.close()
-    return {"step": step, "evaluation": evaluation}
 
 
 def step_budget(seconds: float, costs: dict) -> int:

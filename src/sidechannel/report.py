@@ -201,7 +201,11 @@ def budget_text(meta: dict, rows: list[dict]) -> str:
 
 
 def _data_sentence(c: dict) -> str:
-    """Where the training examples and the test pool came from."""
+    """Where the training examples and the test pool came from, and the recipe's extras."""
+    if c.get("online"):
+        recipe = "fresh examples every step" + (", a random symmetry each" if c.get("augment") else "")
+        schedule = f", {c.get('warmup', 0)} warm-up steps then cosine" if c.get("schedule") == "cosine" else ""
+        return f"{recipe}{schedule}, test pool {c['test_size']:,}"
     if c.get("data") is None:
         return f"{c['train_size']:,} training examples, test pool {c['test_size']:,}"
     pool = f"test pool {c['test_data']}" if c.get("test_data") else f"test pool the last {c['test_size']:,} rows of it"
@@ -350,8 +354,9 @@ def has_activation_map(arch: str) -> bool:
     return hasattr(model_class(arch_family(arch)), "activation_map")
 
 
-def write_table2(folders: list[Path], path: Path) -> Path:
-    """Table II over several comparison folders: ours (paper) per problem and family.
+def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()) -> Path:
+    """Table II over several comparison folders: ours (paper) per problem and family;
+    then each of `sections` (Markdown lines), e.g. the equal-time one of `reproduce`.
 
     For each family the architecture with the lowest mean validation error counts, as the
     paper's "Act" column does for widths; its cell is its test error."""
@@ -396,7 +401,9 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         c = meta["config"]
         precision = sorted({p for r in table for p in r.get("precision", [])})
         cells.append(
-            f"{meta['preset']['name']}: {steps_got(c, table)} x {c['batch_size']}, {c['train_size']:,} ex"
+            f"{meta['preset']['name']}: {steps_got(c, table)} x {c['batch_size']}, "
+            + ("online" + (" + sym" if c.get("augment") else "") if c.get("online") else f"{c['train_size']:,} ex")
+            + (f", net `{c['spec']}`" if c.get("spec") and c["spec"] != problem.spec else "")
             + (f", ≤{c['time_limit']:g} s" if c.get("time_limit") else "")
             + (f", {'/'.join(precision)}" if precision else "")
         )
@@ -406,5 +413,8 @@ def write_table2(folders: list[Path], path: Path) -> Path:
         lines += ["", "† chosen on the test error: these runs were made before the validation split (version 0.1)."]
     if notes:
         lines += ["", "Failed runs:", ""] + notes
+    for section in sections:
+        if section:
+            lines += [""] + section
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -1,0 +1,143 @@
+"""The efficient network against the paper's Table I network at equal CPU time (beyond
+the paper; `reproduce --preset fast`).
+
+A comparison run on a problem's compute-efficient network (a preset budget whose `spec`
+is not the Table I network) picks its best architecture on the validation error. That
+architecture is then trained again, per seed, on the Table I network for the CPU time the
+efficient runs took, so that the two networks are compared like for like:
+
+- its step count is the efficient runs' steps times the ratio of the two networks' step
+  costs, measured side by side in one probe (`sidechannel.probe`: the ratio is what other
+  load on the machine changes least), so that its cosine schedule ends where its time does;
+- the efficient runs' mean CPU seconds, times `CAP`, stop it on the `cpu` clock in case the
+  probe was wrong; the table states the CPU seconds each run really took.
+
+The runs go to `<problem>-table1` beside the comparison, an ordinary comparison folder
+(compare.json with the probe under `equal_time`, report.md), so that an interrupted
+reproduction resumes them. `equal_time_section` writes the side-by-side table with 95%
+intervals and a paired test on the same test examples.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sidechannel.compare import PlannedRun, plan
+from sidechannel.datasets import config_problem
+from sidechannel.models import build_model
+from sidechannel.models.summary import model_size
+from sidechannel.probe import probe_costs
+from sidechannel.report import choose_best, table_rows
+from sidechannel.runs import has_predictions, read_predictions, read_summary, run_name
+from sidechannel.stats import error_interval, format_p, paired_test
+
+CAP = 1.25  # the Table I run's CPU-time cap, as a multiple of the efficient runs' mean
+EVALUATIONS = 60  # validation evaluations per run, about (as the fast preset's budgets)
+
+
+def table1_folder(folder: Path) -> Path:
+    return Path(folder).with_name(Path(folder).name + "-table1")
+
+
+def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> tuple[dict, list[PlannedRun]] | None:
+    """The equal-time Table I runs of a finished comparison folder, or None where the
+    comparison already ran on the Table I network or has no finished best architecture."""
+    folder = Path(folder)
+    meta, rows, records = table_rows(folder)
+    problem = config_problem(meta["config"])
+    c = meta["config"]
+    if not c.get("spec") or c["spec"] == problem.spec:
+        return None
+    best, basis = choose_best(rows)
+    if best is None:
+        return None
+    done = [read_summary(folder / run_name(problem.id, best["arch"], seed)) for seed in meta["seeds"]]
+    done = [s for s in done if s is not None and s.get("status") == "finished"]
+    if not done:
+        return None
+    out = table1_folder(folder)
+    saved = json.loads((out / "compare.json").read_text()).get("equal_time") if (out / "compare.json").exists() else None
+    if saved is None or saved["arch"] != best["arch"]:
+        fields = {k: c[k] for k in ("batch_size", "eval_subset", "online", "augment", "schedule", "warmup", "precision", "problem_params")}
+        fields = {**fields, "spec": c["spec"], "steps": c["steps"], "val_size": c["val_size"], "test_size": 10}
+        costs = {
+            "efficient": probe_costs(problem.id, best["arch"], fields, threads, "cpu"),
+            "table1": probe_costs(problem.id, best["arch"], {**fields, "spec": problem.spec}, threads, "cpu"),
+        }
+        saved = {
+            "arch": best["arch"],
+            "chosen_on": basis,
+            "efficient_spec": c["spec"],
+            "efficient_steps": round(float(np.mean([s["steps"] for s in done]))),
+            "efficient_cpu_seconds": float(np.mean([s["cpu_seconds"] for s in done])),
+            "costs": costs,
+        }
+    ratio = saved["costs"]["efficient"]["step"] / saved["costs"]["table1"]["step"]
+    steps = max(10, round(saved["efficient_steps"] * ratio))
+    overrides = {
+        "spec": problem.spec,
+        "steps": steps,
+        "time_limit": CAP * saved["efficient_cpu_seconds"],
+        "clock": "cpu",
+        "eval_every": max(1, steps // EVALUATIONS),
+        "checkpoint_every": max(1, steps // 10),
+    }
+    t_meta, runs = plan(
+        problem.id, out, preset=meta["preset"]["name"], archs=[best["arch"]], seeds=meta["seeds"], overrides=overrides, device=device
+    )
+    t_meta["equal_time"] = {**saved, "steps": steps, "ratio": ratio}
+    return t_meta, runs
+
+
+def _flops(problem, arch: str, spec: str) -> float:
+    model = build_model(arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=spec)
+    return model_size(model).flops_per_example
+
+
+def equal_time_section(pairs: list[tuple[Path, Path]]) -> list[str]:
+    """Markdown lines: per problem, the best architecture on the efficient network beside
+    it on the Table I network at equal CPU time, per seed (test error, 95% interval, CPU
+    seconds, steps, training FLOPs per example, paired test on the same test examples)."""
+    lines = [
+        "## The efficient network against Table I's, at equal CPU time",
+        "",
+        "The best architecture of each problem (chosen on validation) trained again on the paper's Table I network, "
+        "its steps scaled by the two networks' measured step-cost ratio so that it gets the efficient runs' CPU time "
+        f"(capped at {CAP:g}x). Test error on the same test examples; 95% intervals; p: paired test.",
+        "",
+        "| problem | arch | seed | efficient: test error | 95% interval | CPU s | steps | Table I: test error | 95% interval | CPU s | steps | FLOPs/ex efficient : Table I | p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for folder, t_folder in pairs:
+        meta = json.loads((t_folder / "compare.json").read_text())
+        info = meta["equal_time"]
+        problem = config_problem(meta["config"])
+        fmt, classification = problem.task.format, problem.task.classification
+        arch = info["arch"]
+        flops = f"{_flops(problem, arch, info['efficient_spec']) / 1e6:,.0f}M : {_flops(problem, arch, problem.spec) / 1e6:,.0f}M"
+        for seed in meta["seeds"]:
+            a, b = folder / run_name(problem.id, arch, seed), t_folder / run_name(problem.id, arch, seed)
+            sa, sb = read_summary(a), read_summary(b)
+            if sa is None or sb is None:
+                continue
+            cells = [problem.name, f"`{arch}`", str(seed)]
+            preds = []
+            for run, s in ((a, sa), (b, sb)):
+                if has_predictions(run):
+                    pred, target = read_predictions(run)
+                    preds.append((pred, target))
+                    _, lo, hi = error_interval(classification, pred, target)
+                    interval = f"[{fmt(lo)}, {fmt(hi)}]"
+                else:
+                    interval = "-"
+                cells += [fmt(s["test_error"]), interval, f"{s['cpu_seconds']:,.0f}", f"{s['steps']:,}"]
+            cells.append(flops)
+            if len(preds) == 2 and np.array_equal(preds[0][1], preds[1][1]):
+                cells.append(format_p(paired_test(classification, preds[0][0], preds[1][0], preds[0][1]).p))
+            else:
+                cells.append("-")
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines

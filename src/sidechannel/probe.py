@@ -1,0 +1,42 @@
+"""What a training step costs, measured: a short probe run of the real kind (its data
+path, precision and network), so that a budget in seconds becomes a step count.
+
+Used by `recipes` (the fast arm's cosine needs a step count) and by `reproduce --preset
+fast` (the Table I network's steps at the efficient network's CPU time)."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from sidechannel.config import TrainConfig
+from sidechannel.train import Run, RunState
+
+
+def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = 8) -> dict:
+    """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
+    fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
+    draws and augments its batches, in its prefetch thread, as the real run does)."""
+    if threads:
+        torch.set_num_threads(threads)
+    now = time.process_time if clock == "cpu" else time.perf_counter
+    with tempfile.TemporaryDirectory() as tmp:
+        small = {"train_size": 4 * fields["batch_size"], "val_size": fields["eval_subset"], "test_size": 10}
+        cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
+        run = Run(cfg, Path(tmp) / "probe", resume=False)
+        try:
+            for s in range(2):
+                run.train_step(s)
+            t0 = now()
+            for s in range(2, 2 + steps):
+                run.train_step(s)
+            step = (now() - t0) / steps
+            t0 = now()
+            run.evaluate(RunState(step=2 + steps), 0.0)
+            evaluation = now() - t0
+        finally:
+            run.train_source.close()
+    return {"step": step, "evaluation": evaluation}
