@@ -171,3 +171,77 @@ def test_bad_parameters_are_user_errors():
         get_problem("col2d-v-v1", radius=(4.0, 2.0))
     with pytest.raises(UserError, match="path"):
         get_problem("col2d-f-v1", path_radius=45.0)
+
+
+# --- the calibrated variants (paper Base cells of Table II) --------------------------------
+
+
+def fixed_path_grid_only_rmse(problem, scenes: int, seed: int) -> float:
+    """sqrt(E_scene Var(target | disks)) with every free start weighed equally, in numpy
+    (none of the generator's kernels): the best grid-only RMSE, given the exact disks."""
+    _, centers, radii = problem.generate_with_disks(scenes, np.random.default_rng(seed))
+    path = problem.path
+    coll = (((path[None, :, None, :] - centers[:, None]) ** 2).sum(-1) < radii[:, None] ** 2).any(-1)
+    steps = coll.shape[1]
+    # Steps ahead from start k: the next colliding index of the path walked twice, minus k.
+    index = np.where(np.concatenate([coll, coll], axis=1), np.arange(2 * steps), 2 * steps)
+    ahead = np.minimum.accumulate(index[:, ::-1], axis=1)[:, ::-1][:, :steps] - np.arange(steps)
+    free = ~coll
+    mean = (ahead * free).sum(1) / free.sum(1)
+    var = ((ahead - mean[:, None]) ** 2 * free).sum(1) / free.sum(1)
+    return float(np.sqrt(var.mean()))
+
+
+def variable_path_grid_only_rmse(problem, scenes: int, draws: int, seed: int) -> tuple[float, float]:
+    """sqrt(E_scene Var(target | disks)) over `draws` starts and velocities per scene, and
+    the RMSE of the constant guess (the targets' standard deviation)."""
+    rng = np.random.default_rng(seed)
+    _, centers, radii = problem.generate_with_disks(scenes, rng)
+    _, t = problem.queries(np.repeat(centers, draws, 0), np.repeat(radii, draws, 0), rng)
+    t = t.reshape(scenes, draws).astype(np.float64)
+    return float(np.sqrt(t.var(axis=1, ddof=1).mean())), float(t.std())
+
+
+def test_fixed_path_paperbase_has_the_paper_grid_only_rmse():
+    # 400 scenes, seed 0 (deterministic). One standard error at this size is 1.0 (delta
+    # method over scenes; 0.20 at 10,000 scenes in benchmarks/problem_stats.py, where the
+    # variant measures 71.6 and v1 78.8), so +-3 around the paper's 72.2 is 3 of them;
+    # v1 on the same seed lands outside (79.1).
+    variant = fixed_path_grid_only_rmse(get_problem("col2d-f-paperbase-v1"), 400, 0)
+    parent = fixed_path_grid_only_rmse(get_problem("col2d-f-v1"), 400, 0)
+    assert abs(variant - 72.2) < 3.0, variant
+    assert parent - 72.2 > 3.0, parent
+
+
+def test_variable_path_paperbase_has_the_paper_grid_only_rmse():
+    # 200 scenes x 100 queries, seed 0 (deterministic). One standard error is 0.075 here
+    # (0.02 at 3,000 x 200 in benchmarks/problem_stats.py: variant 5.66, v1 7.55), so
+    # +-0.3 around the paper's 5.72 is 4 of them; v1 lands far outside (7.7). The grid
+    # alone hardly beats the constant guess, so the target's spread moves with it.
+    rmse, constant = variable_path_grid_only_rmse(get_problem("col2d-v-paperbase-v1"), 200, 100, 0)
+    assert abs(rmse - 5.72) < 0.3, rmse
+    assert 0 < constant - rmse < 0.3, constant
+    assert variable_path_grid_only_rmse(get_problem("col2d-v-v1"), 200, 100, 0)[0] - 5.72 > 1.0
+
+
+def test_v1_parameters_are_unchanged_by_the_variants():
+    # The variants are the same code with other defaults; v1's examples are fixed by its
+    # own defaults, which stay the first version's.
+    assert get_problem("col2d-f-v1").params() == {
+        "num_disks": (1, 6),
+        "radius": (3.0, 12.0),
+        "start_free": True,
+        "path_radius": 30.0,
+        "path_wobble": 8.0,
+        "path_lobes": 3,
+    }
+    assert get_problem("col2d-v-v1").params() == {
+        "num_disks": (4, 12),
+        "radius": (3.0, 10.0),
+        "speed": (1.0, 5.0),
+        "walls": True,
+        "start_free": True,
+    }
+    for pid, changed in (("col2d-f-paperbase-v1", {"num_disks": (1, 10)}), ("col2d-v-paperbase-v1", {"num_disks": (15, 25)})):
+        variant = get_problem(pid)
+        assert variant.params() == {**get_problem(variant.variant_of).params(), **changed}

@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem
+from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 from sidechannel.tasks import REGRESSION, Task
@@ -155,6 +155,10 @@ class Col2DF(_Col2D):
     | Symmetries   | none: the path's 332 stops are not mapped onto stops by its      |
     |              | 3-fold rotation (332 / 3 is no integer; nor are cells onto       |
     |              | cells), and its mirror reverses the direction of travel          |
+    | Variants     | `col2d-f-paperbase-v1`: `num_disks` = (1, 10), calibrated to the |
+    |              | paper's Base cell (72.2): mean 110, std 83; grid-only RMSE 71.6  |
+    |              | +- 0.4 (95%; v1 78.8 +- 0.3), side-only 83 (10,000 scenes, seed  |
+    |              | 0, benchmarks/problem_stats.py)                                  |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
 
     The path is closed so that "the first collision ahead" always exists; that is why
@@ -248,6 +252,20 @@ class Col2DF(_Col2D):
         ax.set_xlabel("\u25cb robot   thick: path ahead   \u00d7 first collision", fontsize=8, color="0.4")
 
 
+Col2DFPaperBase = register_variant(
+    Col2DF,
+    "Col2DFPaperBase",
+    "col2d-f-paperbase-v1",
+    name="Col 2D F (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor's RMSE is about "
+        "the paper's Base cell, 72.2: more disks bring the first collision nearer, so a scene's "
+        "collision times spread less and the grid alone tells more."
+    ),
+    num_disks=(1, 10),
+)
+
+
 @numba.njit(cache=True)
 def _first_hit_times(pos, vel, centers, radii, size, walls, t_max):
     # Earliest t >= 0 at which pos + t vel enters an open disk (the smaller root of
@@ -314,10 +332,14 @@ class Col2DV(_Col2D):
     |              | per axis the edge is always reached by t = 100, which is the       |
     |              | paper's range [0, 100]; without walls, 100 means "no collision"    |
     | Distribution | mean 8.4, std 7.7 (defaults); the best grid-only predictor has     |
-    |              | RMSE 7.6, the best side-only one 5.4 (benchmarks/problem_stats.py) |
+    |              | RMSE 7.6, the best side-only one 4.8 (benchmarks/problem_stats.py) |
     | Symmetries   | the 8 of the square (`symmetries`): cells, position and            |
     |              | velocity move together (100 - x rounds to float32); target         |
     |              | unchanged                                                          |
+    | Variants     | `col2d-v-paperbase-v1`: `num_disks` = (15, 25), calibrated to the  |
+    |              | paper's Base cell (5.72): mean 5.7, std 5.7; grid-only RMSE 5.67   |
+    |              | +- 0.04 (95%; v1 7.55 +- 0.04), side-only 4.5 (3,000 scenes x 200  |
+    |              | queries, seed 0, benchmarks/problem_stats.py)                      |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
 
     Version history: v1, first version.
@@ -405,3 +427,18 @@ class Col2DV(_Col2D):
         ax.plot(x + t * vx, y + t * vy, "x", color="tab:blue", mew=2, ms=9)
         ax.set_title(f"t = {t:.1f} to collision")
         ax.set_xlabel("\u25cb start   arrow: 3 time units of motion   \u00d7 first collision", fontsize=8, color="0.4")
+
+
+Col2DVPaperBase = register_variant(
+    Col2DV,
+    "Col2DVPaperBase",
+    "col2d-v-paperbase-v1",
+    name="Col 2D V (paper Base)",
+    note=(
+        "Calibrated (benchmarks/problem_stats.py) so that the best grid-only predictor's RMSE is about "
+        "the paper's Base cell, 5.72: the grid alone hardly predicts a time that depends on a random "
+        "start and direction (its RMSE is close to the constant guess's), so the calibration shortens "
+        "the times themselves, with more disks."
+    ),
+    num_disks=(15, 25),
+)

@@ -417,6 +417,13 @@ class ColArm(Problem):
     |              | 1510 (defaults; benchmarks/generators_ii.py)                           |
     | Symmetries   | none declared: the fixed joint path (a mirror would need q1 -> -q1     |
     |              | with the other joints' phases kept) breaks the workspace's symmetries  |
+    | Variants     | none calibrated to the paper's Base cell (104): the grid shows the     |
+    |              | robot, so it decodes the step, and its best RMSE is that of both       |
+    |              | channels, which the paper's Activation cell (84) bounds from above (a  |
+    |              | grid-only RMSE within 15% of 104 would make that cell impossible);     |
+    |              | here at least 57 (bootstrap 95% 44-69; 2,000 scenes, seed 0; 83% of    |
+    |              | it from the 1% of scenes with a grazing contact, hit on this pass or   |
+    |              | a later one; benchmarks/problem_stats.py, docs/results/paperbase.md)   |
     | Network      | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)         |
 
     The path geometry is cached in the user's cache folder (`cache_file()`; override
