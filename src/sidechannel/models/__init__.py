@@ -27,7 +27,7 @@ from sidechannel.models import activation_deconv, hybrid, compact_stack, film, c
 from sidechannel.models.base import SideChannelNet
 from sidechannel.models.registry import _REGISTRY, arch_family, build_model, list_models, model_options, parse_arch, register_model
 from sidechannel.models.spec import parse_spec, resolve_spec
-from sidechannel.plugins import MODELS as _GROUP, load_plugins as _load_plugins
+from sidechannel.plugins import MODELS as _GROUP, PluginError as _PluginError, load_plugins as _load_plugins, what as _what
 
 
 # The paper's four fusion families and its baseline, as Table II's columns name and order
@@ -41,10 +41,17 @@ def is_paper_arch(arch: str) -> bool:
 
 
 def _register_plugin(ep, obj) -> None:
-    # A module registered its architectures when it was imported; a class is registered
-    # here under the entry point's name.
-    if isinstance(obj, type) and obj not in _REGISTRY.values():
+    # A class (a module registered its architectures as it was imported), under the
+    # entry point's name unless it registered itself under that name.
+    if not (isinstance(obj, type) and issubclass(obj, SideChannelNet)):
+        raise _PluginError(f"{_what(obj)} is not an architecture (a subclass of sidechannel.models.SideChannelNet)")
+    registered = next((name for name, cls in _REGISTRY.items() if cls is obj), None)
+    if registered is None:
         register_model(ep.name)(obj)
+    elif registered != ep.name:
+        raise _PluginError(
+            f"{_what(obj)} is registered already, as architecture {registered!r}; the entry point would give it a second name, {ep.name!r}"
+        )
 
 
 _load_plugins(_GROUP, _register_plugin)  # last: a plugin imports the names above

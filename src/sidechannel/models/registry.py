@@ -4,28 +4,48 @@ Every architecture is built by one factory from (name, main shape, side dim, out
 dim, layer spec, options). Options are the keyword-only arguments of the class, so the
 registry can list them and reject unknown ones. On the command line an architecture
 with options reads `activation:hidden=1000,depth=2`.
+
+Only subclasses of `SideChannelNet` register, under a name of letters, digits, `.`,
+`_` and `-`. While a model is built, the tensors it creates are counted, and the one
+that would take them past `sidechannel.limits.MAX_MODEL_BYTES` (4 GiB) is refused
+before it is allocated: a spec, grid, class count or option too large is one line.
 """
 
 from __future__ import annotations
 
 import inspect
+import math
 from typing import Any
 
+import torch
 from torch import nn
+from torch.overrides import TorchFunctionMode
 
 from sidechannel.errors import UserError
+from sidechannel.limits import MAX_MODEL_BYTES, short
+from sidechannel.plugins import DuplicateError, track, valid_name, what
 from sidechannel.values import parse_value
 
-_REGISTRY: dict[str, type[nn.Module]] = {}
+_REGISTRY: dict[str, type[nn.Module]] = track({})
 _COMMON = {"self", "main_shape", "side_dim", "out_dim", "spec"}
 
 
 def register_model(name: str):
-    """Class decorator: add an architecture under `name`; a duplicate name is an error."""
+    """Class decorator: add an architecture (a `SideChannelNet` subclass) under `name`;
+    a duplicate name, a malformed one or another class is an error."""
 
     def deco(cls: type[nn.Module]) -> type[nn.Module]:
+        from sidechannel.models.base import SideChannelNet
+
         if name in _REGISTRY:
-            raise ValueError(f"architecture {name!r} is registered twice")
+            raise DuplicateError(
+                f"architecture {name!r} is registered twice: the architecture registry already holds "
+                f"{what(_REGISTRY[name])} under that name"
+            )
+        if not valid_name(name):
+            raise ValueError(f"architecture name {short(str(name))} must be letters, digits, '.', '_' and '-', at most 64 characters")
+        if not (isinstance(cls, type) and issubclass(cls, SideChannelNet)):
+            raise TypeError(f"{what(cls)} is not an architecture: register_model takes subclasses of sidechannel.models.SideChannelNet")
         cls.arch_name = name
         _REGISTRY[name] = cls
         return cls
@@ -90,4 +110,82 @@ def build_model(
     unknown = sorted(set(options) - set(known))
     if unknown:
         raise UserError(f"{name} has no option {', '.join(unknown)}; its options: {', '.join(known) or '(none)'}")
-    return model_class(name)(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, **{**parsed, **options})
+    cls = model_class(name)
+    with _SizeCap(f"{arch} for main {tuple(main_shape)}, side {side_dim}, output {out_dim}, spec {spec}"):
+        return cls(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, **{**parsed, **options})
+
+
+# The functions that create a tensor of a size given by their arguments: what a layer's
+# constructor allocates its weights with (nn.Linear and nn.ConvNd call torch.empty).
+_FACTORIES = {torch.empty, torch.zeros, torch.ones, torch.full, torch.rand, torch.randn, torch.randint, torch.empty_strided}
+_METHODS = {torch.Tensor.new_empty, torch.Tensor.new_zeros, torch.Tensor.new_ones, torch.Tensor.new_full}
+# Matrix products, whose result can be far larger than their inputs (an initializer's
+# probe through a wide layer): (function, index of the first factor).
+_PRODUCTS = {
+    torch.mm: 0,
+    torch.matmul: 0,
+    torch.bmm: 0,
+    torch.addmm: 1,
+    torch.baddbmm: 1,
+    torch.Tensor.matmul: 0,
+    torch.Tensor.__matmul__: 0,
+}
+
+
+class _SizeCap(TorchFunctionMode):
+    """Refuse, before it is allocated, the tensor that takes the tensors created while a
+    model is built past MAX_MODEL_BYTES (sidechannel.limits): a spec, grid, class count
+    or option too large for any machine is one line instead of a terabyte allocation."""
+
+    def __init__(self, label: str):
+        super().__init__()
+        self.label, self.total = label, 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _FACTORIES or func in _METHODS or func in _PRODUCTS:
+            size = _product(func, args) if func in _PRODUCTS else _requested(func, args, kwargs)
+            if size is not None:
+                self.total += size
+                if self.total > MAX_MODEL_BYTES:
+                    raise UserError(
+                        f"building {self.label} would allocate more than {MAX_MODEL_BYTES / 2**30:g} GiB "
+                        f"(sidechannel.limits.MAX_MODEL_BYTES; its next tensor alone is {size / 2**30:,.1f} GiB); "
+                        "use a smaller spec, grid, number of classes or option"
+                    )
+        return func(*args, **kwargs)
+
+
+def _product(func, args) -> int | None:
+    """Bytes of a matrix product's result, from its factors' shapes."""
+    a, b = args[_PRODUCTS[func] : _PRODUCTS[func] + 2] if len(args) >= _PRODUCTS[func] + 2 else (None, None)
+    if not (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)) or a.dim() < 2 or b.dim() < 2:
+        return None
+    try:
+        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    except RuntimeError:
+        return None  # the product itself reports the mismatch
+    return math.prod(batch) * a.shape[-2] * b.shape[-1] * a.element_size()
+
+
+def _requested(func, args, kwargs) -> int | None:
+    """Bytes a factory call asks for, or None where its arguments are not a plain size."""
+    sequence = (tuple, list, torch.Size)
+    if func in _METHODS:
+        args = args[1:]  # the tensor the method is called on
+    if "size" in kwargs:
+        shape = kwargs["size"]
+    elif func in (torch.full, torch.Tensor.new_full, torch.empty_strided):
+        shape = args[0] if args else None
+    elif func is torch.randint:  # randint(high, size) or randint(low, high, size)
+        shape = next((a for a in args if isinstance(a, sequence)), None)
+    elif len(args) == 1 and isinstance(args[0], sequence):
+        shape = args[0]
+    else:
+        shape = args
+    if not isinstance(shape, sequence) or not all(isinstance(v, int) for v in shape):
+        return None
+    dtype = kwargs.get("dtype")
+    if not isinstance(dtype, torch.dtype):
+        dtype = torch.int64 if func is torch.randint else torch.get_default_dtype()
+    return math.prod(shape) * dtype.itemsize

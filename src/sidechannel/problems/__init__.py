@@ -4,7 +4,6 @@ Importing this package registers every built-in problem, then those of plugins
 (entry point group `sidechannel.problems`, see sidechannel/plugins.py).
 """
 
-from sidechannel.errors import UserError
 from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem, register_variant
 
 # Each module below registers its problems on import, in Table I's order (the registry's).
@@ -14,19 +13,17 @@ from sidechannel.problems import col2d  # noqa: E402,F401  (Col 2D F, Col 2D V)
 from sidechannel.problems import simulation  # noqa: E402,F401  (Simulation)
 from sidechannel.problems import col_arm  # noqa: E402,F401  (Col Arm)
 from sidechannel.problems.check import ProblemCheckError, check_problem  # noqa: E402
-from sidechannel.problems.base import problem_class as _problem_class  # noqa: E402
-from sidechannel.plugins import PROBLEMS as _GROUP, load_plugins as _load_plugins  # noqa: E402
+from sidechannel.plugins import PROBLEMS as _GROUP, PluginError as _PluginError, load_plugins as _load_plugins, what as _what  # noqa: E402
+from sidechannel.problems.base import _REGISTRY as _PROBLEMS  # noqa: E402
 # isort: on
 
 
 def _register_plugin(ep, obj) -> None:
-    # A module registered its problems when it was imported; a class is registered here.
-    if isinstance(obj, type) and issubclass(obj, Problem):
-        try:
-            if _problem_class(obj.id) is obj:
-                return
-        except UserError:
-            pass
+    # A class (a module registered its problems as it was imported), under its own id
+    # unless it registered itself already.
+    if not (isinstance(obj, type) and issubclass(obj, Problem)):
+        raise _PluginError(f"{_what(obj)} is not a problem (a subclass of sidechannel.problems.Problem)")
+    if obj not in _PROBLEMS.values():
         register_problem(obj)
 
 

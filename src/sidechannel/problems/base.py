@@ -18,6 +18,7 @@ from typing import ClassVar
 import numpy as np
 
 from sidechannel.errors import UserError
+from sidechannel.plugins import DuplicateError, track, valid_name, what
 from sidechannel.tasks import TASKS, Task
 from sidechannel.values import parse_value
 
@@ -153,14 +154,24 @@ class Problem:
         raise NotImplementedError(f"problem {self.id} has no picture")
 
 
-_REGISTRY: dict[str, type[Problem]] = {}
+_REGISTRY: dict[str, type[Problem]] = track({})
 
 
 def register_problem(cls: type[Problem]) -> type[Problem]:
-    """Class decorator adding a problem to the registry; a duplicate id is an error."""
-    if cls.id in _REGISTRY:
-        raise ValueError(f"problem id {cls.id!r} is registered twice")
-    _REGISTRY[cls.id] = cls
+    """Class decorator adding a problem (a `Problem` subclass) to the registry under its
+    `id`; an id taken already (in any letter case), a malformed one or another class is
+    an error."""
+    if not (isinstance(cls, type) and issubclass(cls, Problem)):
+        raise TypeError(f"{what(cls)} is not a problem: register_problem takes subclasses of sidechannel.problems.Problem")
+    pid = getattr(cls, "id", None)
+    if not valid_name(pid):
+        raise ValueError(f"{what(cls)} has id {pid!r}: a problem id is letters, digits, '.', '_' and '-', at most 64 characters")
+    taken = next((k for k in _REGISTRY if k.lower() == pid.lower()), None)
+    if taken is not None:
+        raise DuplicateError(
+            f"problem id {pid!r} is registered twice: the problem registry already holds {what(_REGISTRY[taken])} as {taken!r}"
+        )
+    _REGISTRY[pid] = cls
     return cls
 
 
