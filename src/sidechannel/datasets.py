@@ -39,9 +39,12 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import sys
 import threading
 import time
+import warnings
+import zipfile
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import fields
@@ -50,12 +53,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from sidechannel import __version__
+from sidechannel import __version__, limits
 from sidechannel.errors import UserError
 from sidechannel.fsio import atomic_h5, check_file_target
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
-from sidechannel.problems.imported import ImportedProblem, from_arrays
+from sidechannel.problems.imported import ImportedProblem, check_name, from_arrays, registered_like
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 4096  # generator rows per seed; part of what a file's contents depend on
@@ -393,14 +396,18 @@ class DatasetFile:
         rows, inverse = np.unique(idx, return_inverse=True)  # h5py wants increasing indices
         return take_rows(self._rows(rows), inverse)
 
-    def validate(self, block_rows: int = 65536) -> None:
+    def validate(self, block_rows: int | None = None) -> None:
         """Check every row's values against the problem before training on them:
         grid cells in {0, 1} (always true of bit-packed grids), side values finite,
         targets one of the classes 0..num_classes-1 (classification) or finite and in
         the target range (regression). The whole file is read, `block_rows` rows at a
-        time, so memory stays bounded however large it is. The first bad row is a
-        one-line `UserError`."""
+        time (default: 65,536, fewer where that is more than 64 MB of stored rows), so
+        memory stays bounded however large it is. The first bad row is a one-line
+        `UserError`."""
         p = self.problem
+        if block_rows is None:
+            row_bytes = math.prod(self._main.shape[1:]) + 4 * p.side_dim + 8
+            block_rows = max(1, min(65536, 2**26 // row_bytes))
         lo, hi = p.target_range
         slack = 1e-6 * max(1.0, hi - lo)  # float32 rounding of values on the bounds
         for start in range(0, self._n, block_rows):
@@ -523,47 +530,142 @@ def _problem_of(path: Path, f: h5py.File, problem_id: str | None) -> Problem:
     attrs = f.attrs
     if "format_version" not in attrs:
         raise UserError(f"{path}: not a sidechannel dataset (no format_version attribute; layout in sidechannel.datasets)")
-    if int(attrs["format_version"]) > FORMAT_VERSION:
-        raise UserError(
-            f"{path}: format version {int(attrs['format_version'])} is newer than this sidechannel reads "
-            f"({FORMAT_VERSION}); upgrade sidechannel"
-        )
-    if not bool(attrs.get("complete", False)):
+    version = _int_attr(path, attrs, "format_version")
+    if version > FORMAT_VERSION:
+        raise UserError(f"{path}: format version {version} is newer than this sidechannel reads ({FORMAT_VERSION}); upgrade sidechannel")
+    if version < 1:
+        raise UserError(f"{path}: format_version {version} is not a format version (this sidechannel reads 1 to {FORMAT_VERSION})")
+    complete = attrs.get("complete", False)
+    if not (_scalar(complete) and isinstance(complete, (bool, np.bool_, int, np.integer)) and complete):
         raise UserError(f"{path}: incomplete file (its writer did not finish, no complete=True attribute); write it again")
     if "problem" in attrs:
         return _described_problem(path, attrs, problem_id)
     if "problem_id" not in attrs:
         raise UserError(f"{path}: no problem_id attribute; it says which problem the rows belong to")
+    pid = _text_attr(path, attrs, "problem_id", limit=200)
     try:
-        cls = problem_class(str(attrs["problem_id"]))
+        cls = problem_class(pid)
     except UserError as err:
         raise UserError(f"{path}: {err}") from None
     if problem_id is not None and problem_class(problem_id) is not cls:
         raise UserError(f"{path} holds problem {cls.id}, not {problem_id}")
-    try:
-        params = json.loads(attrs.get("params", "{}"))
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: params attribute is not valid JSON ({err})") from None
+    params = _json_attr(path, attrs, "params") if "params" in attrs else {}
     if not isinstance(params, dict):
         raise UserError(f"{path}: params attribute must be a JSON object, got {type(params).__name__}")
-    tuples = {fd.name for fd in fields(cls) if isinstance(fd.default, tuple)}
-    params = {k: tuple(v) if k in tuples and isinstance(v, list) else v for k, v in params.items()}
+    defaults = {fd.name: fd.default for fd in fields(cls)}
+    params = {k: _typed(path, cls.id, k, v, defaults[k]) if k in defaults else v for k, v in params.items()}
     try:
         return get_problem(cls.id, **params)
     except UserError as err:
         raise UserError(f"{path}: {err}") from None
 
 
+def _typed(path: Path, pid: str, key: str, value, default):
+    """A generator parameter from a file's params, of its default's type (as the command
+    line's `key=value` is read): a JSON list for a tuple of as many values; else a UserError."""
+
+    def bad() -> UserError:
+        shown = json.dumps(list(default) if isinstance(default, tuple) else default)
+        return UserError(f"{path}: params attribute: {pid}'s {key} takes a value like {shown}, got {_shown_attr(value)}")
+
+    if isinstance(default, tuple):
+        if not isinstance(value, list) or len(value) != len(default):
+            raise bad()
+        return tuple(_typed(path, pid, key, v, d) for v, d in zip(value, default))
+    if isinstance(default, bool) or isinstance(value, bool):
+        if not (isinstance(default, bool) and isinstance(value, bool)):
+            raise bad()
+        return value
+    if isinstance(default, int):
+        if not isinstance(value, int):
+            raise bad()
+        return value
+    if isinstance(default, float):
+        if not isinstance(value, (int, float)):
+            raise bad()
+        return float(value)
+    if isinstance(default, str) and not isinstance(value, str):
+        raise bad()
+    return value
+
+
+def _scalar(value) -> bool:
+    return not isinstance(value, np.ndarray) or value.ndim == 0
+
+
+def _int_attr(path: Path, attrs, key: str) -> int:
+    """An integer attribute (a Python or NumPy integer, not a bool); else a UserError."""
+    value = attrs[key]
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise UserError(f"{path}: the {key} attribute must be an integer, got {_shown_attr(value)}")
+    return int(value)
+
+
+def _text_attr(path: Path, attrs, key: str, limit: int) -> str:
+    """A string attribute (str, or UTF-8 bytes) of at most `limit` characters."""
+    value = attrs[key]
+    if isinstance(value, (bytes, np.bytes_)):
+        try:
+            value = bytes(value).decode("utf-8")
+        except UnicodeDecodeError:
+            raise UserError(f"{path}: the {key} attribute is not UTF-8 text") from None
+    if not isinstance(value, str):
+        raise UserError(f"{path}: the {key} attribute must be a string, got {_shown_attr(value)}")
+    if len(value) > limit:
+        raise UserError(f"{path}: the {key} attribute holds {len(value):,} characters, more than the {limit:,} it may")
+    return value
+
+
+def _shown_attr(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} ({value.dtype})"
+    text = repr(value)
+    return f"{type(value).__name__} {text[:40]}{'...' if len(text) > 40 else ''}"
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+
+
+def _json_attr(path: Path, attrs, key: str):
+    """A JSON attribute, parsed defensively: at most MAX_ATTRIBUTE_BYTES of UTF-8 text,
+    nested at most MAX_JSON_DEPTH deep, integers of at most MAX_JSON_DIGITS digits
+    (sidechannel.limits); whatever is wrong is a one-line UserError."""
+    text = _text_attr(path, attrs, key, limit=limits.MAX_ATTRIBUTE_BYTES)
+    # The depth, outside strings, before the parser recurses into it.
+    bare = np.frombuffer(_JSON_STRING.sub('""', text).encode(), dtype=np.uint8)
+    depth = np.cumsum(np.isin(bare, (ord("["), ord("{"))).astype(np.int64) - np.isin(bare, (ord("]"), ord("}"))))
+    if len(depth) and depth.max() > limits.MAX_JSON_DEPTH:
+        raise UserError(
+            f"{path}: the {key} attribute is JSON nested {int(depth.max()):,} deep, more than {limits.MAX_JSON_DEPTH} (sidechannel.limits.MAX_JSON_DEPTH)"
+        )
+
+    def integer(digits: str) -> int:
+        if len(digits.lstrip("-")) > limits.MAX_JSON_DIGITS:
+            raise UserError(
+                f"{path}: the {key} attribute holds an integer of {len(digits):,} digits, more than {limits.MAX_JSON_DIGITS} (sidechannel.limits.MAX_JSON_DIGITS)"
+            )
+        return int(digits)
+
+    try:
+        return json.loads(text, parse_int=integer)
+    except UserError:
+        raise
+    except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError
+        raise UserError(f"{path}: {key} attribute is not valid JSON ({_reason(err)})") from None
+
+
 def _described_problem(path: Path, attrs, problem_id: str | None) -> ImportedProblem:
     """The problem a self-describing file (from `sidechannel import`) describes."""
     try:
-        problem = ImportedProblem.from_description(json.loads(attrs["problem"]))
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: problem attribute is not valid JSON ({err})") from None
+        problem = ImportedProblem.from_description(_json_attr(path, attrs, "problem"))
     except UserError as err:
-        raise UserError(f"{path}: {err}") from None
-    if str(attrs.get("problem_id", "")) != problem.id:
-        raise UserError(f"{path}: problem_id {attrs.get('problem_id')!r} is not the described problem's name {problem.id!r}")
+        message = str(err)
+        raise UserError(message if message.startswith(f"{path}: ") else f"{path}: {message}") from None
+    pid = _text_attr(path, attrs, "problem_id", limit=200) if "problem_id" in attrs else ""
+    if pid != problem.id:
+        raise UserError(f"{path}: problem_id {pid!r} is not the described problem's name {problem.id!r}")
     if problem_id is not None and problem_id != problem.id:
         raise UserError(f"{path} holds problem {problem.id} (imported data), not {problem_id}")
     return problem
@@ -574,11 +676,10 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
     grid = ", ".join(str(s) for s in problem.grid_shape)
     layout = f"main (n, {grid}) uint8, side (n, {problem.side_dim}) float32, target (n,) {target_dtype}"
     for name in ("main", "side", "target"):
-        if name not in f or not isinstance(f[name], h5py.Dataset):
-            raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
+        _check_stored(path, f, name, layout, problem)
     main, target = f["main"], f["target"]
     n = target.shape[0] if target.ndim else -1
-    packed = bool(main.attrs.get("packbits", 0))
+    packed = bool(_int_attr(path, main.attrs, "packbits")) if "packbits" in main.attrs else False
     expect = {
         "main": ((n, math.ceil(_cells(problem) / 8)) if packed else (n, *problem.grid_shape), np.dtype(np.uint8)),
         "side": ((n, problem.side_dim), np.dtype(np.float32)),
@@ -591,8 +692,53 @@ def _check_layout(path: Path, f: h5py.File, problem: Problem) -> None:
             raise UserError(f"{path}: {name} has shape {ds.shape}, expected {what}{shape} for {problem.id}")
         if ds.dtype != dtype:
             raise UserError(f"{path}: {name} has dtype {ds.dtype}, expected {dtype} for {problem.id}")
-    if "n" in f.attrs and int(f.attrs["n"]) != n:
-        raise UserError(f"{path}: metadata says n = {int(f.attrs['n'])} but the datasets hold {n} rows")
+    if "n" in f.attrs and _int_attr(path, f.attrs, "n") != n:
+        raise UserError(f"{path}: metadata says n = {_int_attr(path, f.attrs, 'n')} but the datasets hold {n} rows")
+    for name in ("main", "side", "target"):
+        _check_allocated(path, f[name], name)
+
+
+def _check_stored(path: Path, f: h5py.File, name: str, layout: str, problem: Problem) -> None:
+    """`name` is a dataset whose rows are in this file: not a link (external or soft),
+    not a virtual dataset, not raw data kept in an external file. Such a file could make
+    a dataset read another file (any file the user can read) or loop forever."""
+    try:
+        link = f.get(name, getlink=True)
+    except (KeyError, OSError, RuntimeError):
+        link = None
+    if link is None:
+        raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
+    if not isinstance(link, h5py.HardLink):
+        kind = "an external link to another file" if isinstance(link, h5py.ExternalLink) else f"a {type(link).__name__}"
+        raise UserError(f"{path}: {name!r} is {kind}; a dataset file must hold its datasets itself (links are refused)")
+    obj = f[name]
+    if not isinstance(obj, h5py.Dataset):
+        raise UserError(f"{path}: no dataset {name!r}; a {problem.id} file holds {layout}")
+    if obj.is_virtual:
+        raise UserError(f"{path}: {name!r} is a virtual dataset (its rows are in other files); a dataset file must hold its rows itself")
+    if obj.external:
+        raise UserError(f"{path}: {name!r} keeps its rows in external files; a dataset file must hold its rows itself")
+
+
+def _check_allocated(path: Path, ds: h5py.Dataset, name: str) -> None:
+    """Every row of `ds` is stored: a chunked dataset has all its chunks, a contiguous one
+    its bytes. A file that declares a trillion rows it does not hold is refused here,
+    before a pass over them would read fill values for days."""
+    if ds.size == 0:
+        return
+    try:
+        if ds.chunks:
+            need = math.prod(math.ceil(s / c) for s, c in zip(ds.shape, ds.chunks))
+            have = ds.id.get_num_chunks()
+        else:
+            need, have = ds.size * ds.dtype.itemsize, ds.id.get_storage_size()
+    except (OSError, RuntimeError, AttributeError):
+        return  # an HDF5 library without the query: reading reports what is missing
+    if have < need:
+        unit = "chunks" if ds.chunks else "bytes"
+        raise UserError(
+            f"{path}: {name} stores {have:,} of its {need:,} {unit}; rows the file declares are not in it (truncated or forged)"
+        )
 
 
 def resolve_problem(
@@ -669,7 +815,9 @@ def load_arrays(
     main: str | Path | None = None, side: str | Path | None = None, target: str | Path | None = None, npz: str | Path | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(main, side, target) from three .npy files, or from one .npz holding arrays with
-    those names; a missing or unreadable file is a UserError."""
+    those names; a missing or unreadable file is a UserError. Each array's header is read
+    and checked first: numbers only (no Python objects), and a shape whose bytes the
+    file holds, so an absurd header is refused before anything is allocated."""
     if npz is not None:
         if any(p is not None for p in (main, side, target)):
             raise UserError("give either --npz or all of --main, --side and --target, not both")
@@ -683,7 +831,17 @@ def load_arrays(
                     f"{npz} has no array {', '.join(missing)}; it holds {', '.join(z.files) or 'nothing'} "
                     "(save with np.savez(FILE, main=..., side=..., target=...))"
                 )
-            return z["main"], z["side"], z["target"]
+            # Members are read into memory (a zip cannot be mapped): their sizes first.
+            need = 0
+            for key in ("main", "side", "target"):
+                info = z.zip.getinfo(f"{key}.npy")
+                with z.zip.open(info) as member:
+                    need += _check_header(f"{npz} (array {key})", member, info.file_size)
+            _check_room(need, f"{npz}: its arrays")
+            try:
+                return z["main"], z["side"], z["target"]
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+                raise UserError(f"{npz}: not a NumPy .npz file of numbers ({_reason(err)})") from None
     if any(p is None for p in (main, side, target)):
         raise UserError("give all of --main, --side and --target (.npy files), or --npz")
     arrays = []
@@ -699,24 +857,89 @@ def _load(path: str | Path):
     if not path.is_file():
         raise UserError(f"{path}: no such file")
     try:
+        with open(path, "rb") as f:
+            if f.read(6) == np.lib.format.MAGIC_PREFIX:
+                f.seek(0)
+                _check_header(str(path), f, path.stat().st_size)
         # A memory map: the checks read the arrays once, nothing is copied until written.
         return np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as err:
+    except UserError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise UserError(f"{path}: not a NumPy .npy/.npz file of numbers ({_reason(err)})") from None
+
+
+def _check_header(what: str, f, size: int) -> int:
+    """Read and check the header of the .npy stream `f` of `size` bytes: a version this
+    reads, a dtype of numbers, and a shape whose bytes the stream holds after the header.
+    Returns the array's bytes. The data is not read."""
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise UserError(
+                f"{what}: .npy format version {version[0]}.{version[1]} is not one of 1.0 and 2.0 that np.save writes for numbers"
+            )
+    except (ValueError, EOFError, SyntaxError) as err:
+        raise UserError(f"{what}: not a NumPy .npy array ({_reason(err)})") from None
+    if dtype.hasobject:
+        raise UserError(f"{what}: holds Python objects (dtype {dtype}), which are never loaded; save an array of numbers")
+    if dtype.kind not in "biuf":
+        raise UserError(f"{what}: has dtype {dtype}; expected numbers")
+    nbytes = math.prod(shape) * dtype.itemsize
+    held = size - f.tell()
+    if nbytes > held:
+        raise UserError(
+            f"{what}: its header claims shape {shape} of {dtype}, {nbytes:,} bytes, but the file holds {max(held, 0):,} after the header "
+            "(truncated, or a forged header)"
+        )
+    return nbytes
+
+
+def _check_room(need: int, what: str) -> None:
+    free = available_memory()
+    if free is not None and need > free // 2:
+        raise UserError(
+            f"{what} need {need / 2**30:,.1f} GiB in memory, more than half of the {free / 2**30:,.1f} GiB available; "
+            "import fewer examples at a time"
+        )
 
 
 def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: np.ndarray, *, name: str, **describe) -> ImportedProblem:
     """Check the user's arrays, describe them (`problems.imported.from_arrays`, whose
     keyword arguments `describe` takes) and write a self-describing dataset file.
 
-    Everything is checked before the file is created; the name must not be a registered
-    problem's. Returns the problem."""
-    try:
-        taken = problem_class(name).id
-    except UserError:
-        taken = None
+    Everything is checked before the file is created: the name must not be a registered
+    problem's, ignoring letter case and version (`2D-BLOCK` and `2d-block-v9` are
+    `2d-block-v1`'s); the memory the checks and the file's rows need must be available;
+    a `--spec` must fit the grid. A numeric warning (an overflow in a cast) is part of the
+    one-line error, never printed beside it. Returns the problem."""
+    check_name(name)
+    taken = registered_like(name)
     if taken is not None:
-        raise UserError(f"name {name!r} is taken by the registered problem {taken}; choose another --name")
-    problem, batch = from_arrays(main, side, target, name=name, **describe)
+        raise UserError(
+            f"name {name!r} is taken by the registered problem {taken}; choose another --name (names are compared ignoring case and version)"
+        )
+    arrays = [np.asarray(a) for a in (main, side, target)]
+    cells = math.prod(arrays[0].shape[1:])
+    if all(a.ndim >= 1 for a in arrays) and cells <= limits.MAX_GRID_CELLS:  # (larger grids: from_arrays says so)
+        # The checks make a mask and a copy of the grids, and the file's writer packs them.
+        n = len(arrays[0])
+        side_entries = math.prod(arrays[1].shape[1:])
+        _check_room(n * (2 * cells + cells // 8 + 8 * side_entries + 16), f"import: {n:,} examples of {cells:,} cells")
+    try:
+        # Underflow is no error: a side value of 1e-300 is 0 as a float32, as it should be.
+        with warnings.catch_warnings(), np.errstate(over="raise", invalid="raise", divide="raise", under="ignore"):
+            warnings.simplefilter("error", RuntimeWarning)
+            problem, batch = from_arrays(*arrays, name=name, **describe)
+    except (FloatingPointError, RuntimeWarning) as err:
+        raise UserError(f"the arrays do not convert to the dataset's types ({_reason(err)}); check them for values out of range") from None
+    if describe.get("spec"):
+        from sidechannel.models.spec import resolve_spec
+
+        resolve_spec(problem.spec, problem.main_shape)  # a bad token or a kernel larger than its input: one line
     _write_batch(Path(path), problem, batch, {"problem": json.dumps(problem.describe())})
     return problem

@@ -15,6 +15,7 @@ line starts. Measured on the 2-core reference machine under load: `sidechannel -
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
@@ -55,7 +56,22 @@ from sidechannel.cli import predict_cmd  # noqa: E402,F401  (predict, evaluate, 
 
 def main() -> None:
     try:
+        _check_utf8(sys.argv[1:])
         app()
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+
+
+def _check_utf8(args: list[str]) -> None:
+    """Refuse an argument that is not UTF-8 (a file name in another encoding, which
+    Python passes on as surrogate escapes): it would fail later, in a report, a dataset
+    attribute or a plot title, after work was done."""
+    for i, arg in enumerate(args, 1):
+        try:
+            arg.encode("utf-8")
+        except UnicodeEncodeError:
+            shown = os.fsencode(arg).decode("utf-8", "backslashreplace")
+            raise UserError(
+                f"argument {i} '{shown}' is not valid UTF-8; sidechannel takes UTF-8 names only: rename the file or folder"
+            ) from None

@@ -16,6 +16,7 @@ import re
 from dataclasses import dataclass
 
 from sidechannel.errors import UserError
+from sidechannel.limits import MAX_LAYER_SIZE, MAX_SPEC_CHARS, digits, short
 
 
 @dataclass(frozen=True)
@@ -46,13 +47,27 @@ _FC = re.compile(r"F(\d+)")
 
 
 def _size(text: str) -> tuple[int, ...]:
-    return tuple(int(v) for v in text.strip("()").split(","))
+    return tuple(_number(v) for v in text.strip("()").split(","))
+
+
+class _TooLarge(Exception):
+    """A number in a token above MAX_LAYER_SIZE (its text is the message)."""
+
+
+def _number(text: str) -> int:
+    # Checked on the digits, before int() (which refuses more than 4,300 of them).
+    digits = text.strip().lstrip("0")
+    if len(digits) > len(str(MAX_LAYER_SIZE)) or int(digits or 0) > MAX_LAYER_SIZE:
+        raise _TooLarge(text.strip())
+    return int(digits or 0)
 
 
 def _tokens(spec: str) -> list[str]:
     # Split on '-' outside parentheses; no token contains a '-' of its own.
-    if not spec or not spec.strip():
+    if not isinstance(spec, str) or not spec.strip():
         raise UserError("empty layer spec; expected tokens like C3/50-M2-F100")
+    if len(spec) > MAX_SPEC_CHARS:
+        raise UserError(f"layer spec {short(spec)} is longer than {MAX_SPEC_CHARS:,} characters (sidechannel.limits.MAX_SPEC_CHARS)")
     return [t.strip() for t in spec.strip().split("-")]
 
 
@@ -60,15 +75,16 @@ def parse_spec(spec: str) -> list[Layer]:
     """Parse a layer string into layers, without any shape check."""
     layers: list[Layer] = []
     for token in _tokens(spec):
-        if m := _CONV.fullmatch(token):
-            layer: Layer = Conv(_size(m[1]), int(m[2]), token)
-        elif m := _POOL.fullmatch(token):
-            layer = Pool(_size(m[1]), token)
-        elif m := _FC.fullmatch(token):
-            layer = FC(int(m[1]), token)
-        else:
+        try:
+            layer = _layer(token)
+        except _TooLarge as err:
             raise UserError(
-                f"bad layer token {token!r} in spec {spec!r}; expected Cx/y (x a side or a "
+                f"layer token {short(token)} in spec {short(spec, 80)} has a size {digits(str(err))} above "
+                f"{MAX_LAYER_SIZE:,} (sidechannel.limits.MAX_LAYER_SIZE)"
+            ) from None
+        if layer is None:
+            raise UserError(
+                f"bad layer token {short(token)} in spec {short(spec, 80)}; expected Cx/y (x a side or a "
                 "tuple like (2,2,3), y kernels), Mx (pool rate) or Fx (width)"
             )
         if any(v <= 0 for v in _values(layer)):
@@ -79,6 +95,16 @@ def parse_spec(spec: str) -> list[Layer]:
             )
         layers.append(layer)
     return layers
+
+
+def _layer(token: str) -> Layer | None:
+    if m := _CONV.fullmatch(token):
+        return Conv(_size(m[1]), _number(m[2]), token)
+    if m := _POOL.fullmatch(token):
+        return Pool(_size(m[1]), token)
+    if m := _FC.fullmatch(token):
+        return FC(_number(m[1]), token)
+    return None
 
 
 def _values(layer: Layer) -> tuple[int, ...]:

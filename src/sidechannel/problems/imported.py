@@ -17,6 +17,14 @@ from there, so the file alone says what it holds and nothing needs registering.
 | side_low/high| per entry, given (`--side-range`) or measured; the trainer maps it to [-1, 1] |
 | spec         | the network when `--spec` is not given: `default_spec(grid_shape)`          |
 | measured     | which of num_classes, target_range, side_range were measured, not declared   |
+
+Every field is checked, in type and range, when a description is built or read back
+from a file, before anything is trained: the name at most 64 characters; a grid side
+at most 65,536 cells and a grid at most 2^24 cells; side_dim at most 65,536; classes 2
+to 65,536; every number finite and within ±1.7e38 (so it fits a float32 and a range's
+width does too); the spec a string of at most 1,000 characters whose numbers are at
+most 1,000,000 (the bounds of `sidechannel.limits`). A value outside them is a one-line
+`UserError` naming the field.
 """
 
 from __future__ import annotations
@@ -28,12 +36,39 @@ from typing import Any
 
 import numpy as np
 
+from sidechannel import limits
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem
+from sidechannel.limits import digits, short
+from sidechannel.problems.base import Batch, Problem, list_problems
 from sidechannel.tasks import TASKS, Task
 
 KIND = "imported"  # the `kind` of a problem description in a dataset file
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+_MEASURABLE = ("num_classes", "target_range", "side_range")
+_SPEC_NUMBER = re.compile(r"\d+")
+
+
+def check_name(name: object, what: str = "name") -> str:
+    """`name` if it may name an imported problem: letters, digits, `.`, `_`, `-`, a letter
+    or digit first, at most MAX_NAME (64) characters; else a one-line UserError."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        shown = short(name) if isinstance(name, str) else repr(name)[:40]
+        raise UserError(f"{what} {shown} must start with a letter or digit and hold only letters, digits, '.', '_' and '-'")
+    if len(name) > limits.MAX_NAME:
+        raise UserError(f"{what} {short(name)} is longer than {limits.MAX_NAME} characters (sidechannel.limits.MAX_NAME)")
+    return name
+
+
+def registered_like(name: str) -> str | None:
+    """The registered problem id that `name` would be mistaken for, ignoring letter case:
+    the id itself, or its family without the version (`2d-block` for `2d-block-v1`, also
+    matching `2D-Block-v7`); None if there is none."""
+    low = name.lower()
+    family = low.rsplit("-v", 1)[0]
+    for pid in list_problems():
+        if low == pid.lower() or family == pid.lower().rsplit("-v", 1)[0]:
+            return pid
+    return None
 
 
 def default_spec(grid_shape: tuple[int, ...]) -> str:
@@ -121,44 +156,60 @@ class ImportedProblem(Problem):
 
     @classmethod
     def from_description(cls, desc: Any) -> ImportedProblem:
-        """Rebuild from `describe()`'s output; a malformed one is a UserError."""
+        """Rebuild from `describe()`'s output (parsed JSON); a malformed one, in any field's
+        type or range, is a one-line UserError."""
         keys = ("id", "grid_shape", "side_dim", "task", "num_classes", "target_range", "side_range", "spec")
         if not isinstance(desc, dict) or desc.get("kind") != KIND or any(k not in desc for k in keys):
             raise UserError(f"the problem description must be a JSON object with kind={KIND!r} and keys {', '.join(keys)}")
-        try:
-            low, high = desc["side_range"]
-            return cls(
-                id=desc["id"],
-                grid_shape=tuple(desc["grid_shape"]),
-                side_dim=desc["side_dim"],
-                task=desc["task"],
-                num_classes=desc["num_classes"],
-                target_range=tuple(desc["target_range"]),
-                side_low=tuple(low),
-                side_high=tuple(high),
-                spec=desc["spec"],
-                measured=tuple(desc.get("measured", ())),
-            )
-        except (TypeError, ValueError) as err:
-            if isinstance(err, UserError):
-                raise
-            raise UserError(f"malformed problem description ({err})") from None
+        name = check_name(desc["id"], "the name of the problem description")
+        taken = registered_like(name)
+        if taken is not None:  # its runs would be read as the registered problem's (paper cells and all)
+            raise UserError(f"the problem description's name {name!r} is the registered problem {taken}'s (ignoring case)")
+        for key in ("grid_shape", "target_range", "side_range", "measured"):
+            if not isinstance(desc.get(key, []), list):
+                raise UserError(f"problem description of {name!r}: {key} must be a JSON list, got {_shown(desc[key])}")
+        side_range = desc["side_range"]
+        if len(side_range) != 2 or not all(isinstance(r, list) for r in side_range):
+            raise UserError(f"problem description of {name!r}: side_range must be two lists [[low, ...], [high, ...]]")
+        task = desc["task"]
+        if not isinstance(task, str) or task not in TASKS:
+            raise UserError(f"problem description of {name!r}: task {_shown(task)} must be classification or regression")
+        return cls(
+            id=name,
+            grid_shape=tuple(desc["grid_shape"]),
+            side_dim=desc["side_dim"],
+            task=task,
+            num_classes=desc["num_classes"],
+            target_range=tuple(desc["target_range"]),
+            side_low=tuple(side_range[0]),
+            side_high=tuple(side_range[1]),
+            spec=desc["spec"],
+            measured=tuple(desc.get("measured", [])),
+        )
 
 
 def _check_description(p: ImportedProblem) -> None:
+    """Every field in type and range (module docstring); one UserError naming the first bad one."""
+    check_name(p.id, "the name of the problem description")
+
     def bad(what: str) -> UserError:
         return UserError(f"problem description of {p.id!r}: {what}")
 
-    if not isinstance(p.id, str) or not _NAME.fullmatch(p.id):
-        raise bad("the name must start with a letter or digit and hold only letters, digits, '.', '_' and '-'")
-    if len(p.grid_shape) not in (2, 3) or not all(isinstance(s, int) and s >= 1 for s in p.grid_shape):
-        raise bad(f"grid_shape {p.grid_shape} must be 2 or 3 positive integers")
-    if not isinstance(p.side_dim, int) or p.side_dim < 1:
-        raise bad(f"side_dim {p.side_dim!r} must be a positive integer")
+    if not isinstance(p.grid_shape, tuple) or len(p.grid_shape) not in (2, 3) or not all(_is_int(s) and s >= 1 for s in p.grid_shape):
+        raise bad(f"grid_shape {_shown(p.grid_shape)} must be 2 or 3 positive integers")
+    if max(p.grid_shape) > limits.MAX_GRID_SIDE or math.prod(p.grid_shape) > limits.MAX_GRID_CELLS:
+        raise bad(
+            f"grid_shape {_shown(p.grid_shape)} is larger than sidechannel allows: at most {limits.MAX_GRID_SIDE:,} cells a side "
+            f"and {limits.MAX_GRID_CELLS:,} cells in all (sidechannel.limits.MAX_GRID_SIDE, MAX_GRID_CELLS)"
+        )
+    if not _is_int(p.side_dim) or not 1 <= p.side_dim <= limits.MAX_SIDE_DIM:
+        raise bad(f"side_dim {_shown(p.side_dim)} must be an integer from 1 to {limits.MAX_SIDE_DIM:,} (sidechannel.limits.MAX_SIDE_DIM)")
     if not isinstance(p.task, Task):
-        raise bad(f"task {p.task!r} must be classification or regression")
-    if p.task.classification and (not isinstance(p.num_classes, int) or p.num_classes < 2):
-        raise bad(f"num_classes {p.num_classes!r} must be an integer >= 2")
+        raise bad(f"task {_shown(p.task)} must be classification or regression")
+    if not _is_int(p.num_classes):
+        raise bad(f"num_classes {_shown(p.num_classes)} must be an integer")
+    if p.task.classification and not 2 <= p.num_classes <= limits.MAX_CLASSES:
+        raise bad(f"num_classes {p.num_classes:,} must be from 2 to {limits.MAX_CLASSES:,} (sidechannel.limits.MAX_CLASSES)")
     lo, hi = _floats(p.target_range, 2, "target_range", bad)
     if not lo < hi:
         raise bad(f"target_range [{lo:g}, {hi:g}] must have low < high")
@@ -166,14 +217,41 @@ def _check_description(p: ImportedProblem) -> None:
     high = _floats(p.side_high, p.side_dim, "side_range high", bad)
     if any(a > b for a, b in zip(low, high)):
         raise bad("side_range has an entry with low > high")
-    if not isinstance(p.spec, str) or not p.spec:
+    if not isinstance(p.spec, str) or not p.spec.strip():
         raise bad("spec must be a layer string such as C3/50-M2-F100")
+    if len(p.spec) > limits.MAX_SPEC_CHARS:
+        raise bad(f"spec {short(p.spec)} is longer than {limits.MAX_SPEC_CHARS:,} characters (sidechannel.limits.MAX_SPEC_CHARS)")
+    big = next((m for m in _SPEC_NUMBER.findall(p.spec) if len(m.lstrip("0")) > 7 or int(m) > limits.MAX_LAYER_SIZE), None)
+    if big is not None:
+        raise bad(f"spec {short(p.spec)} has a size {digits(big)} above {limits.MAX_LAYER_SIZE:,} (sidechannel.limits.MAX_LAYER_SIZE)")
+    if not isinstance(p.measured, tuple) or not all(isinstance(m, str) and m in _MEASURABLE for m in p.measured):
+        raise bad(f"measured {_shown(p.measured)} must list some of {', '.join(_MEASURABLE)}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _shown(value) -> str:
+    """A value of a description for a message: its repr, cut to 60 characters."""
+    text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else f"an integer of {len(str(abs(value))):,} digits"
+    return text if len(text) <= 60 else text[:60] + "..."
 
 
 def _floats(values, n: int, what: str, bad) -> tuple[float, ...]:
-    if len(values) != n or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
-        raise bad(f"{what} must be {n} finite numbers, got {list(values)}")
-    return tuple(float(v) for v in values)
+    if not isinstance(values, (tuple, list)) or len(values) != n or not all(_is_number(v) for v in values):
+        raise bad(f"{what} must be {n:,} numbers, got {_shown(values)}")
+    try:
+        out = tuple(float(v) for v in values)
+    except OverflowError:  # an integer beyond any float
+        out = (math.inf,)
+    if not all(math.isfinite(v) and abs(v) <= limits.MAX_VALUE for v in out):
+        raise bad(f"{what} must be {n:,} finite numbers within ±{limits.MAX_VALUE:g} (sidechannel.limits.MAX_VALUE), got {_shown(values)}")
+    return out
 
 
 # --- from arrays -----------------------------------------------------------------------
@@ -189,10 +267,32 @@ def _range_arg(text: str, what: str) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in parts)
     except ValueError:
-        raise UserError(f"{what} {text!r} must be two numbers LOW,HIGH, e.g. 0,20") from None
+        raise UserError(f"{what} {short(text)} must be two numbers LOW,HIGH, e.g. 0,20") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise UserError(f"{what} {text!r} must be finite with LOW < HIGH")
+        raise UserError(f"{what} {short(text)} must be finite with LOW < HIGH")
+    if max(abs(lo), abs(hi)) > limits.MAX_VALUE:
+        raise UserError(
+            f"{what} {short(text)} must lie within ±{limits.MAX_VALUE:g} (sidechannel.limits.MAX_VALUE: a float32, and its width too)"
+        )
     return lo, hi
+
+
+def _value(v) -> str:
+    """One array entry for a message: 12, 0.5, 1e+300."""
+    return f"{v:g}" if isinstance(v, (float, np.floating)) else str(v)
+
+
+def _too_big(values: np.ndarray, what: str) -> None:
+    """Refuse float values beyond ±MAX_VALUE (they become inf as float32)."""
+    if values.dtype.kind == "f" and values.dtype.itemsize > 4:
+        big = np.abs(values) > limits.MAX_VALUE
+        if big.any():
+            index = np.unravel_index(int(np.argmax(big)), values.shape)
+            where = f"[{', '.join(map(str, index))}]"
+            raise UserError(
+                f"{what}{where} = {_value(values[index])} is beyond ±{limits.MAX_VALUE:g} (sidechannel.limits.MAX_VALUE); "
+                "values must fit a float32"
+            )
 
 
 def from_arrays(
@@ -212,12 +312,14 @@ def from_arrays(
     main: (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype; side: (n, d) or
     (n,) numbers; target: (n,) (or (n, 1)) labels or values. Ranges are strings
     "LOW,HIGH"; `side_range` holds one for every entry or one per entry. Every problem
-    with the arrays is a one-line UserError naming the array, and a row where it shows."""
+    with the arrays is a one-line UserError naming the array, and a row where it shows;
+    the sizes are bounded by `sidechannel.limits` (module docstring)."""
     if task not in TASKS:
-        raise UserError(f"task {task!r} must be classification or regression")
+        raise UserError(f"task {short(str(task))} must be classification or regression")
     task = TASKS[task]
-    if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise UserError(f"name {name!r} must start with a letter or digit and hold only letters, digits, '.', '_' and '-'")
+    check_name(name)
+    if classes is not None and (not _is_int(classes) or not 2 <= classes <= limits.MAX_CLASSES):
+        raise UserError(f"--classes {_shown(classes)} must be from 2 to {limits.MAX_CLASSES:,} (sidechannel.limits.MAX_CLASSES)")
     arrays = {"main": np.asarray(main), "side": np.asarray(side), "target": np.asarray(target)}
     for key, a in arrays.items():
         if a.ndim == 0 or a.shape[0] == 0:
@@ -231,6 +333,11 @@ def from_arrays(
 
     if main.ndim not in (3, 4):
         raise UserError(f"main has shape {main.shape}; expected (n, h, w) or (n, l, w, h) occupancy grids")
+    if max(main.shape[1:]) > limits.MAX_GRID_SIDE or math.prod(main.shape[1:]) > limits.MAX_GRID_CELLS:
+        raise UserError(
+            f"main has grids of {'x'.join(map(str, main.shape[1:]))} cells; sidechannel takes at most {limits.MAX_GRID_SIDE:,} "
+            f"a side and {limits.MAX_GRID_CELLS:,} in all (sidechannel.limits.MAX_GRID_SIDE, MAX_GRID_CELLS)"
+        )
     if main.dtype.kind == "f":
         raise UserError(f"main is {main.dtype}; grids are 0/1 of an integer or bool dtype (e.g. (grid > 0.5).astype(np.uint8))")
     if main.dtype.kind != "b":
@@ -244,11 +351,17 @@ def from_arrays(
         side = side[:, None]
     if side.ndim != 2 or side.shape[1] == 0:
         raise UserError(f"side has shape {arrays['side'].shape}; expected (n, d) with d >= 1")
+    if side.shape[1] > limits.MAX_SIDE_DIM:
+        raise UserError(
+            f"side has {side.shape[1]:,} entries a row; sidechannel takes at most {limits.MAX_SIDE_DIM:,} (sidechannel.limits.MAX_SIDE_DIM)"
+        )
+    if side.dtype.kind == "f":
+        bad = ~np.isfinite(side)
+        if bad.any():
+            row = _first(bad)
+            raise UserError(f"side holds {side[row][bad[row]][0]} at row {row}; side values must be finite")
+        _too_big(side, "side")
     side = side.astype(np.float32)
-    bad = ~np.isfinite(side)
-    if bad.any():
-        row = _first(bad)
-        raise UserError(f"side holds {side[row][bad[row]][0]} at row {row}; side values must be finite")
 
     if target.ndim == 2 and target.shape[1] == 1:
         target = target[:, 0]
@@ -283,24 +396,31 @@ def from_arrays(
             if frac.any():
                 row = int(np.argmax(frac))
                 raise UserError(f"target[{row}] = {target[row]:g} is not an integer; classification labels are 0, 1, 2, ...")
-        labels = target.astype(np.int64)
-        if labels.min() < 0:
-            row = int(np.argmax(labels < 0))
-            raise UserError(f"target[{row}] = {labels[row]} is negative; classification labels are 0, 1, 2, ...")
+        if target.min() < 0:
+            row = int(np.argmax(target < 0))
+            raise UserError(f"target[{row}] = {_value(target[row])} is negative; classification labels are 0, 1, 2, ...")
         if target_range is not None:
             raise UserError("--target-range is for regression; for classification give --classes")
+        # Compared in the array's own dtype, before the cast to int64 that a label of 1e300
+        # (or above 2^63 in a uint64) would overflow.
+        if classes is not None and target.max() >= classes:
+            row = int(np.argmax(target >= classes))
+            raise UserError(f"target[{row}] = {_value(target[row])} is out of range for --classes {classes} (labels 0 to {classes - 1})")
+        if target.max() >= limits.MAX_CLASSES:
+            row = int(np.argmax(target >= limits.MAX_CLASSES))
+            raise UserError(
+                f"target[{row}] = {_value(target[row])} is above the largest label sidechannel takes, {limits.MAX_CLASSES - 1:,} "
+                f"(sidechannel.limits.MAX_CLASSES, {limits.MAX_CLASSES:,} classes)"
+            )
+        labels = target.astype(np.int64)
         if classes is None:
             classes = max(2, int(labels.max()) + 1)
             measured.append("num_classes")
-        elif classes < 2:
-            raise UserError(f"--classes {classes} must be at least 2")
-        elif labels.max() >= classes:
-            row = int(np.argmax(labels >= classes))
-            raise UserError(f"target[{row}] = {labels[row]} is out of range for --classes {classes} (labels 0 to {classes - 1})")
         t_range, target = (0.0, float(classes - 1)), labels
     else:
         if classes is not None:
             raise UserError("--classes is for classification; for regression give --target-range")
+        _too_big(target, "target")
         values = target.astype(np.float32)
         if target_range is not None:
             t_range = _range_arg(target_range, "--target-range")
