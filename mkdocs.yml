@@ -105,3 +105,4 @@ nav:
       - sidechannel.checkpoints: reference/checkpoints.md
       - sidechannel.fsio: reference/fsio.md
       - sidechannel.errors: reference/errors.md
+      - sidechannel.limits: reference/limits.md
