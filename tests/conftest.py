@@ -22,3 +22,13 @@ def private_col_arm_cache(tmp_path_factory):
     yield
     col_arm._MEMO.clear()
     mp.undo()
+
+
+def pytest_collection_modifyitems(config, items):
+    """`slow` tests run only when asked for (`-m slow`), as the marker's description says."""
+    if "slow" in (config.getoption("markexpr") or ""):
+        return
+    skip = pytest.mark.skip(reason="slow: run with -m slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

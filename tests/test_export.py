@@ -1,6 +1,10 @@
-"""`sidechannel export`: for every registered architecture, onnxruntime's and TorchScript's
-outputs on fresh examples equal the Predictor's (fp32, 1e-5); an architecture whose graph
-fixes the batch size is refused by name, and nothing is left at the output path."""
+"""`sidechannel export`: for every registered architecture, trained a few steps, onnxruntime's
+and TorchScript's outputs on fresh examples equal the Predictor's (fp32, 1e-5); an
+architecture whose graph fixes the batch size is refused by name, and nothing is left at the
+output path. Every export starts as in a fresh `sidechannel export` process, where the export
+is the models' first forward: a cache filled while the exporter traced once broke the
+Predictor after it (issue 21). ONNX costs seconds per architecture: the default run exports
+two (FAST_ONNX), `-m slow` all of them."""
 
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ TINY = TrainConfig(
     problem="toy-lookup-v1",
     arch="mixin",
     train_size=200,
+    val_size=50,
     test_size=50,
     batch_size=16,
     steps=4,
@@ -34,6 +39,7 @@ TINY = TrainConfig(
     device="cpu",
 )
 SMALL = {"activation": ":hidden=16", "hybrid": ":hidden=16", "kernel": ":hidden=8"}
+FAST_ONNX = ("kernel", "activation")  # the per-example convolutions, and the paper's lead architecture
 
 
 def _run(tmp_path: Path, arch: str, problem: str = "toy-lookup-v1") -> Path:
@@ -47,18 +53,50 @@ def _fresh(predictor: Predictor, n: int = 9):
     return batch.main, batch.side
 
 
-@pytest.mark.parametrize("arch", list_models())
-def test_exported_files_equal_the_predictor(tmp_path, arch):
-    run = _run(tmp_path, arch + SMALL.get(arch, ""))
-    predictor = Predictor.from_run(run, device="cpu")
-    main, side = _fresh(predictor)
-    want = predictor.outputs(main, side)
+def _as_in_a_fresh_process() -> None:
+    """Empty the models' caches, which training in this process has filled: `sidechannel
+    export` runs in a process whose first forward is the export."""
+    for name, module in list(sys.modules.items()):
+        if name.startswith("sidechannel.models"):
+            for obj in vars(module).values():
+                if callable(getattr(obj, "cache_clear", None)):
+                    obj.cache_clear()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """arch -> a run of it trained a few steps (each trained once, for both formats)."""
+    runs: dict[str, Path] = {}
+
+    def get(arch: str) -> Path:
+        if arch not in runs:
+            runs[arch] = _run(tmp_path_factory.mktemp(arch), arch + SMALL.get(arch, ""))
+        return runs[arch]
+
+    return get
+
+
+@pytest.mark.parametrize("arch", [a if a in FAST_ONNX else pytest.param(a, marks=pytest.mark.slow) for a in list_models()])
+def test_onnx_file_of_a_trained_run_equals_the_predictor(tmp_path, trained, arch):
+    run = trained(arch)
+    _as_in_a_fresh_process()
     # optimize=False: the exporter's graph optimizer costs seconds and is tested once below.
     onnx_file = export_run(run, "onnx", tmp_path / "m.onnx", optimize=False)
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    np.testing.assert_allclose(run_onnx(onnx_file, main, side), predictor.outputs(main, side), rtol=0, atol=1e-5)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # one file, no side files
+
+
+@pytest.mark.parametrize("arch", list_models())
+def test_torchscript_file_of_a_trained_run_equals_the_predictor(tmp_path, trained, arch):
+    run = trained(arch)
+    _as_in_a_fresh_process()
     ts_file = export_run(run, "torchscript", tmp_path / "m.pt")
-    np.testing.assert_allclose(run_onnx(onnx_file, main, side), want, rtol=0, atol=1e-5)
-    np.testing.assert_allclose(run_torchscript(ts_file, main, side), want, rtol=0, atol=1e-5)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "m.pt", "run"]  # one file each, no side files
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    np.testing.assert_allclose(run_torchscript(ts_file, main, side), predictor.outputs(main, side), rtol=0, atol=1e-5)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
 
 
 def test_regression_export_gives_values_in_problem_units(tmp_path):
@@ -100,3 +138,24 @@ def test_cli_unknown_format_is_one_line(tmp_path):
     assert result.returncode == 2
     assert result.stderr == "error: unknown export format 'tflite'; choose one of onnx, torchscript\n"
     assert not (tmp_path / "m.x").exists()
+
+
+@pytest.mark.slow
+def test_cli_exports_a_default_kernel_run_to_onnx(tmp_path):
+    """The issue's report, end to end: `export --format onnx` of a default `kernel` run in
+    its own process (the export is the first forward there), optimized graph."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    run = _run(tmp_path, "kernel", problem="2d-block-v1")  # a registered problem: the command's process has no toy ones
+    result = subprocess.run(
+        [sys.executable, "-m", "sidechannel", "export", str(run), "--format", "onnx", "--out", "m.onnx"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.startswith("wrote m.onnx (") and "checked against the Predictor to 1e-5" in result.stdout
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    np.testing.assert_allclose(run_onnx(tmp_path / "m.onnx", main, side), predictor.outputs(main, side), rtol=0, atol=1e-5)

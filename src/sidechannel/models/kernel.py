@@ -73,14 +73,27 @@ _IMPLS = ("auto", "bmm", "grouped", "loop")
 AUTO_LOOP_FLOPS = 20e6
 
 
-@functools.lru_cache(maxsize=64)
 def _window_index(spatial: tuple[int, ...], kernel: tuple[int, ...], device: str) -> torch.Tensor:
     """(L * K,) flat input positions of the windows of a valid convolution: entry
-    p * K + q is the input position under kernel offset q at output position p."""
+    p * K + q is the input position under kernel offset q at output position p.
+
+    Cached per (shape, kernel, device), except while torch.export or torch.compile
+    traces: there the tensor made is a FakeTensor, which, cached, would come back in
+    every later eager call (an eager `kernel` model whose first forward was an ONNX
+    export returned FakeTensors and `.numpy()` failed)."""
+    if torch.compiler.is_compiling():
+        return _windows(spatial, kernel, device)
+    return _cached_windows(spatial, kernel, device)
+
+
+def _windows(spatial: tuple[int, ...], kernel: tuple[int, ...], device: str) -> torch.Tensor:
     grid = torch.arange(math.prod(spatial)).view(spatial)
     out = tuple(s - k + 1 for s, k in zip(spatial, kernel))
     windows = grid.as_strided((*out, *kernel), (*grid.stride(), *grid.stride()))  # (*out, *kernel)
     return windows.reshape(-1).to(device)
+
+
+_cached_windows = functools.lru_cache(maxsize=64)(_windows)
 
 
 def conv_bmm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, kernel: tuple[int, ...]) -> torch.Tensor:
