@@ -3,7 +3,8 @@ and the previous checkpoint kept beside the current one as a fallback. Not in th
 it guards the resume of Section V-A runs (train.py) against rotted or foreign files.
 
 A checkpoint is `torch.save` of plain data and tensors, read back with
-`weights_only=True` (no code runs while loading). Its "sha256" entry is the SHA-256 of
+`weights_only=True` (no code runs while loading). Its "sha256" entry (required: a file
+without one is refused, as one whose entry is wrong) is the SHA-256 of
 everything else in a canonical order: dict entries sorted by key, each tensor as its
 dtype, shape and raw bytes, every other value by its `repr`. torch's zip container
 does not check its own CRCs on load, so without this a flipped bit in a weight loads
@@ -98,7 +99,9 @@ def read(path: str | Path) -> dict:
     if not isinstance(state, dict) or "model" not in state:
         raise UserError(f"{path} is not a sidechannel checkpoint (no model state in it)")
     stored = state.pop("sha256", None)
-    if stored is not None and stored != state_digest(state):
+    if stored is None:  # removed, or never written: either way nothing vouches for the weights
+        raise UserError(f"{path} has no sha256 checksum entry, so its contents cannot be verified; refused as a corrupted one is")
+    if stored != state_digest(state):
         raise UserError(f"{path} is corrupted: its sha256 checksum does not match its contents")
     return state
 

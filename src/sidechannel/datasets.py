@@ -35,6 +35,7 @@ single rows are slow to read from compressed chunks: it visits the storage block
 from __future__ import annotations
 
 import concurrent.futures as cf
+import hashlib
 import json
 import math
 import multiprocessing
@@ -52,7 +53,7 @@ import numpy as np
 
 from sidechannel import __version__
 from sidechannel.errors import UserError
-from sidechannel.fsio import atomic_h5, check_file_target
+from sidechannel.fsio import atomic_h5, check_file_target, os_error
 from sidechannel.problems import Batch, Problem, get_problem
 from sidechannel.problems.base import problem_class
 from sidechannel.problems.imported import ImportedProblem, from_arrays
@@ -640,6 +641,24 @@ def dataset_rows(path: str | Path) -> int:
     """Number of examples in a dataset file (checked as `open_dataset` checks it)."""
     with open_dataset(path) as ds:
         return len(ds)
+
+
+def fingerprint(path: str | Path) -> dict:
+    """A dataset file's provenance: {"path": absolute (links resolved), "bytes": size,
+    "sha256": hex digest of the whole file, read in 1 MiB blocks}. A run keeps it for
+    each file it trains on; a command that reads the file again compares the digest."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    h, size = hashlib.sha256(), 0
+    try:
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                h.update(block)
+                size += len(block)
+    except OSError as err:
+        raise os_error(path, err, "read") from None
+    return {"path": str(path.resolve()), "bytes": size, "sha256": h.hexdigest()}
 
 
 def config_problem(cfg) -> Problem:

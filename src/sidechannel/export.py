@@ -10,7 +10,7 @@ in problem units and needs no sidechannel code to run:
 
 The batch size B is free. ONNX goes through `torch.onnx.export(dynamo=True)` (needs the
 `onnx` extra: onnx, onnxscript, onnxruntime), TorchScript through `torch.jit.trace`.
-Every file is checked before it is moved into place: run on fresh examples at batch
+Every file is checked before it is moved into place: run on fresh inputs at batch
 sizes other than the one traced, it must give the Predictor's outputs (fp32, 1e-5). An
 architecture whose graph cannot be exported, or whose traced graph fixes the batch size
 (e.g. a per-example Python loop), fails that check and raises a UserError naming it;
@@ -42,8 +42,14 @@ def output_name(predictor: Predictor) -> str:
 
 
 def _examples(predictor: Predictor, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    batch = predictor.problem.generate(n, np.random.default_rng(seed))
-    return batch.main.astype(np.float32), batch.side.astype(np.float32)
+    """n inputs in the problem's ranges: cells occupied at random, side vectors uniform
+    in the side range. Not the generator's examples: imported data has no generator,
+    and the check needs only inputs the model is defined on."""
+    rng = np.random.default_rng(seed)
+    low, high = (np.asarray(a, dtype=np.float32) for a in predictor.problem.side_range())
+    main = (rng.random((n, *predictor.problem.grid_shape)) < 0.5).astype(np.float32)
+    side = (low + (high - low) * rng.random((n, len(low)))).astype(np.float32)
+    return main, side
 
 
 def _torch_inputs(main: np.ndarray, side: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

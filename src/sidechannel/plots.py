@@ -17,10 +17,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from sidechannel.datasets import config_problem, open_dataset  # noqa: E402
+from sidechannel.datasets import open_dataset  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.models import is_paper_arch  # noqa: E402
-from sidechannel.runs import load_run, read_config, read_metrics, read_predictions, run_dirs  # noqa: E402
+from sidechannel.runs import data_fingerprints, load_run, read_config, read_metrics, read_predictions, read_source, run_dirs, run_problem  # noqa: E402
 from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
 
 
@@ -29,7 +29,7 @@ def _arch(run_dir: Path) -> str:
 
 
 def _error_label(run_dir: Path) -> tuple[str, bool]:
-    problem = config_problem(read_config(run_dir))
+    problem = run_problem(run_dir)
     if problem.task.classification:
         return "validation error rate (smoothed)", True
     return f"validation RMSE (smoothed; range {problem.target_range[0]:g} to {problem.target_range[1]:g})", False
@@ -71,11 +71,13 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     return path
 
 
-def _examples(problem, cfg, n: int, seed: int):
+def _examples(run_dir: Path, problem, cfg, n: int, seed: int):
     """Examples to draw: a run on a dataset file shows its first held-out rows (the test
-    file's, or the first of the data file's last test_size rows); otherwise new ones."""
+    file's, or the first of the data file's last test_size rows; the files it was trained
+    on, by their sha256); otherwise new ones."""
     if cfg.data is None:
         return problem.generate(n, seeded(seed, STREAM_FIGURES))
+    data_fingerprints(cfg, read_source(run_dir), run_dir)
     with open_dataset(cfg.test_data or cfg.data) as ds:
         start = 0 if cfg.test_data else max(0, len(ds) - cfg.test_size)
         return ds.read(start, start + n)
@@ -89,7 +91,7 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
     model, problem, cfg, norm = load_run(run_dir)
     if not hasattr(model, "activation_map"):
         raise UserError(f"{cfg.arch} has no activation map to draw")
-    batch = _examples(problem, cfg, n, seed)
+    batch = _examples(run_dir, problem, cfg, n, seed)
     n = len(batch)
     _, side = norm.inputs(batch)
     with torch.no_grad():
@@ -129,7 +131,7 @@ def plot_regression(run_dir: Path, path: Path) -> Path:
     run_dir = Path(run_dir)
     pred, truth = (a.astype(float) for a in read_predictions(run_dir))
     cfg = read_config(run_dir)
-    if config_problem(cfg).task.classification:
+    if run_problem(run_dir).task.classification:
         raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
     err = np.sort(np.abs(pred - truth))
     q95 = float(np.quantile(err, 0.95))

@@ -4,8 +4,11 @@ measurements).
 A run folder (trained by `sidechannel.train`, which writes it through this module) holds:
 
     config.json     the TrainConfig
+    source.json     a run on dataset files only: what it keeps of them, so that it can be
+                    used anywhere without them (`data_source`): the problem description
+                    of imported data, and each file's absolute path, size and sha256
     metrics.jsonl   one line per evaluation (validation error, smoothed; wall and CPU time)
-    checkpoint.pt   model, optimizer, step and config (tensors and plain data only)
+    checkpoint.pt   model, optimizer, step, config and source (tensors and plain data only)
     summary.json    final errors and measured costs, written when the run ends
     predictions.npz the full test set's targets and predictions
 
@@ -29,13 +32,16 @@ import torch
 
 from sidechannel import __version__, checkpoints
 from sidechannel.config import TrainConfig, config_from_dict
-from sidechannel.datasets import config_problem
+from sidechannel.datasets import config_problem, fingerprint
 from sidechannel.errors import UserError
 from sidechannel.models import build_model
 from sidechannel.normalize import Normalizer
+from sidechannel.problems import Problem, get_problem
+from sidechannel.problems.imported import ImportedProblem
 
 # The files of a run folder; no other module spells these names.
 CONFIG = "config.json"
+SOURCE = "source.json"
 METRICS = "metrics.jsonl"
 CHECKPOINT = "checkpoint.pt"
 SUMMARY = "summary.json"
@@ -59,11 +65,14 @@ def _write_json(path: Path, data: dict) -> None:
 # --------------------------------------------------------------------------- config.json
 
 
-def write_config(run_dir: Path, cfg: TrainConfig) -> None:
-    """Create the run folder and write its config.json (the run has started)."""
+def write_config(run_dir: Path, cfg: TrainConfig, source: dict | None = None) -> None:
+    """Create the run folder and write its config.json, and source.json for a run on
+    dataset files (the run has started)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_json(run_dir / CONFIG, asdict(cfg))
+    if source is not None:
+        _write_json(run_dir / SOURCE, source)
 
 
 def has_config(run_dir: Path) -> bool:
@@ -89,6 +98,59 @@ def read_config(run_dir: Path) -> dict:
 def load_config(run_dir: Path) -> TrainConfig:
     """The TrainConfig in config.json."""
     return config_from_dict(read_config(run_dir))
+
+
+# --------------------------------------------------------------------------- source.json
+
+
+def data_fingerprints(cfg: TrainConfig, recorded: dict | None = None, run_dir: Path | None = None) -> dict | None:
+    """The fingerprints (`datasets.fingerprint`) of the config's data and test_data files,
+    or None for a run on generated data. With `recorded` (the source of the run in
+    `run_dir`, which reads its files again: a resume, the deferred test evaluation),
+    a file whose sha256 is not the recorded one is refused: it was replaced or edited."""
+    if cfg.data is None:
+        return None
+    prints = {"data": fingerprint(cfg.data), "test_data": fingerprint(cfg.test_data) if cfg.test_data is not None else None}
+    for key, now in prints.items():
+        was = (recorded or {}).get(key)
+        if now is not None and was is not None and now["sha256"] != was["sha256"]:
+            raise UserError(
+                f"{getattr(cfg, key)} is not the file the run in {run_dir} was trained on: its sha256 {now['sha256'][:16]}... "
+                f"differs from the recorded {was['sha256'][:16]}... of {was['path']} ({was['bytes']:,} bytes); give that file"
+            )
+    return prints
+
+
+def data_source(prints: dict | None, problem: Problem) -> dict | None:
+    """What a run on dataset files keeps of them (source.json, and in every checkpoint):
+    the files' fingerprints and, for imported data, the problem description, so that
+    predict, evaluate, export and plan need none of the files. None without files."""
+    if prints is None:
+        return None
+    return {"problem": problem.describe() if isinstance(problem, ImportedProblem) else None, **prints}
+
+
+def read_source(run_dir: Path) -> dict | None:
+    """source.json of a run on dataset files; None for generated data (or a run trained
+    before runs kept it)."""
+    return _json(Path(run_dir) / SOURCE)
+
+
+def stored_problem(cfg: TrainConfig, source: dict | None) -> Problem:
+    """The problem of a trained run without reading its dataset files: the stored
+    description (imported data) or the registered problem with the config's parameters.
+    A run on generated data has no files; one without a source (trained before runs
+    kept it) still reads its files, as it did."""
+    if source is None:
+        return config_problem(cfg)
+    if source.get("problem") is not None:
+        return ImportedProblem.from_description(source["problem"])
+    return get_problem(cfg.problem, **cfg.problem_params)
+
+
+def run_problem(run_dir: Path) -> Problem:
+    """The problem of the run in `run_dir` (config.json and source.json)."""
+    return stored_problem(load_config(run_dir), read_source(run_dir))
 
 
 # --------------------------------------------------------------------------- metrics.jsonl
@@ -142,12 +204,13 @@ def has_checkpoint(run_dir: Path) -> bool:
     return checkpoint_path(run_dir).exists()
 
 
-def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: dict) -> None:
+def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: dict, source: dict | None = None) -> None:
     """Write the checkpoint with its checksum; the one it replaces is kept as
-    checkpoint.prev.pt (sidechannel.checkpoints)."""
+    checkpoint.prev.pt (sidechannel.checkpoints). `source`: `data_source`'s."""
     state = {
         "format": 2,
         "config": asdict(cfg),
+        "source": source,
         "step": step,
         "model": model.state_dict(),
         "optim": opt.state_dict(),
@@ -163,13 +226,54 @@ def load_checkpoint(path: Path) -> dict:
     return checkpoints.load(path)
 
 
+def checkpoint_config(state: dict, path: Path) -> TrainConfig:
+    """The TrainConfig stored in a loaded checkpoint; a malformed one is one line."""
+    try:
+        if not isinstance(state.get("config"), dict):
+            raise UserError("no config in it")
+        return config_from_dict(state["config"])
+    except (UserError, TypeError) as err:
+        raise UserError(f"{path}: its config is not a sidechannel TrainConfig ({err})") from None
+
+
+def load_weights(model: torch.nn.Module, weights: dict, path: Path, cfg: TrainConfig) -> None:
+    """`model.load_state_dict(weights)` where a config that does not build the stored
+    weights (another architecture, spec or problem) is one line naming the first
+    mismatch, not torch's page of size mismatches."""
+    if not isinstance(weights, dict):
+        raise UserError(f"{path}: its model entry is {type(weights).__name__}, not a dict of weights")
+    own = model.state_dict()
+    built = f"the {cfg.arch} network {cfg.spec} on {cfg.problem} that its config builds"
+    missing = [k for k in own if k not in weights]
+    extra = [k for k in weights if k not in own]
+    if missing or extra:
+        more = len(missing) + len(extra) - 1
+        what = (
+            f"{built} has a parameter {missing[0]} that the checkpoint lacks"
+            if missing
+            else f"the checkpoint holds {extra[0]}, which {built} has not"
+        )
+        raise UserError(f"{path}: its weights do not fit its config: {what}" + (f" (and {more} more names differ)" if more else ""))
+    for key, want in own.items():
+        got = weights[key]
+        if not isinstance(got, torch.Tensor) or got.shape != want.shape:
+            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise UserError(
+                f"{path}: its weights do not fit its config: {key} is {tuple(want.shape)} in {built}, {shape} in the checkpoint"
+            )
+    model.load_state_dict(weights)
+
+
 def load_run(run_dir: str | Path, device: str = "cpu"):
-    """Rebuild a finished or checkpointed run: (model in eval mode, problem, config, normalizer)."""
-    state = load_checkpoint(checkpoint_path(run_dir))
-    cfg = config_from_dict(state["config"])
-    problem = config_problem(cfg)
+    """Rebuild a finished or checkpointed run: (model in eval mode, problem, config,
+    normalizer). Needs only the checkpoint: a run on dataset files keeps what it
+    needs of them (`data_source`)."""
+    path = checkpoint_path(run_dir)
+    state = load_checkpoint(path)
+    cfg = checkpoint_config(state, path)
+    problem = stored_problem(cfg, state.get("source"))
     model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
-    model.load_state_dict(state["model"])
+    load_weights(model, state["model"], path, cfg)
     dev = torch.device(device)
     return model.to(dev).eval(), problem, cfg, Normalizer(problem, dev)
 

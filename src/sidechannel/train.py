@@ -19,8 +19,10 @@ uninterrupted run (on the CPU).
 
 A run folder holds:
     config.json     the TrainConfig
+    source.json     on dataset files: the problem description (imported data) and each
+                    file's absolute path and sha256, so the run is usable without them
     metrics.jsonl   one line per evaluation (validation error, smoothed; wall and CPU time)
-    checkpoint.pt   model, optimizer, step and config (tensors and plain data only)
+    checkpoint.pt   model, optimizer, step, config and source (tensors and plain data only)
     summary.json    final errors and measured costs, written when the run ends
     predictions.npz the full test set's targets and predictions
 """
@@ -43,7 +45,7 @@ import torch.distributed as dist
 
 from sidechannel import __version__, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
-from sidechannel.config import TrainConfig, config_from_dict
+from sidechannel.config import TrainConfig
 from sidechannel.datasets import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
@@ -99,16 +101,16 @@ class RunState:
     train_seconds: float = 0.0
     cpu_elapsed: float = 0.0
 
-    def save(self, path: Path, cfg: TrainConfig, model, opt, scaler) -> None:
+    def save(self, path: Path, cfg: TrainConfig, model, opt, scaler, source: dict | None) -> None:
         clock = {"elapsed": self.elapsed, "train_seconds": self.train_seconds, "cpu_elapsed": self.cpu_elapsed}
         extra = {"history": self.history, "clock": clock}
         if scaler.is_enabled():
             extra["scaler"] = scaler.state_dict()
-        save_checkpoint(path, cfg, self.step, model, opt, extra)
+        save_checkpoint(path, cfg, self.step, model, opt, extra, source)
 
     @classmethod
-    def load(cls, ckpt: dict, model, opt, scaler) -> RunState:
-        model.load_state_dict(ckpt["model"])
+    def load(cls, ckpt: dict, path: Path, cfg: TrainConfig, model, opt, scaler) -> RunState:
+        runs.load_weights(model, ckpt["model"], path, cfg)
         opt.load_state_dict(ckpt["optim"])
         extra = ckpt["extra"]
         if "scaler" in extra:
@@ -123,20 +125,25 @@ class Run:
     def __init__(self, cfg: TrainConfig, out: Path, *, resume: bool):
         cfg.validate()
         self.rank, self.world = _dist_info()
+        self.out, self.ckpt_path = out, runs.checkpoint_path(out)
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out} exists and is not a folder; give a run folder")
+        ckpt = self._checkpoint(resume)
+        # A resumed run must read the files it was trained on: checked before anything reads them.
+        prints = runs.data_fingerprints(cfg, ckpt.get("source") if ckpt else None, out)
         problem = config_problem(cfg)
         self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
-        self.problem, self.task, self.out = problem, problem.task, out
+        self.problem, self.task = problem, problem.task
+        self.source = runs.data_source(prints, problem)
+        if ckpt is not None:
+            self._check_resumed_config(ckpt)
         if cfg.batch_size % self.world:
             raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")
         if cfg.augment:
             problem.require_symmetries()
-        if out.exists() and not out.is_dir():
-            raise UserError(f"{out} exists and is not a folder; give a run folder")
         self.device = pick_device(cfg.device)
         self.precision = resolve_precision(cfg.precision, self.device)
         self.layout = memory_format(cfg.memory_format, len(problem.grid_shape), self.precision)
-        self.ckpt_path = runs.checkpoint_path(out)
-        ckpt = self._checkpoint(resume)
 
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
@@ -144,7 +151,7 @@ class Run:
         opt_class = torch.optim.AdamW if cfg.weight_decay > 0 else torch.optim.Adam
         self.opt = opt_class(self.model.parameters(), lr=cfg.lr, **({"weight_decay": cfg.weight_decay} if cfg.weight_decay > 0 else {}))
         self.scaler = grad_scaler(self.precision, self.device)
-        self.state = RunState.load(ckpt, self.model, self.opt, self.scaler) if ckpt is not None else RunState()
+        self.state = RunState.load(ckpt, self.ckpt_path, cfg, self.model, self.opt, self.scaler) if ckpt is not None else RunState()
         self.net = self.model
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -164,12 +171,13 @@ class Run:
             if self.rank == 0 and self.ckpt_path.exists():
                 raise UserError(f"{self.out} already holds a run; pass --resume to continue it or choose another folder")
             return None
-        ckpt = load_checkpoint(self.ckpt_path)
-        saved, cfg = asdict(config_from_dict(ckpt["config"])), asdict(self.cfg)
+        return load_checkpoint(self.ckpt_path)
+
+    def _check_resumed_config(self, ckpt: dict) -> None:
+        saved, cfg = asdict(runs.checkpoint_config(ckpt, self.ckpt_path)), asdict(self.cfg)
         if saved != cfg:
             diff = [k for k in cfg if cfg[k] != saved[k]]
             raise UserError(f"cannot resume {self.out}: its checkpoint is of another config (differs in {', '.join(diff)})")
-        return ckpt
 
     def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples]:
         """The training batches and the validation set named by the config (the test set
@@ -362,7 +370,7 @@ class _Log:
     def __init__(self, run: Run, *, enabled: bool, progress: bool, on_evaluation=None):
         self.run, self.enabled, self.on_evaluation = run, enabled, on_evaluation
         if enabled:
-            runs.write_config(run.out, run.cfg)
+            runs.write_config(run.out, run.cfg, run.source)
             runs.truncate_metrics(run.out, run.state.step)
         if run.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(run.device)
@@ -393,7 +401,7 @@ class _Log:
         self.bar.update(step)
 
     def checkpoint(self, state: RunState) -> None:
-        state.save(self.run.ckpt_path, self.run.cfg, self.run.model, self.run.opt, self.run.scaler)
+        state.save(self.run.ckpt_path, self.run.cfg, self.run.model, self.run.opt, self.run.scaler, self.run.source)
 
     def peak_memory(self) -> float:
         if self.run.device.type == "cuda":
