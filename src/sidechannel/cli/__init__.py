@@ -1,7 +1,9 @@
 """The `sidechannel` command line.
 
 Each sub-command lives in its own module of this package and registers itself on `app`.
-A `UserError` becomes one line on stderr and exit status 2, without a traceback.
+A `UserError` becomes one line on stderr and exit status 2, without a traceback; so does
+a value typer itself refuses (`--steps abc`, an unknown or missing option), instead of
+its usage box.
 
 The import rule of this package: a command module imports at its top only what its
 options are built from (typer, the TrainConfig dataclass, the presets, numpy); the
@@ -21,6 +23,11 @@ import typer
 
 import sidechannel.problems  # noqa: F401  (loads the plugins; see above)
 from sidechannel.errors import UserError
+
+try:  # typer's own command-line errors: from its vendored click (0.2x), else from click
+    from typer import TyperException as _TyperError
+except ImportError:
+    from click.exceptions import ClickException as _TyperError
 
 app = typer.Typer(
     help="CNNs with side-channel inputs (Zhou & Hauser, ICRA 2017): models, problems, comparisons.",
@@ -55,7 +62,25 @@ from sidechannel.cli import predict_cmd  # noqa: E402,F401  (predict, evaluate, 
 
 def main() -> None:
     try:
-        app()
+        # Not standalone: typer's own errors come here instead of printing a usage box.
+        status = app(standalone_mode=False)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except _TyperError as err:
+        sys.exit(_one_line(err))
+    except typer.Abort:
+        print("aborted", file=sys.stderr)
+        sys.exit(1)
+    sys.exit(status if isinstance(status, int) else 0)  # typer.Exit(n) and Ctrl-C (130) give their status
+
+
+def _one_line(err: _TyperError) -> int:
+    """Print a command-line error of typer's (a bad value, an unknown or missing option) as
+    one line naming the command's --help; return its exit status (2)."""
+    if type(err).__name__ == "NoArgsIsHelpError":  # a bare group (`sidechannel`): the help is printed
+        return err.exit_code
+    ctx = getattr(err, "ctx", None)
+    where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+    print("error: " + " ".join(err.format_message().split()) + where, file=sys.stderr)
+    return err.exit_code
