@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import platform
 import re
+import socket
 import sys
 import threading
 import time
@@ -29,8 +30,8 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from sidechannel.config import TrainConfig, config_from_dict
-from sidechannel.datasets import dataset_rows, resolve_problem
+from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
+from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import locks_folder
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
@@ -45,6 +46,7 @@ from sidechannel.runs import (
     last_row,
     last_step,
     read_config,
+    read_failure,
     read_summary,
     run_name,
     started_since,
@@ -72,6 +74,10 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
 # ----------------------------------------------------------------------------- checks
 
 EXECUTORS = ("local", "ray")
+SEEDS_MAX = 1000  # seeds in one comparison; each is a run of every architecture
+JOBS_MAX = 256  # runs at once
+THREADS_MAX = 256  # torch threads per run (a Ray task's node may have more cores than this machine)
+RAY_CONNECT_TIMEOUT = 10.0  # seconds for RAY_ADDRESS to answer; Ray itself retries for minutes
 
 # The fields a comparison sets; a run folder already there must agree on them.
 _PLANNED_FIELDS = (
@@ -104,20 +110,36 @@ def cpu_cores() -> int:
 
 
 def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
-    """`"0,1,2"` -> [0, 1, 2]: distinct integers >= 0."""
+    """`"0,1,2"` -> [0, 1, 2]: at most SEEDS_MAX distinct integers from 0 to SEED_MAX (2**63 - 1)."""
     items = [str(t).strip() for t in text] if isinstance(text, (list, tuple)) else str(text).split(",")
+    given = _short(text if isinstance(text, str) else ",".join(items))
+    if len(items) > SEEDS_MAX:
+        raise UserError(f"--seeds {given}: {len(items):,} seeds; a comparison takes at most {SEEDS_MAX:,}")
     seeds = []
     for item in items:
         item = item.strip()
         if not re.fullmatch(r"\d+", item):
-            raise UserError(
-                f"--seeds {text if isinstance(text, str) else ','.join(items)!s}: {item!r} is not a seed; "
-                "give integers >= 0 separated by commas, e.g. 0,1,2"
-            )
+            raise UserError(f"--seeds {given}: {_short(item)!r} is not a seed; give integers >= 0 separated by commas, e.g. 0,1,2")
+        # The length first: int() refuses strings of more than 4,300 digits.
+        if len(item) > len(str(SEED_MAX)) or int(item) > SEED_MAX:
+            raise UserError(f"--seeds {given}: {_short(item)} is too large; a seed is at most 2**63 - 1 = {SEED_MAX}")
         seeds.append(int(item))
     if len(set(seeds)) != len(seeds):
-        raise UserError(f"--seeds {','.join(map(str, seeds))}: a seed is repeated; give each seed once")
+        raise UserError(f"--seeds {given}: a seed is repeated; give each seed once")
     return seeds
+
+
+def parse_jobs(text: str) -> int:
+    """`--jobs` as given: a whole number from 1 to JOBS_MAX."""
+    if not re.fullmatch(r"\s*\d{1,9}\s*", text) or not 1 <= int(text) <= JOBS_MAX:
+        raise UserError(f"--jobs {_short(text)}: runs at once must be an integer >= 1 and <= {JOBS_MAX}")
+    return int(text)
+
+
+def _short(text: str, width: int = 40) -> str:
+    """`text` for a message, cut to `width` characters."""
+    text = str(text)
+    return text if len(text) <= width else text[: width - 3] + "..."
 
 
 def parse_problems(text: str) -> list[str]:
@@ -135,14 +157,14 @@ def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: 
     """Every option of compare/reproduce that is not a training field, before any work."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    if not isinstance(jobs, int) or jobs < 1:
-        raise UserError(f"--jobs {jobs}: runs at once must be an integer >= 1")
-    if threads is not None and (not isinstance(threads, int) or threads < 1):
-        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1")
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or not 1 <= jobs <= JOBS_MAX:
+        raise UserError(f"--jobs {jobs}: runs at once must be an integer >= 1 and <= {JOBS_MAX}")
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= THREADS_MAX):
+        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1 and <= {THREADS_MAX}")
     if executor not in EXECUTORS:
         raise UserError(f"--executor {executor!r}: known executors are {', '.join(EXECUTORS)}")
-    if executor == "ray":
-        _ray_module()
+    if executor == "ray" and not _ray_module().is_initialized():
+        check_ray_address()
     dev = pick_device(device)
     if dev.type == "cuda" and executor == "local" and not torch.cuda.is_available():
         raise UserError(f"--device {device}: CUDA is not available on this machine")
@@ -165,6 +187,28 @@ def _ray_module():
     except ImportError:
         raise UserError("--executor ray needs Ray, the optional extra: pip install 'sidechannel[ray]'") from None
     return ray
+
+
+def check_ray_address(timeout: float = RAY_CONNECT_TIMEOUT) -> None:
+    """A RAY_ADDRESS of the form host:port (or ray://host:port) must accept a connection
+    within `timeout` seconds, before any folder exists: `ray.init` retries an unreachable
+    one for minutes. Unset, `auto` and `local` are Ray's to resolve (a local instance, or
+    the cluster `ray start` left)."""
+    address = os.environ.get("RAY_ADDRESS", "").strip()
+    if address in ("", "auto", "local"):
+        return
+    where = re.sub(r"^[A-Za-z]+://", "", address).split("/", 1)[0]
+    host, _, port = where.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise UserError(f"RAY_ADDRESS={_short(address)!r}: not an address; give host:port, ray://host:port, auto or local")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        reason = f"no answer in {timeout:g} s" if isinstance(err, TimeoutError) else (err.strerror or str(err) or type(err).__name__)
+        raise UserError(
+            f"RAY_ADDRESS={address}: no Ray cluster reachable there ({reason}); "
+            "start one (ray start --head), or unset RAY_ADDRESS for a local Ray instance"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- planning
@@ -446,7 +490,9 @@ def _execute_local(pending, jobs, threads, isolate, board, outcomes) -> None:
             return None
         board.set(run, "running")
         # A fresh process per run: its peak memory is its own, and a crash is contained.
-        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        # It ends with this process however this one ends (kill -9 included), so that no
+        # orphan trains on holding the run's lock.
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             return pool.submit(_run_one, asdict(run.config), str(run.path), threads, run.module).result()
 
     with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
@@ -598,6 +644,21 @@ def reproduce(
     for folder in folders:
         write_report(folder)
     return write_table2(folders, out / "table2.md")
+
+
+def failed_runs(folders: list[Path]) -> tuple[list[str], int]:
+    """The runs of these comparison folders (their compare.json) that have no summary.json,
+    each as `name: error` (the error from its failed.json); and how many runs they hold.
+    A folder without compare.json holds none."""
+    failed, total = [], 0
+    for folder in map(Path, folders):
+        meta = folder / "compare.json"
+        for entry in json.loads(meta.read_text())["runs"] if meta.exists() else []:
+            total += 1
+            if read_summary(folder / entry["run"]) is None:
+                failure = read_failure(folder / entry["run"])
+                failed.append(f"{entry['run']}: {failure['error'] if failure else 'not run'}")
+    return failed, total
 
 
 def _write_meta(folder: Path, meta: dict) -> None:

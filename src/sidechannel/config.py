@@ -14,6 +14,8 @@ from typing import Any
 
 from sidechannel.errors import UserError
 
+SEED_MAX = 2**63 - 1  # torch.manual_seed and numpy SeedSequence both take it
+
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # sidechannel.precision says what each means
 MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 # The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
@@ -109,8 +111,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise UserError(f"{name} must be a whole number >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise UserError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
+            raise UserError(f"seed must be a whole number >= 0 and <= 2**63 - 1, got {self.seed!r}")
         if not isinstance(self.warmup, int) or isinstance(self.warmup, bool) or self.warmup < 0:
             raise UserError(f"warmup must be a whole number of steps >= 0, got {self.warmup!r}")
         for name, value, low in (("lr", self.lr, 0.0), ("epochs", self.epochs, 0.0), ("time_limit", self.time_limit, 0.0)):

@@ -193,9 +193,10 @@ def write_dataset(
     return path
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Worker initializer: end this worker when its parent dies, however it dies
-    (`kill -9` included), instead of generating on for nobody. On Linux the kernel
+    (`kill -9` included), instead of working on for nobody (generate's chunk workers,
+    compare's and tune's training processes). On Linux the kernel
     sends SIGKILL at the parent's death (PR_SET_PDEATHSIG); everywhere a daemon
     thread also checks once a second that the parent is still the one that started
     the worker (a dead parent's children are adopted by another process)."""
@@ -237,7 +238,7 @@ class _Chunks:
         if self.workers > 1:
             method = "fork" if sys.platform == "linux" else "spawn"
             self.pool = cf.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context(method), initializer=_die_with_parent, initargs=(os.getpid(),)
+                self.workers, mp_context=multiprocessing.get_context(method), initializer=die_with_parent, initargs=(os.getpid(),)
             )
             for _ in range(2 * self.workers):
                 self._submit()

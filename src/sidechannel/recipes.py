@@ -22,6 +22,12 @@ constant rate needs no step count; the fast arm's cosine schedule does, so it is
 budget divided by the cost of a step measured in a probe of the fast arm's own kind
 (online generation and augmentation included, with its prefetch thread) plus its share
 of an evaluation. The probes are measured once and kept in plan.json, so a re-run resumes.
+A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
+of one run's budget on the clock, so the probes of both recipes take at most about a
+fifth of one run's time per architecture (beyond their floor of two steps and one
+evaluation each). Outside every budget: starting each run's process, generating its
+fixed sets (the paper arm's `train_size` examples, the validation and test sets) and
+the final evaluation; `--train-size`, `--val-size` and `--test-size` make them small.
 """
 
 from __future__ import annotations
@@ -51,6 +57,8 @@ from sidechannel.train import Run, RunState  # noqa: E402
 
 RECIPES = ("paper", "fast")
 EVALUATIONS = 60  # per run, about
+PROBE_STEPS = 8  # steps a probe measures, at most
+PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
 
@@ -69,10 +77,16 @@ def recipe_overrides(name: str, problem, steps: int) -> dict:
     raise UserError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
 
 
-def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = 8) -> dict:
+def probe_costs(
+    problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = PROBE_STEPS, limit: float = math.inf
+) -> dict:
     """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
     fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
-    draws and augments its batches, in its prefetch thread, as the real run does)."""
+    draws and augments its batches, in its prefetch thread, as the real run does).
+
+    limit: seconds on `clock`; once the probe has used them it takes no further step (the
+    second warm-up step included), so it spends at most `limit` plus its floor: one warm-up
+    step, one measured step and one evaluation."""
     if threads:
         torch.set_num_threads(threads)
     now = time.process_time if clock == "cpu" else time.perf_counter
@@ -81,14 +95,19 @@ def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, c
         cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
         run = Run(cfg, Path(tmp) / "probe", resume=False)
         try:
-            for s in range(2):
+            start = now()
+            run.train_step(0)  # warm-up: the first step's one-time costs are no step's
+            s = 1
+            if now() - start < limit:
                 run.train_step(s)
+                s += 1
+            t0, measured = now(), 0
+            while measured < steps and (measured == 0 or now() - start < limit):
+                run.train_step(s + measured)
+                measured += 1
+            step = (now() - t0) / measured
             t0 = now()
-            for s in range(2, 2 + steps):
-                run.train_step(s)
-            step = (now() - t0) / steps
-            t0 = now()
-            run.evaluate(RunState(step=2 + steps), 0.0)
+            run.evaluate(RunState(step=s + measured), 0.0)
             evaluation = now() - t0
         finally:
             run.train_source.close()
@@ -102,6 +121,11 @@ def step_budget(seconds: float, costs: dict) -> int:
 
 def _folder(out: Path, recipe: str, arch: str) -> Path:
     return out / recipe / arch.replace(":", "_")
+
+
+def recipe_folders(out: str | Path, archs: list[str]) -> list[Path]:
+    """The comparison folders of a recipe comparison in `out`: one per recipe and architecture."""
+    return [_folder(Path(out), recipe, arch) for recipe in RECIPES for arch in archs]
 
 
 def recipe_comparison(
@@ -165,7 +189,7 @@ def recipe_comparison(
             key = f"{recipe} {arch}"
             if key not in costs:
                 probe = {**common, **recipe_overrides(recipe, problem, 1000), "time_limit": None}
-                costs[key] = probe_costs(problem.id, arch, probe, threads, clock)
+                costs[key] = probe_costs(problem.id, arch, probe, threads, clock, limit=PROBE_SHARE * seconds)
     planned = []
     for recipe in RECIPES:
         for arch in archs:
@@ -296,7 +320,8 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     ax.set_xlabel(f"{clock} time (s)")
     ax.set_ylabel(f"smoothed validation {task.error_name}" + (" (%)" if task.classification else ""))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # none when every run failed
+        ax.legend(fontsize=8)
     ax.set_title(f"{problem.name}: paper recipe (solid) vs fast recipe (dashed)")
     fig.tight_layout()
     fig.savefig(out / "recipes.png", dpi=110)

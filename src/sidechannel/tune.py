@@ -30,6 +30,7 @@ import functools
 import json
 import math
 import multiprocessing
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -38,7 +39,7 @@ from typing import Any
 
 from sidechannel.compare import check_run_options, cpu_cores, machine_description
 from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
-from sidechannel.datasets import dataset_rows, resolve_problem
+from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch
@@ -502,7 +503,8 @@ def _execute_local(setup: Setup, trials: int, deadline, jobs: int, module: str, 
     import concurrent.futures as cf
 
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+    # The trial processes end with this one, kill -9 included (their claims are then free).
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(_process_main, asdict(setup), trials, deadline, setup.threads, module) for _ in range(jobs)]
         while not all(f.done() for f in futures):
             cf.wait(futures, timeout=1.0)

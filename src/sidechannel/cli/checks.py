@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import math
 
+from sidechannel.config import SEED_MAX  # noqa: F401  (the commands' bound on --seed)
 from sidechannel.errors import UserError
-
-SEED_MAX = 2**63 - 1  # torch.manual_seed and numpy SeedSequence both take it
 
 
 def in_range(flag: str, value, low: float, high: float = math.inf):

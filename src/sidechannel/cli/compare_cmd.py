@@ -4,7 +4,6 @@ starts or any folder is created."""
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -26,10 +25,20 @@ _SEEDS_HELP = "Comma-separated seeds (of data, order and initialization); severa
 _EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pip install 'sidechannel\\[ray]')."
 
 
-def parse_jobs(text: str) -> int:
-    if not re.fullmatch(r"\s*\d+\s*", text) or int(text) < 1:
-        raise UserError(f"--jobs {text}: runs at once must be an integer >= 1")
-    return int(text)
+def exit_if_failed(folders: list[Path]) -> None:
+    """Exit status 1 (after the report is written) when a run of these comparison folders
+    failed: a script or CI job sees it; the report and failed.json say why."""
+    from sidechannel.compare import failed_runs
+
+    failed, total = failed_runs(folders)
+    if failed:
+        more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
+        typer.echo(
+            f"error: {len(failed)} of {total} runs failed, {failed[0]}{more}; the report lists every one; "
+            "run the same command again to retry them",
+            err=True,
+        )
+        raise typer.Exit(1)
 
 
 def _run_parameters(skip: tuple[str, ...]) -> list:
@@ -85,7 +94,7 @@ def compare(
     **fields,
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
-    from sidechannel.compare import check_run_options, comparison_name, parse_seeds
+    from sidechannel.compare import check_run_options, comparison_name, parse_jobs, parse_seeds
     from sidechannel.compare import compare as run_compare
     from sidechannel.datasets import resolve_problem
 
@@ -110,6 +119,7 @@ def compare(
         executor=executor,
     )
     typer.echo(f"wrote {out / 'report.md'}")
+    exit_if_failed([out])
 
 
 def reproduce(
@@ -132,7 +142,7 @@ def reproduce(
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
-    from sidechannel.compare import budget_label, check_run_options, parse_problems, parse_seeds
+    from sidechannel.compare import budget_label, check_run_options, parse_jobs, parse_problems, parse_seeds
     from sidechannel.compare import reproduce as run_reproduce
 
     n_jobs = parse_jobs(jobs)
@@ -155,6 +165,7 @@ def reproduce(
     )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
+    exit_if_failed([out / pid for pid in ids])
 
 
 app.command("compare")(with_parameters(compare, _run_parameters(_COMPARE_SKIP)))

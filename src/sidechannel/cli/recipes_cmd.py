@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from sidechannel.cli import app
+from sidechannel.cli.compare_cmd import exit_if_failed
 from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
@@ -62,11 +63,11 @@ def recipes(
     **fields,
 ) -> None:
     """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
-    from sidechannel.compare import parse_seeds
+    from sidechannel.compare import check_run_options, parse_seeds
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem
     from sidechannel.problems.base import parse_params
-    from sidechannel.recipes import recipe_comparison
+    from sidechannel.recipes import recipe_comparison, recipe_folders
 
     p = get_problem(problem)
     overrides = {name: fields[name] for name in given_fields(ctx, fields)}
@@ -81,14 +82,14 @@ def recipes(
         ("test_size", test_size),
         ("val_size", val_size),
         ("train_size", train_size),
-        ("threads", threads),
-        ("jobs", jobs),
     ):
         if value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    check_run_options(preset="quick", jobs=jobs, threads=threads, executor="local", device="cpu")
+    out = out or Path("runs") / f"recipes__{p.id}"
     path = recipe_comparison(
         p.id,
-        out or Path("runs") / f"recipes__{p.id}",
+        out,
         archs=arch,
         seconds=seconds,
         seeds=parse_seeds(seeds),
@@ -105,6 +106,7 @@ def recipes(
     )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
+    exit_if_failed(recipe_folders(out, arch))
 
 
 def _parameters() -> list:
