@@ -49,7 +49,9 @@ class Preset:
 
     def budget(self, problem_id: str) -> Budget:
         bare = re.sub(r"-v\d+$", "", problem_id)
-        changes = self.per_problem.get(problem_id) or self.per_problem.get(bare) or self.per_problem.get(bare.removesuffix("-paperbase")) or {}
+        changes = (
+            self.per_problem.get(problem_id) or self.per_problem.get(bare) or self.per_problem.get(bare.removesuffix("-paperbase")) or {}
+        )
         return replace(self.default, **changes)
 
 

@@ -6,6 +6,7 @@ fast` (the Table I network's steps at the efficient network's CPU time)."""
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -15,11 +16,19 @@ import torch
 from sidechannel.config import TrainConfig
 from sidechannel.train import Run, RunState
 
+PROBE_STEPS = 8  # steps a probe measures, at most
 
-def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = 8) -> dict:
+
+def probe_costs(
+    problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = PROBE_STEPS, limit: float = math.inf
+) -> dict:
     """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
     fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
-    draws and augments its batches, in its prefetch thread, as the real run does)."""
+    draws and augments its batches, in its prefetch thread, as the real run does).
+
+    limit: seconds on `clock`; once the probe has used them it takes no further step (the
+    second warm-up step included), so it spends at most `limit` plus its floor: one warm-up
+    step, one measured step and one evaluation."""
     if threads:
         torch.set_num_threads(threads)
     now = time.process_time if clock == "cpu" else time.perf_counter
@@ -28,14 +37,19 @@ def probe_costs(problem_id: str, arch: str, fields: dict, threads: int | None, c
         cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
         run = Run(cfg, Path(tmp) / "probe", resume=False)
         try:
-            for s in range(2):
+            start = now()
+            run.train_step(0)  # warm-up: the first step's one-time costs are no step's
+            s = 1
+            if now() - start < limit:
                 run.train_step(s)
+                s += 1
+            t0, measured = now(), 0
+            while measured < steps and (measured == 0 or now() - start < limit):
+                run.train_step(s + measured)
+                measured += 1
+            step = (now() - t0) / measured
             t0 = now()
-            for s in range(2, 2 + steps):
-                run.train_step(s)
-            step = (now() - t0) / steps
-            t0 = now()
-            run.evaluate(RunState(step=2 + steps), 0.0)
+            run.evaluate(RunState(step=s + measured), 0.0)
             evaluation = now() - t0
         finally:
             run.train_source.close()

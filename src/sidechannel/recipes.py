@@ -22,6 +22,12 @@ constant rate needs no step count; the fast arm's cosine schedule does, so it is
 budget divided by the cost of a step measured in a probe of the fast arm's own kind
 (online generation and augmentation included, with its prefetch thread) plus its share
 of an evaluation. The probes are measured once and kept in plan.json, so a re-run resumes.
+A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
+of one run's budget on the clock, so the probes of both recipes take at most about a
+fifth of one run's time per architecture (beyond their floor of two steps and one
+evaluation each). Outside every budget: starting each run's process, generating its
+fixed sets (the paper arm's `train_size` examples, the validation and test sets) and
+the final evaluation; `--train-size`, `--val-size` and `--test-size` make them small.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ from sidechannel.runs import read_metrics, read_predictions, read_summary, run_n
 from sidechannel.stats import format_p  # noqa: E402
 
 EVALUATIONS = 60  # per run, about
+PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
 
@@ -58,6 +65,11 @@ def step_budget(seconds: float, costs: dict) -> int:
 
 def _folder(out: Path, recipe: str, arch: str) -> Path:
     return out / recipe / arch.replace(":", "_")
+
+
+def recipe_folders(out: str | Path, archs: list[str]) -> list[Path]:
+    """The comparison folders of a recipe comparison in `out`: one per recipe and architecture."""
+    return [_folder(Path(out), recipe, arch) for recipe in RECIPES for arch in archs]
 
 
 def recipe_comparison(
@@ -121,7 +133,7 @@ def recipe_comparison(
             key = f"{recipe} {arch}"
             if key not in costs:
                 probe = {**common, **recipe_overrides(recipe, problem, 1000), "time_limit": None}
-                costs[key] = probe_costs(problem.id, arch, probe, threads, clock)
+                costs[key] = probe_costs(problem.id, arch, probe, threads, clock, limit=PROBE_SHARE * seconds)
     planned = []
     for recipe in RECIPES:
         for arch in archs:
@@ -252,7 +264,8 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     ax.set_xlabel(f"{clock} time (s)")
     ax.set_ylabel(f"smoothed validation {task.error_name}" + (" (%)" if task.classification else ""))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # none when every run failed
+        ax.legend(fontsize=8)
     ax.set_title(f"{problem.name}: paper recipe (solid) vs fast recipe (dashed)")
     fig.tight_layout()
     fig.savefig(out / "recipes.png", dpi=110)
