@@ -61,6 +61,18 @@ def test_exported_files_equal_the_predictor(tmp_path, arch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "m.pt", "run"]  # one file each, no side files
 
 
+def test_strided_padded_normalized_layers_export(tmp_path):
+    # Batch norm exports on its running statistics; the kernel's bmm gathers its own
+    # strided, padded windows, and its traced graph must still take any batch size.
+    run = tmp_path / "run"
+    train(replace(TINY, arch="kernel:hidden=8", spec="C3/4s2pn-C2/4n-F16"), run, progress=False)
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    want = predictor.outputs(main, side)
+    np.testing.assert_allclose(run_onnx(export_run(run, "onnx", tmp_path / "m.onnx", optimize=False), main, side), want, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(run_torchscript(export_run(run, "torchscript", tmp_path / "m.pt"), main, side), want, rtol=0, atol=1e-5)
+
+
 def test_regression_export_gives_values_in_problem_units(tmp_path):
     run = _run(tmp_path, "stack", problem="toy-distance-v1")
     predictor = Predictor.from_run(run, device="cpu")

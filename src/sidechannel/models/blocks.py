@@ -19,24 +19,57 @@ def pool_nd(ndim: int) -> type[nn.Module]:
     return {2: nn.MaxPool2d, 3: nn.MaxPool3d}[ndim]
 
 
+def norm_nd(ndim: int) -> type[nn.Module]:
+    return {2: nn.BatchNorm2d, 3: nn.BatchNorm3d}[ndim]
+
+
+def maybe_norm(norm: bool, channels: int, ndim: int) -> nn.Module:
+    """The batch norm of a spec's `n` suffix, or the identity."""
+    return norm_nd(ndim)(channels) if norm else nn.Identity()
+
+
 class ConvLayer(Protocol):
     """What a conv-stage convolution is constructed with; `forward(x, side)`.
 
-    Architectures that condition the convolutions on the side channel (input-modulated
-    kernel, FiLM) pass their own type implementing this."""
+    stride and padding (per axis) and norm (batch norm before the ReLU) come from the
+    spec's suffixes (see `spec`). Architectures that condition the convolutions on the
+    side channel (input-modulated kernel, FiLM) pass their own type implementing this."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int, **options): ...
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel: tuple[int, ...],
+        *,
+        side_dim: int,
+        stride: tuple[int, ...],
+        padding: tuple[int, ...],
+        norm: bool,
+        **options,
+    ): ...
 
 
 class PlainConv(nn.Module):
-    """A standard valid convolution followed by ReLU; ignores the side channel."""
+    """A standard convolution (valid unless padded), optional batch norm, ReLU; ignores
+    the side channel. With the norm the convolution has no bias (the norm's shift is one)."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int = 0):
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel: tuple[int, ...],
+        *,
+        side_dim: int = 0,
+        stride: int | tuple[int, ...] = 1,
+        padding: int | tuple[int, ...] = 0,
+        norm: bool = False,
+    ):
         super().__init__()
-        self.conv = conv_nd(len(kernel))(in_ch, out_ch, kernel)
+        self.conv = conv_nd(len(kernel))(in_ch, out_ch, kernel, stride=stride, padding=padding, bias=not norm)
+        self.norm = maybe_norm(norm, out_ch, len(kernel))
 
     def forward(self, x: torch.Tensor, side: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.relu(self.conv(x))
+        return torch.relu(self.norm(self.conv(x)))
 
 
 class ConvStage(nn.Module):
@@ -59,7 +92,8 @@ class ConvStage(nn.Module):
         ch = in_ch
         for layer in layers:
             if isinstance(layer, Conv):
-                blocks.append(conv_layer(ch, layer.channels, layer.kernel, side_dim=side_dim, **conv_options))
+                geometry = {"stride": layer.stride, "padding": layer.padding, "norm": layer.norm}
+                blocks.append(conv_layer(ch, layer.channels, layer.kernel, side_dim=side_dim, **geometry, **conv_options))
                 ch = layer.channels
             else:
                 blocks.append(pool_nd(len(layer.rate))(layer.rate))

@@ -9,7 +9,9 @@ From "FiLM: Visual Reasoning with a General Conditioning Layer", without its bat
 each conv layer with its own generator net side -> hidden -> 2 * out_ch. The generator
 predicts 1 + gamma, and its last layer starts near zero (weights of std 0.01 / sqrt(H),
 zero bias), so the network starts as the plain CNN it modulates, with gradients already
-reaching the side channel. There is no normalization layer, as in the paper's CNNs.
+reaching the side channel. There is no normalization layer, as in the paper's CNNs,
+unless the spec asks for one (`n`): then the batch norm comes between the convolution and
+FiLM, where Perez et al. have it.
 """
 
 from __future__ import annotations
@@ -20,25 +22,37 @@ import torch
 from torch import nn
 
 from sidechannel.models.base import SideChannelNet
-from sidechannel.models.blocks import ConvStage, Head, conv_nd, mlp
+from sidechannel.models.blocks import ConvStage, Head, conv_nd, maybe_norm, mlp
 from sidechannel.models.registry import register_model
 
 INIT_STD = 0.01  # of gamma and beta at initialization, for unit-scale hidden features
 
 
 class FiLMConv(nn.Module):
-    """Valid convolution, FiLM, ReLU: a `blocks.ConvLayer` for ConvStage."""
+    """Convolution, optional batch norm, FiLM, ReLU: a `blocks.ConvLayer` for ConvStage."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int, hidden: int = 64):
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel: tuple[int, ...],
+        *,
+        side_dim: int,
+        stride: int | tuple[int, ...] = 1,
+        padding: int | tuple[int, ...] = 0,
+        norm: bool = False,
+        hidden: int = 64,
+    ):
         super().__init__()
-        self.conv = conv_nd(len(kernel))(in_ch, out_ch, kernel)
+        self.conv = conv_nd(len(kernel))(in_ch, out_ch, kernel, stride=stride, padding=padding, bias=not norm)
+        self.norm = maybe_norm(norm, out_ch, len(kernel))
         self.generator = mlp(side_dim, [hidden] if hidden > 0 else [], 2 * out_ch)
         last = self.generator[-1]
         nn.init.normal_(last.weight, 0.0, INIT_STD / math.sqrt(last.in_features))
         nn.init.zeros_(last.bias)
 
     def forward(self, x: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        y = self.conv(x)  # (B, O, *s)
+        y = self.norm(self.conv(x))  # (B, O, *s)
         gamma, beta = self.generator(side).view(side.shape[0], 2, -1, *(1,) * (y.dim() - 2)).unbind(1)  # (B, O, 1...)
         return torch.relu((1 + gamma) * y + beta)
 

@@ -59,8 +59,9 @@ from torch import nn
 
 from sidechannel.errors import UserError
 from sidechannel.models.base import SideChannelNet
-from sidechannel.models.blocks import ConvStage, Head
+from sidechannel.models.blocks import ConvStage, Head, maybe_norm
 from sidechannel.models.registry import register_model
+from sidechannel.models.spec import conv_output
 
 _CONV = {2: F.conv2d, 3: F.conv3d}
 _IMPLS = ("auto", "bmm", "grouped", "loop")
@@ -73,45 +74,78 @@ _IMPLS = ("auto", "bmm", "grouped", "loop")
 AUTO_LOOP_FLOPS = 20e6
 
 
+def _per_axis(value: int | tuple[int, ...], ndim: int) -> tuple[int, ...]:
+    value = (value,) if isinstance(value, int) else tuple(value)
+    return value * ndim if len(value) == 1 else value
+
+
 @functools.lru_cache(maxsize=64)
-def _window_index(spatial: tuple[int, ...], kernel: tuple[int, ...], device: str) -> torch.Tensor:
-    """(L * K,) flat input positions of the windows of a valid convolution: entry
+def _window_index(spatial: tuple[int, ...], kernel: tuple[int, ...], stride: tuple[int, ...], device: str) -> torch.Tensor:
+    """(L * K,) flat input positions of the windows of an unpadded convolution: entry
     p * K + q is the input position under kernel offset q at output position p."""
     grid = torch.arange(math.prod(spatial)).view(spatial)
-    out = tuple(s - k + 1 for s, k in zip(spatial, kernel))
-    windows = grid.as_strided((*out, *kernel), (*grid.stride(), *grid.stride()))  # (*out, *kernel)
+    out = conv_output(spatial, kernel, stride, (0,) * len(kernel))
+    steps = tuple(g * z for g, z in zip(grid.stride(), stride))
+    windows = grid.as_strided((*out, *kernel), (*steps, *grid.stride()))  # (*out, *kernel)
     return windows.reshape(-1).to(device)
 
 
-def conv_bmm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, kernel: tuple[int, ...]) -> torch.Tensor:
-    """Per-example valid convolution as one batched matrix product.
+def conv_bmm(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    kernel: tuple[int, ...],
+    stride: int | tuple[int, ...] = 1,
+    padding: int | tuple[int, ...] = 0,
+) -> torch.Tensor:
+    """Per-example convolution as one batched matrix product.
 
     x (B, C, *s); weight (B, O, K*C) ordered (kernel offset..., channel); bias (B, O).
     Returns (B, O, *out), stored channels-last, which the next layer's patches want.
 
     The patches are gathered with index_select, whose backward (index_add) is the col2im
-    the gradient needs; channels-last makes every gathered row a whole channel vector."""
-    b, c, *spatial = x.shape
+    the gradient needs; channels-last makes every gathered row a whole channel vector.
+    Padding pads the channels-last copy, which stays channels-last."""
+    stride, padding = _per_axis(stride, len(kernel)), _per_axis(padding, len(kernel))
+    xl = x.movedim(1, -1)  # (B, *s, C); free when x is already channels-last
+    if any(padding):
+        xl = F.pad(xl, [0, 0, *(q for q in reversed(padding) for _ in range(2))])
+    b, *spatial, c = xl.shape
     o = weight.shape[1]
-    out = [s - k + 1 for s, k in zip(spatial, kernel)]
-    xl = x.movedim(1, -1).reshape(b, -1, c)  # (B, S, C); free when x is already channels-last
-    index = _window_index(tuple(spatial), kernel, str(x.device))
+    out = conv_output(spatial, kernel, stride, (0,) * len(kernel))
+    xl = xl.reshape(b, -1, c)  # (B, S, C)
+    index = _window_index(tuple(spatial), kernel, stride, str(x.device))
     patches = xl.index_select(1, index).view(b, math.prod(out), -1)  # (B, L, K*C)
     y = torch.baddbmm(bias.unsqueeze(1), patches, weight.transpose(1, 2))  # (B, L, O)
     return y.view(b, *out, o).movedim(-1, 1)
 
 
 class ModulatedConv(nn.Module):
-    """Valid convolution + ReLU whose out_ch kernels (and biases) come from out_ch
-    independent nets side -> hidden -> in_ch * prod(kernel) + 1 (see the module docstring).
+    """Convolution (optional batch norm) + ReLU whose out_ch kernels (and biases) come
+    from out_ch independent nets side -> hidden -> in_ch * prod(kernel) + 1 (see the
+    module docstring). The generated biases stay with a norm: they differ per example.
 
     Parameters: w1 (O, d, H), b1 (O, H), w2 (O, H, K*C + 1), b2 (O, K*C + 1)."""
 
-    def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, ...], *, side_dim: int, hidden: int = 32, impl: str = "auto"):
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        kernel: tuple[int, ...],
+        *,
+        side_dim: int,
+        stride: int | tuple[int, ...] = 1,
+        padding: int | tuple[int, ...] = 0,
+        norm: bool = False,
+        hidden: int = 32,
+        impl: str = "auto",
+    ):
         super().__init__()
         if impl not in _IMPLS:
             raise UserError(f"kernel: impl must be one of {', '.join(_IMPLS)}, got {impl!r}")
         self.in_ch, self.out_ch, self.kernel, self.impl = in_ch, out_ch, tuple(kernel), impl
+        self.stride, self.padding = _per_axis(stride, len(kernel)), _per_axis(padding, len(kernel))
+        self.norm = maybe_norm(norm, out_ch, len(kernel))
         fan_in = in_ch * math.prod(kernel)
         n_out = fan_in + 1  # kernel weights and the bias
         if hidden > 0:
@@ -162,7 +196,7 @@ class ModulatedConv(nn.Module):
             return "bmm"  # the one form whose traced graph does not fix the batch size
         if x.device.type != "cpu":
             return "grouped"
-        positions = math.prod(s - k + 1 for s, k in zip(x.shape[2:], self.kernel))
+        positions = math.prod(conv_output(x.shape[2:], self.kernel, self.stride, self.padding))
         flops = 2 * self.out_ch * self.in_ch * math.prod(self.kernel) * positions
         return "loop" if flops >= AUTO_LOOP_FLOPS else "bmm"
 
@@ -170,9 +204,9 @@ class ModulatedConv(nn.Module):
         impl = self.resolve_impl(x)
         if impl == "bmm":
             weight, bias = self._flat_kernels(side)
-            return torch.relu(conv_bmm(x, weight, bias, self.kernel))
+            return torch.relu(self.norm(conv_bmm(x, weight, bias, self.kernel, self.stride, self.padding)))
         weight, bias = self.kernels(side)
-        conv = _CONV[len(self.kernel)]
+        conv = functools.partial(_CONV[len(self.kernel)], stride=self.stride, padding=self.padding)
         b = x.shape[0]
         if impl == "loop":
             y = torch.cat([conv(xi, wi, bi) for xi, wi, bi in zip(x.split(1), weight.unbind(), bias.unbind())])
@@ -182,8 +216,9 @@ class ModulatedConv(nn.Module):
                 weight.reshape(b * self.out_ch, self.in_ch, *self.kernel),  # (B*O, C, *k)
                 bias.reshape(b * self.out_ch),
                 groups=b,
-            ).reshape(b, self.out_ch, *(s - k + 1 for s, k in zip(x.shape[2:], self.kernel)))
-        return torch.relu(y)
+            )
+            y = y.reshape(b, self.out_ch, *y.shape[2:])
+        return torch.relu(self.norm(y))
 
 
 @register_model("kernel")

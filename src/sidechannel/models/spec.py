@@ -7,6 +7,21 @@ connected layers of width 100. `Cx/y` takes a scalar side or a tuple shape such 
 fully connected layer of width x. Convolutions are valid (unpadded) and every layer is
 followed by ReLU, as in the paper (Section III-A). The output layer is not written: its
 size follows from the task.
+
+Beyond the paper, what compute-efficient CNNs use, opt-in by suffixes of a convolution,
+written in this order: `Cx/y[sz][p][n]`.
+
+    s z   stride z per axis (a side or a tuple, like the kernel): `C5/32s2`, `C2/16s(2,2,1)`
+    p     'same' padding: (k - 1) / 2 zeros on both sides of every axis, so with stride 1
+          the output keeps the input's size; odd kernels only (an even one is rejected)
+    n     batch norm between the convolution and its ReLU; the convolution then has no
+          bias of its own (the norm's shift replaces it), except where its kernels are
+          generated per example (the input-modulated kernel)
+
+An axis of size s under kernel k, padding q (0, or (k - 1) / 2 with `p`) and stride z
+gives floor((s + 2q - k) / z) + 1 cells, as torch's convolutions do. `C3/32s2pn` on
+1x100x100 gives 32x50x50. Without a suffix a token means what the paper's does, so every
+Table I network builds exactly as before.
 """
 
 from __future__ import annotations
@@ -23,6 +38,14 @@ class Conv:
     kernel: tuple[int, ...]  # one entry per spatial axis
     channels: int
     token: str
+    stride: tuple[int, ...] = (1,)
+    same: bool = False  # 'same' padding, (k - 1) / 2 per side (`p`)
+    norm: bool = False  # batch norm before the ReLU (`n`)
+
+    @property
+    def padding(self) -> tuple[int, ...]:
+        """Zeros added on each side of every axis."""
+        return tuple((k - 1) // 2 if self.same else 0 for k in self.kernel)
 
 
 @dataclass(frozen=True)
@@ -40,7 +63,7 @@ class FC:
 Layer = Conv | Pool | FC
 
 _SIZE = r"(\d+|\(\s*\d+(?:\s*,\s*\d+)*\s*\))"
-_CONV = re.compile(rf"C{_SIZE}/(\d+)")
+_CONV = re.compile(rf"C{_SIZE}/(\d+)(?:s{_SIZE})?(p?)(n?)")
 _POOL = re.compile(rf"M{_SIZE}")
 _FC = re.compile(r"F(\d+)")
 
@@ -61,7 +84,10 @@ def parse_spec(spec: str) -> list[Layer]:
     layers: list[Layer] = []
     for token in _tokens(spec):
         if m := _CONV.fullmatch(token):
-            layer: Layer = Conv(_size(m[1]), int(m[2]), token)
+            stride = _size(m[3]) if m[3] else (1,)
+            layer: Layer = Conv(_size(m[1]), int(m[2]), token, stride, same=bool(m[4]), norm=bool(m[5]))
+            if layer.same and any(k % 2 == 0 for k in layer.kernel):
+                raise UserError(f"layer token {token!r} in spec {spec!r}: 'same' padding (p) needs an odd kernel")
         elif m := _POOL.fullmatch(token):
             layer = Pool(_size(m[1]), token)
         elif m := _FC.fullmatch(token):
@@ -69,7 +95,8 @@ def parse_spec(spec: str) -> list[Layer]:
         else:
             raise UserError(
                 f"bad layer token {token!r} in spec {spec!r}; expected Cx/y (x a side or a "
-                "tuple like (2,2,3), y kernels), Mx (pool rate) or Fx (width)"
+                "tuple like (2,2,3), y kernels; then optionally sz stride, p same padding, n batch norm, "
+                "in that order), Mx (pool rate) or Fx (width)"
             )
         if any(v <= 0 for v in _values(layer)):
             raise UserError(f"layer token {token!r} in spec {spec!r} has a zero size")
@@ -83,7 +110,7 @@ def parse_spec(spec: str) -> list[Layer]:
 
 def _values(layer: Layer) -> tuple[int, ...]:
     if isinstance(layer, Conv):
-        return (*layer.kernel, layer.channels)
+        return (*layer.kernel, layer.channels, *layer.stride)
     if isinstance(layer, Pool):
         return layer.rate
     return (layer.width,)
@@ -93,7 +120,7 @@ def _values(layer: Layer) -> tuple[int, ...]:
 class ResolvedSpec:
     """A spec checked against a main-channel shape.
 
-    conv:   the Conv/Pool layers, each with its kernel or rate expanded to the grid's rank.
+    conv:   the Conv/Pool layers, each with its kernel, stride or rate expanded to the grid's rank.
     fc:     widths of the fully connected layers.
     shapes: the (channels, *spatial) tensor shape before the first layer and after each
             conv-stage layer; shapes[-1] is what the FC stage flattens.
@@ -111,6 +138,11 @@ class ResolvedSpec:
     def pool_indices(self) -> list[int]:
         """Position in `conv` of each pooling layer, in order."""
         return [i for i, layer in enumerate(self.conv) if isinstance(layer, Pool)]
+
+
+def conv_output(spatial, kernel, stride, padding) -> tuple[int, ...]:
+    """Output size per axis of a convolution: floor((s + 2q - k) / z) + 1."""
+    return tuple((s + 2 * q - k) // z + 1 for s, k, z, q in zip(spatial, kernel, stride, padding))
 
 
 def _expand(size: tuple[int, ...], rank: int, token: str, shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -140,10 +172,12 @@ def resolve_spec(spec: str | list[Layer], main_shape: tuple[int, ...]) -> Resolv
             continue
         if isinstance(layer, Conv):
             k = _expand(layer.kernel, rank, layer.token, shape)
-            if any(ki > si for ki, si in zip(k, shape[1:])):
+            z = _expand(layer.stride, rank, layer.token, shape)
+            layer = Conv(k, layer.channels, layer.token, z, layer.same, layer.norm)
+            if any(ki > si + 2 * qi for ki, si, qi in zip(k, shape[1:], layer.padding)):
                 raise UserError(f"kernel of {layer.token!r} is larger than its input {shape}")
-            shape = (layer.channels, *(si - ki + 1 for si, ki in zip(shape[1:], k)))
-            conv.append(Conv(k, layer.channels, layer.token))
+            shape = (layer.channels, *conv_output(shape[1:], k, z, layer.padding))
+            conv.append(layer)
         else:
             r = _expand(layer.rate, rank, layer.token, shape)
             if any(ri > si for ri, si in zip(r, shape[1:])):

@@ -2,9 +2,13 @@
 example, and activation memory per example.
 
 FLOPs come from `torch.utils.flop_counter.FlopCounterMode` over one forward and backward
-pass, with one correction: its formula for a convolution's weight gradient ignores
-`groups` and so counts a grouped convolution (the input-modulated kernel's `grouped`
-form, groups = batch) `groups` times over; `_conv_backward_flop` divides that term back.
+pass: two per multiply-add of the convolutions (any stride and padding: it counts the
+output positions there are) and of the matrix products. Elementwise work (ReLU, pooling,
+batch norm, biases) is not counted: a few operations per activation, against a
+convolution's 2 * prod(kernel) * in_channels per output. One correction: its formula
+for a convolution's weight gradient ignores `groups` and so counts a grouped
+convolution (the input-modulated kernel's `grouped` form, groups = batch) `groups`
+times over; `_conv_backward_flop` divides that term back.
 Activation memory is the bytes of the tensors autograd saves for the backward
 pass (`torch.autograd.graph.saved_tensors_hooks`), taken at two batch sizes so that the
 parameters, which autograd also saves, cancel out.
