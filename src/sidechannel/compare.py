@@ -36,7 +36,7 @@ from sidechannel.fsio import locks_folder
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
 from sidechannel.precision import pick_device
 from sidechannel.presets import PRESETS, Preset
-from sidechannel.problems import Problem, get_problem
+from sidechannel.problems import Problem, get_problem, problem_spec
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import (
     clear_failure,
@@ -251,7 +251,7 @@ def plan(
         if unknown:
             raise UserError(f"unknown training options {', '.join(unknown)}")
         base = replace(base, **overrides)
-    base = replace(base, spec=base.spec or problem.spec)  # as train() writes it, so folders compare equal
+    base = replace(base, spec=problem_spec(problem, base.spec))  # as train() writes it, so folders compare equal
     resolve_spec(base.spec, problem.main_shape)  # a network that does not fit the grid fails here, not in every run
     _check_budget(base)
     out = Path(out)

@@ -31,7 +31,7 @@ class TrainConfig:
     arch: str = "mixin"
     """Architecture with options, e.g. `activation:hidden=1000`."""
     spec: str | None = None
-    """Layer spec in the paper's notation; default: the problem's Table I network."""
+    """Layer spec in the paper's notation, or the name of one of the problem's networks (`efficient`); default: the problem's Table I network. A run saves the layer string."""
     data: str | None = None
     """Training dataset file; default: generate `train_size` examples from the seed."""
     test_data: str | None = None

@@ -50,7 +50,7 @@ from sidechannel.fsio import folder_lock
 from sidechannel.models import arch_family, build_model
 from sidechannel.normalize import Normalizer, predict
 from sidechannel.precision import autocast, grad_scaler, memory_format, pick_device, resolve_precision, to_memory_format
-from sidechannel.problems import Batch
+from sidechannel.problems import Batch, problem_spec
 from sidechannel.runs import load_checkpoint, save_checkpoint
 from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded
 
@@ -124,7 +124,7 @@ class Run:
         cfg.validate()
         self.rank, self.world = _dist_info()
         problem = config_problem(cfg)
-        self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=cfg.spec or problem.spec)
+        self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=problem_spec(problem, cfg.spec))
         self.problem, self.task, self.out = problem, problem.task, out
         if cfg.batch_size % self.world:
             raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")

@@ -39,7 +39,12 @@ def models(
     problem: Annotated[Optional[str], typer.Option(help="Take shapes and spec from this problem (e.g. 2d-block).")] = None,
     main: Annotated[Optional[str], typer.Option(help="Main-channel shape, e.g. 1x20x20 or 1x20x20x20.")] = None,
     side: Annotated[Optional[int], typer.Option(help="Side-channel size d.")] = None,
-    spec: Annotated[Optional[str], typer.Option(help="Layers in the paper's notation, e.g. C3/50-M2-C4/30-M2-F100-F100.")] = None,
+    spec: Annotated[
+        Optional[str],
+        typer.Option(
+            help="Layers in the paper's notation, e.g. C3/50-M2-C4/30-M2-F100-F100, or with --problem a name of its networks (efficient)."
+        ),
+    ] = None,
     out_dim: Annotated[int, typer.Option(help="Outputs: classes, or 1 for regression.")] = 2,
     arch: Annotated[
         Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=10 (repeatable; default all).")
@@ -59,11 +64,11 @@ def models(
         check_file_target(json_out)
 
     if problem is not None:
-        from sidechannel.problems import get_problem
+        from sidechannel.problems import get_problem, problem_spec
 
         p = get_problem(problem)
         main_shape, side_dim, out_dim = p.main_shape, p.side_dim, p.out_dim
-        spec = spec or p.spec
+        spec = problem_spec(p, spec)
         title = f"{p.id}: main {'x'.join(map(str, main_shape))}, side {side_dim}, {spec}"
     else:
         if main is None or side is None or spec is None:

@@ -55,7 +55,10 @@ def recipes(
     train_size: Annotated[int, typer.Option(help="The paper recipe's fixed training set (the paper preset's 1,000,000).")] = 1_000_000,
     val_size: Annotated[int, typer.Option(help="Validation examples (the curve, time to the paper's cell).")] = 5_000,
     batch_size: Annotated[int, typer.Option(help="Mini-batch size of every run.")] = 100,
-    spec: Annotated[Optional[str], typer.Option(help="Network instead of the problem's Table I one.")] = None,
+    spec: Annotated[
+        Optional[str],
+        typer.Option(help="Network instead of the problem's Table I one: a layer string or a name of the problem's networks (efficient)."),
+    ] = None,
     test_size: Annotated[int, typer.Option(help="Held-out test examples, evaluated once per run.")] = 5_000,
     threads: Annotated[int, typer.Option(help="Torch CPU threads per run.")] = 1,
     out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/recipes__{problem}. Running again resumes it.")] = None,

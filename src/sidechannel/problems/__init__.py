@@ -5,7 +5,7 @@ Importing this package registers every built-in problem, then those of plugins
 """
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem, register_variant
+from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, problem_spec, register_problem, register_variant
 
 # Each module below registers its problems on import, in Table I's order (the registry's).
 # isort: off
@@ -40,6 +40,7 @@ __all__ = [
     "check_problem",
     "get_problem",
     "list_problems",
+    "problem_spec",
     "register_problem",
     "register_variant",
 ]

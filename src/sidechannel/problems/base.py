@@ -12,6 +12,7 @@ docstring is its spec table.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -52,6 +53,9 @@ class Problem:
     num_classes: ClassVar[int] = 0  # classification only
     target_range: ClassVar[tuple[float, float]]  # min and max possible target
     spec: ClassVar[str]  # the network of Table I in the paper's layer notation
+    # Named networks beyond Table I, e.g. {"efficient": "C2/16s2n-..."}, which `--spec
+    # NAME` selects (see `problem_spec`); names are lower case, so no layer string is one.
+    specs: ClassVar[dict[str, str]] = {}
     # Table II of the paper: architecture -> error (fraction for classification,
     # RMSE for regression); None where the paper reports "T!" (did not converge).
     paper_errors: ClassVar[dict[str, float | None]] = {}
@@ -151,6 +155,25 @@ class Problem:
         """Draw example `i` of `batch` on `ax`: the grid, the segment or path, the label
         in the title (the pictures of `sidechannel show`)."""
         raise NotImplementedError(f"problem {self.id} has no picture")
+
+
+SPEC_NAME = re.compile(r"[a-z][a-z0-9_]*")  # layer tokens start upper case: C, M, F
+
+
+def problem_spec(problem: Problem, spec: str | None) -> str:
+    """The layer string a run of `problem` builds for a `--spec` value: the Table I
+    network for None (or empty), the problem's network of that name for a name such as
+    `efficient`, else `spec` itself, a layer string (checked when the model is built)."""
+    if not spec:
+        return problem.spec
+    if not SPEC_NAME.fullmatch(spec):
+        return spec
+    if spec not in problem.specs:
+        raise UserError(
+            f"problem {problem.id} has no network named {spec!r}; its named networks: {', '.join(problem.specs) or '(none)'}"
+            " (or give a layer string such as C3/50-M2-F100)"
+        )
+    return problem.specs[spec]
 
 
 _REGISTRY: dict[str, type[Problem]] = {}

@@ -15,7 +15,7 @@ import re
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import _REGISTRY, Batch, Problem
+from sidechannel.problems.base import _REGISTRY, SPEC_NAME, Batch, Problem
 from sidechannel.tasks import Task
 
 
@@ -92,6 +92,11 @@ def _check_attributes(problem, fail) -> None:
             fail("attributes", f"a classification target_range is (0, num_classes - 1), got {problem.target_range}")
     if not isinstance(problem.spec, str) or not problem.spec:
         fail("attributes", "spec (the network in the paper's layer notation) must be a non-empty string")
+    specs = problem.specs
+    if not isinstance(specs, dict) or not all(
+        isinstance(k, str) and SPEC_NAME.fullmatch(k) and isinstance(v, str) and v for k, v in specs.items()
+    ):
+        fail("attributes", f"specs must map lower-case names (e.g. 'efficient') to layer strings, got {specs!r}")
 
 
 _TABLE_ROWS = ("Main channel", "Side channel", "Target")

@@ -25,6 +25,9 @@ from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_
 from sidechannel.tasks import REGRESSION, Task
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
+# Beyond the paper, `--spec efficient`: a 4x4 patch stem, 'same' 3x3 convolutions with
+# batch norm, one pool (where stack:at=1 joins) and a strided convolution; 6x6x64 features.
+_EFFICIENT = "C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100"
 _SIZE = 100
 
 
@@ -116,6 +119,7 @@ class _Col2D(Problem):
     grid_shape: ClassVar[tuple[int, ...]] = (_SIZE, _SIZE)
     task: ClassVar[Task] = REGRESSION
     spec: ClassVar[str] = _SPEC
+    specs: ClassVar[dict[str, str]] = {"efficient": _EFFICIENT}
 
     def generate(self, n: int, rng: np.random.Generator) -> Batch:
         return self.generate_with_disks(n, rng)[0]
@@ -156,6 +160,11 @@ class Col2DF(_Col2D):
     |              | 3-fold rotation (332 / 3 is no integer; nor are cells onto       |
     |              | cells), and its mirror reverses the direction of travel          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
+    | Efficient    | `efficient` (beyond the paper):                                  |
+    |              | C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100; training FLOPs  |
+    |              | per example 1/25 of Table I's (baseline, mixin), 1/31 (stack),   |
+    |              | 1/26 (activation:hidden=10), 1/11 (activation:hidden=1000), 1/21 |
+    |              | (kernel)                                                         |
 
     The path is closed so that "the first collision ahead" always exists; that is why
     the paper keeps only obstacle sets touching the path, and why its range ends at
@@ -319,6 +328,11 @@ class Col2DV(_Col2D):
     |              | velocity move together (100 - x rounds to float32); target         |
     |              | unchanged                                                          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
+    | Efficient    | `efficient` (beyond the paper):                                    |
+    |              | C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100; training FLOPs    |
+    |              | per example 1/25 of Table I's (baseline, mixin), 1/26 (stack:at=1, |
+    |              | activation:hidden=10), 1/35 (stack), 1/11                          |
+    |              | (activation:hidden=1000), 1/21 (kernel)                            |
 
     Version history: v1, first version.
     """

@@ -349,6 +349,11 @@ class Block3D(_LineCollision):
     |              | paper's Base cell (25.2%): 75% collide, grid-only 24.7%,         |
     |              | side-only 24% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
+    | Efficient    | `efficient` (beyond the paper):                                  |
+    |              | C2/16s2n-C3/16n-M2-C3/32n-F100-F100; training FLOPs per example  |
+    |              | 1/6.9 of Table I's (baseline, mixin), 1/7.5 (stack:at=1), 1/7.4  |
+    |              | (activation:hidden=10), 1/2.9 (activation:hidden=1000, whose map |
+    |              | net alone costs 54 MFLOPs), 1/6.6 (kernel)                       |
 
     Version history: v1, first version.
     """
@@ -365,6 +370,9 @@ class Block3D(_LineCollision):
         "baseline": 0.252,
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
+    # Beyond the paper: a 2x2x2 patch stem (its 16 channels can carry all 8 cells), then Table
+    # I's shape at 16 and 32 channels; its pool is where stack:at=1 joins.
+    specs: ClassVar[dict[str, str]] = {"efficient": "C2/16s2n-C3/16n-M2-C3/32n-F100-F100"}
 
     num_boxes: int = 12
     """Cuboids per grid (they may overlap)."""
