@@ -4,7 +4,7 @@ Importing this package registers every built-in problem, then those of plugins
 (entry point group `sidechannel.problems`, see sidechannel/plugins.py).
 """
 
-from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, register_problem, register_variant
+from sidechannel.problems.base import Batch, Problem, Task, get_problem, list_problems, problem_spec, register_problem, register_variant
 
 # Each module below registers its problems on import, in Table I's order (the registry's).
 # isort: off
@@ -37,6 +37,7 @@ __all__ = [
     "check_problem",
     "get_problem",
     "list_problems",
+    "problem_spec",
     "register_problem",
     "register_variant",
 ]
