@@ -1,11 +1,15 @@
-"""Milliseconds per training step of each paper problem's Table I network, per
-architecture of the paper's set, at the batch the `cpu` preset uses: the numbers the
-`cpu` preset's per-problem budgets are sized from (sidechannel.compare.PRESETS).
+"""Milliseconds per training step of each paper problem's network under a preset (its
+Table I network, or the preset's `spec`, e.g. the `fast` preset's `efficient` networks), per
+architecture of the paper's set, at the preset's batch: the numbers the `cpu` and `fast`
+presets' per-problem budgets are sized from (sidechannel.presets.PRESETS).
 
-    OMP_NUM_THREADS=1 nice python benchmarks/preset_steps.py [--steps 3] [--json benchmarks/results/preset_steps.json]
+    OMP_NUM_THREADS=1 nice python benchmarks/preset_steps.py [--preset fast] [--steps 3] [--json F]
 
-Random inputs of the problem's shapes (no data generation); one warm-up step, then the
-median of `--steps` timed Adam steps, fp32, one thread. Prints a table and writes JSON.
+Random inputs of the problem's shapes; one warm-up step, then the median of `--steps` timed
+Adam steps, fp32 (what `--precision auto` picks on a CPU without bf16 units), one thread.
+Also the generator's milliseconds for one batch (what an online run adds, in its prefetch
+thread), and, from both, the hours the whole `reproduce --preset P --jobs 2` takes at the
+preset's steps (two runs at a time; evaluations not counted). Prints a table and writes JSON.
 `--batch-scale` multiplies the preset's batches. The committed results were measured before
 the preset halved the batch of the 100x100 problems (32 -> 16) and of Col Arm (16 -> 8);
 each row records its batch.
@@ -19,19 +23,20 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from sidechannel.compare import default_archs, machine_description
 from sidechannel.models import build_model, parse_arch
 from sidechannel.presets import PRESETS
-from sidechannel.problems import get_problem, list_problems
+from sidechannel.problems import get_problem, list_problems, problem_spec
 
 
-def step_ms(problem, arch: str, batch: int, steps: int) -> float:
+def step_ms(problem, arch: str, batch: int, steps: int, spec: str | None = None) -> float:
     name, options = parse_arch(arch)
     torch.manual_seed(0)
     model = build_model(
-        name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=problem.spec, **options
+        name, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=spec or problem.spec, **options
     )
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     main = (torch.rand(batch, *problem.main_shape) < 0.3).float()
@@ -45,6 +50,15 @@ def step_ms(problem, arch: str, batch: int, steps: int) -> float:
         opt.zero_grad(set_to_none=True)
         loss_fn(model(main, side), target).backward()
         opt.step()
+        times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times[1:])
+
+
+def generate_ms(problem, batch: int, steps: int) -> float:
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        problem.generate(batch, np.random.default_rng(i))
         times.append(time.perf_counter() - t0)
     return 1000 * statistics.median(times[1:])
 
@@ -63,12 +77,41 @@ def main() -> None:
     rows = []
     for pid in ids:
         problem = get_problem(pid)
-        batch = max(1, round(preset.budget(problem.id).batch_size * args.batch_scale))
+        budget = preset.budget(problem.id)
+        batch = max(1, round(budget.batch_size * args.batch_scale))
+        spec = problem_spec(problem, budget.spec)
+        gen = generate_ms(problem, batch, args.steps) if preset.recipe == "fast" else 0.0
         for arch in default_archs(problem, preset):
-            ms = step_ms(problem, arch, batch, args.steps)
-            rows.append({"problem": problem.id, "arch": arch, "batch": batch, "ms_per_step": ms})
-            print(f"{problem.id:14s} {arch:26s} batch {batch:4d} {ms:9.1f} ms/step", flush=True)
-    meta = {"machine": machine_description(), "threads": 1, "torch": torch.__version__, "steps_timed": args.steps, "preset": args.preset}
+            ms = step_ms(problem, arch, batch, args.steps, spec)
+            hours = budget.steps * (ms + gen) / 3.6e6
+            rows.append(
+                {
+                    "problem": problem.id,
+                    "arch": arch,
+                    "spec": spec,
+                    "batch": batch,
+                    "ms_per_step": ms,
+                    "generate_ms": gen,
+                    "steps": budget.steps,
+                    "hours": hours,
+                }
+            )
+            print(
+                f"{problem.id:22s} {arch:26s} batch {batch:4d} {ms:9.1f} ms/step + {gen:7.1f} ms generation, {budget.steps:6d} steps: {hours:5.2f} h",
+                flush=True,
+            )
+    total = sum(r["hours"] for r in rows)
+    print(f"all runs: {total:.2f} h of one thread; reproduce --preset {args.preset} --jobs 2: about {total / 2:.2f} h")
+    meta = {
+        "machine": machine_description(),
+        "threads": 1,
+        "torch": torch.__version__,
+        "steps_timed": args.steps,
+        "preset": args.preset,
+        "precision": "fp32",
+        "hours_one_thread": total,
+        "hours_jobs_2": total / 2,
+    }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
 

@@ -637,6 +637,7 @@ def reproduce(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
+    problem_ids = parse_problems(",".join(problem_ids))  # registered ids with their version: the folders' names
     plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
     for meta, _ in plans:
         _write_meta(out / meta["problem"], meta)

@@ -55,7 +55,7 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     if best is None:
         return None
     done = [read_summary(folder / run_name(problem.id, best["arch"], seed)) for seed in meta["seeds"]]
-    done = [s for s in done if s is not None and s.get("status") == "finished"]
+    done = [s for s in done if s is not None and s.get("test_error") is not None]
     if not done:
         return None
     out = table1_folder(folder)
@@ -77,7 +77,9 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
         }
     ratio = saved["costs"]["efficient"]["step"] / saved["costs"]["table1"]["step"]
     steps = max(10, round(saved["efficient_steps"] * ratio))
+    same = ("batch_size", "lr", "train_size", "val_size", "test_size", "eval_subset", "smooth", "problem_params", "weight_decay")
     overrides = {
+        **{k: c[k] for k in same if k in c},
         "spec": problem.spec,
         "steps": steps,
         "time_limit": CAP * saved["efficient_cpu_seconds"],

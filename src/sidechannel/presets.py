@@ -116,6 +116,41 @@ _CPU_BUDGETS = {
     ),
 }
 
+# The `fast` preset (beyond the paper): the fast recipe (online examples, a random symmetry
+# per example where the problem has a group, 2% warm-up then cosine, `auto` precision) on
+# every problem, the five large grids on their `efficient` networks (problem.specs), one
+# activation width. Sized so that `reproduce --preset fast --jobs 2` on the seven problems
+# (their paperbase variants) takes about 4 hours on a 2-core CPU without bf16 units, in
+# fp32 (benchmarks/preset_steps.py --preset fast: ms per step and per generated batch);
+# the equal-time Table I runs come on top. Budgets in steps; time_limit is a safety net.
+_FAST_SAFETY = 3600.0
+
+
+def _fast(steps: int, batch: int, test: int = 5000, spec: str | None = None) -> dict:
+    every = max(10, steps // 60)
+    return dict(
+        steps=steps,
+        batch_size=batch,
+        train_size=steps * batch,  # online: every example fresh; the number a fixed set would need
+        test_size=test,
+        eval_every=every,
+        eval_subset=500,
+        smooth=10,
+        time_limit=_FAST_SAFETY,
+        spec=spec,
+    )
+
+
+_FAST_BUDGETS = {
+    "2d-block": _fast(4000, 100),
+    "2d-indep": _fast(4000, 100),
+    "3d-block": _fast(6000, 32, 2000, "efficient"),
+    "simulation": _fast(6000, 32, 2000, "efficient"),
+    "col2d-f": _fast(6000, 32, 2000, "efficient"),
+    "col2d-v": _fast(6000, 32, 2000, "efficient"),
+    "col-arm": _fast(1500, 16, 1000, "efficient"),
+}
+
 PRESETS = {
     "quick": Preset(
         "quick",
@@ -129,6 +164,14 @@ PRESETS = {
         _QUICK,
         activation_widths=(10, 1000, 2000),
         per_problem=_CPU_BUDGETS,
+    ),
+    "fast": Preset(
+        "fast",
+        "the fast recipe on all seven problems, the large grids on their efficient networks, about 4 hours on 2 CPU cores (--jobs 2)",
+        _QUICK,
+        activation_widths=(1000,),
+        per_problem=_FAST_BUDGETS,
+        recipe="fast",
     ),
     "paper": Preset(
         "paper",
