@@ -23,6 +23,7 @@ from sidechannel.models.summary import _FLOP_FORMULAS, model_size
 from sidechannel.problems import get_problem, list_problems, problem_spec, register_problem
 from sidechannel.runs import load_config
 from sidechannel.train import Run, train
+from sidechannel.tune import tune
 
 
 @dataclass(frozen=True)
@@ -264,3 +265,9 @@ def test_a_comparison_plans_the_layer_string(tmp_path):
     assert {r.config.spec for r in runs} == {"C3/4s2pn-C2/4n-F16"}
     with pytest.raises(UserError, match="has no network named 'efficient'"):
         plan("toy-lookup", tmp_path / "cmp2", archs=["mixin"], overrides={"spec": "efficient"}, device="cpu")
+
+
+def test_tune_refuses_a_missing_name_before_any_folder(tmp_path):
+    with pytest.raises(UserError, match="problem toy-lookup-v1 has no network named 'efficient'"):
+        tune("toy-lookup", tmp_path / "s", trials=1, steps=2, overrides={"spec": "efficient"}, progress=False, isolate=False)
+    assert not (tmp_path / "s").exists()

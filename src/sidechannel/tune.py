@@ -43,6 +43,7 @@ from sidechannel.errors import UserError
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
 from sidechannel.models import list_models, model_options, parse_arch
 from sidechannel.presets import PRESETS
+from sidechannel.problems import problem_spec
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
 from sidechannel.tune_report import counted, write_tune_report
@@ -441,6 +442,8 @@ def tune(
         budget.update(steps=steps, checkpoint_every=max(budget["eval_every"], steps // 10))
     base = {**budget, "problem": problem.id, "data": data, "seed": seed, "device": "cpu", "time_limit": None, **(overrides or {})}
     config_from_dict(base).validate()  # an override that is not a field, or a bad value, fails here
+    if base.get("spec"):
+        base["spec"] = problem_spec(problem, base["spec"])  # a network name the problem lacks fails here, not in every trial
     study_name = study or f"{problem.id}"
     url = storage or f"sqlite:///{(out / 'study.db').resolve()}"
     threads = threads or max(1, cpu_cores() // jobs)

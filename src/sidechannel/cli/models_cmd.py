@@ -93,11 +93,12 @@ def models(
 
 @app.command()
 def problems() -> None:
-    """List the registered problems: shapes, task, target range and the paper's network."""
+    """List the registered problems: shapes, task, target range, the paper's network and
+    the names of the problem's other networks (`--spec NAME`)."""
     from sidechannel.problems import get_problem, list_problems
 
     table = Table(title="problems (paper Table I)")
-    for col in ("id", "name", "main channel", "side", "task", "target range", "network (Table I)"):
+    for col in ("id", "name", "main channel", "side", "task", "target range", "network (Table I)", "named (--spec NAME)"):
         table.add_column(col)
     for pid in list_problems():
         p = get_problem(pid)
@@ -110,6 +111,7 @@ def problems() -> None:
             p.task.name,
             f"{p.num_classes} classes" if p.task.classification else f"[{lo:g}, {hi:g}]",
             p.spec,
+            ", ".join(p.specs) or "-",
         )
     console().print(table)
 

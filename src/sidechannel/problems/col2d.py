@@ -25,9 +25,9 @@ from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_
 from sidechannel.tasks import REGRESSION, Task
 
 _SPEC = "C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100"  # Table I, shared by both problems
-# Beyond the paper, `--spec efficient`: a 4x4 patch stem, 'same' 3x3 convolutions with
-# batch norm, one pool (where stack:at=1 joins) and a strided convolution; 6x6x64 features.
-_EFFICIENT = "C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100"
+# Beyond the paper, `--spec efficient`: a 4x4 patch stem with batch norm, 'same' 3x3
+# convolutions, one pool (where stack:at=1 joins) and a strided convolution; 6x6x64 features.
+_EFFICIENT = "C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F200-F100"
 _SIZE = 100
 
 
@@ -161,9 +161,11 @@ class Col2DF(_Col2D):
     |              | cells), and its mirror reverses the direction of travel          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
     | Efficient    | `efficient` (beyond the paper):                                  |
-    |              | C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100; training FLOPs  |
-    |              | per example 1/25 of Table I's (baseline, mixin), 1/31 (stack),   |
-    |              | 1/26 (activation:hidden=10), 1/11 (activation:hidden=1000), 1/21 |
+    |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F200-F100, batch norm after   |
+    |              | the stem only (after every convolution it swamps mix-in's side   |
+    |              | inputs: see docs/guides/architectures.md); training FLOPs per    |
+    |              | example 1/25 of Table I's (baseline, mixin), 1/31 (stack), 1/26  |
+    |              | (activation:hidden=10), 1/11 (activation:hidden=1000), 1/21      |
     |              | (kernel)                                                         |
 
     The path is closed so that "the first collision ahead" always exists; that is why
@@ -329,8 +331,10 @@ class Col2DV(_Col2D):
     |              | unchanged                                                          |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
     | Efficient    | `efficient` (beyond the paper):                                    |
-    |              | C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F200-F100; training FLOPs    |
-    |              | per example 1/25 of Table I's (baseline, mixin), 1/26 (stack:at=1, |
+    |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F200-F100, batch norm after the |
+    |              | stem only (after every convolution it swamps mix-in's side inputs: |
+    |              | see docs/guides/architectures.md); training FLOPs per example 1/25 |
+    |              | of Table I's (baseline, mixin), 1/26 (stack:at=1,                  |
     |              | activation:hidden=10), 1/35 (stack), 1/11                          |
     |              | (activation:hidden=1000), 1/21 (kernel)                            |
 

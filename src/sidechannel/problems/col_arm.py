@@ -418,11 +418,12 @@ class ColArm(Problem):
     | Symmetries   | none declared: the fixed joint path (a mirror would need q1 -> -q1     |
     |              | with the other joints' phases kept) breaks the workspace's symmetries  |
     | Network      | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)         |
-    | Efficient    | `efficient` (beyond the paper):                                        |
-    |              | C4/16s4n-C3/32s2pn-C3/64s2pn-F200-F100; training FLOPs per example     |
-    |              | 1/64 of Table I's (baseline, mixin), 1/67 (stack), 1/57                |
-    |              | (activation:hidden=10), 1/5.0 (activation:hidden=1000, whose map net   |
-    |              | alone costs 0.56 GFLOPs), 1/47 (kernel)                                |
+    | Efficient    | `efficient` (beyond the paper): C4/16s4n-C3/32s2p-C3/64s2p-F200-F100,  |
+    |              | batch norm after the stem only (after every convolution it swamps      |
+    |              | mix-in's side inputs: see docs/guides/architectures.md); training      |
+    |              | FLOPs per example 1/64 of Table I's (baseline, mixin), 1/67 (stack),   |
+    |              | 1/57 (activation:hidden=10), 1/5.0 (activation:hidden=1000, whose map  |
+    |              | net alone costs 0.56 GFLOPs), 1/47 (kernel)                            |
 
     The path geometry is cached in the user's cache folder (`cache_file()`; override
     with $SIDECHANNEL_CACHE_DIR), built on first use in about a second (plus numba's
@@ -438,9 +439,9 @@ class ColArm(Problem):
     task: ClassVar[Task] = REGRESSION
     target_range: ClassVar[tuple[float, float]] = (0.0, float(STEPS - 1))
     spec: ClassVar[str] = "C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500"
-    # Beyond the paper: a 4x4x4 patch stem, then two strided 'same' convolutions (a max
-    # pool at the full 52x52x34 costs more wall time than all the convolutions).
-    specs: ClassVar[dict[str, str]] = {"efficient": "C4/16s4n-C3/32s2pn-C3/64s2pn-F200-F100"}
+    # Beyond the paper: a 4x4x4 patch stem with batch norm, then two strided 'same'
+    # convolutions (a stride-2 stem and a max pool at 26x26x17 took 6x the step time).
+    specs: ClassVar[dict[str, str]] = {"efficient": "C4/16s4n-C3/32s2p-C3/64s2p-F200-F100"}
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 84.0,
         "mixin": 139.0,

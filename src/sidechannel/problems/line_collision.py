@@ -350,7 +350,9 @@ class Block3D(_LineCollision):
     |              | side-only 24% (benchmarks/problem_stats.py)                      |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
     | Efficient    | `efficient` (beyond the paper):                                  |
-    |              | C2/16s2n-C3/16n-M2-C3/32n-F100-F100; training FLOPs per example  |
+    |              | C2/16s2n-C3/16-M2-C3/32-F100-F100, batch norm after the stem     |
+    |              | only (after every convolution it swamps mix-in's side inputs:    |
+    |              | see docs/guides/architectures.md); training FLOPs per example    |
     |              | 1/6.9 of Table I's (baseline, mixin), 1/7.5 (stack:at=1), 1/7.4  |
     |              | (activation:hidden=10), 1/2.9 (activation:hidden=1000, whose map |
     |              | net alone costs 54 MFLOPs), 1/6.6 (kernel)                       |
@@ -370,9 +372,9 @@ class Block3D(_LineCollision):
         "baseline": 0.252,
     }
     paper_stack_at: ClassVar[int] = 1  # Table II "*": stacked after the first pooling
-    # Beyond the paper: a 2x2x2 patch stem (its 16 channels can carry all 8 cells), then Table
-    # I's shape at 16 and 32 channels; its pool is where stack:at=1 joins.
-    specs: ClassVar[dict[str, str]] = {"efficient": "C2/16s2n-C3/16n-M2-C3/32n-F100-F100"}
+    # Beyond the paper: a 2x2x2 patch stem with batch norm (its 16 channels can carry all 8
+    # cells), then Table I's shape at 16 and 32 channels; its pool is where stack:at=1 joins.
+    specs: ClassVar[dict[str, str]] = {"efficient": "C2/16s2n-C3/16-M2-C3/32-F100-F100"}
 
     num_boxes: int = 12
     """Cuboids per grid (they may overlap)."""

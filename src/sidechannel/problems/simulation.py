@@ -339,8 +339,10 @@ class Simulation(Problem):
     |              | 45.4-47.6% (benchmarks/problem_stats.py)                               |
     | Network      | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                       |
     | Efficient    | `efficient` (beyond the paper):                                        |
-    |              | C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F100-F100; training FLOPs per    |
-    |              | example 1/44 of Table I's (baseline, mixin), 1/86 (stack), 1/47        |
+    |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100, batch norm after the     |
+    |              | stem only (after every convolution it swamps mix-in's side inputs: see |
+    |              | docs/guides/architectures.md); training FLOPs per example 1/44 of      |
+    |              | Table I's (baseline, mixin), 1/86 (stack), 1/47                        |
     |              | (activation:hidden=10), 1/20 (activation:hidden=1000), 1/36 (kernel)   |
 
     Version history: v1, first version.
@@ -355,7 +357,7 @@ class Simulation(Problem):
     target_range: ClassVar[tuple[float, float]] = (0.0, 1.0)
     spec: ClassVar[str] = "C15/50-M2-C14/30-M3-C5/20-M2-F100-F100"
     # Beyond the paper: Col 2D's efficient network with Table I's F100-F100 head.
-    specs: ClassVar[dict[str, str]] = {"efficient": "C4/16s4n-C3/32pn-M2-C3/64pn-C3/64s2pn-F100-F100"}
+    specs: ClassVar[dict[str, str]] = {"efficient": "C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100"}
     paper_errors: ClassVar[dict[str, float | None]] = {
         "activation": 0.239,
         "mixin": 0.268,
