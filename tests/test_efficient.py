@@ -20,7 +20,7 @@ from sidechannel.models import build_model, list_models, parse_spec, resolve_spe
 from sidechannel.models.kernel import ModulatedConv
 from sidechannel.models.spec import Conv, Pool
 from sidechannel.models.summary import _FLOP_FORMULAS, model_size
-from sidechannel.problems import get_problem, list_problems, problem_spec, register_problem
+from sidechannel.problems import ProblemCheckError, check_problem, get_problem, list_problems, problem_spec, register_problem
 from sidechannel.runs import load_config
 from sidechannel.train import Run, train
 from sidechannel.tune import tune
@@ -271,3 +271,13 @@ def test_tune_refuses_a_missing_name_before_any_folder(tmp_path):
     with pytest.raises(UserError, match="problem toy-lookup-v1 has no network named 'efficient'"):
         tune("toy-lookup", tmp_path / "s", trials=1, steps=2, overrides={"spec": "efficient"}, progress=False, isolate=False)
     assert not (tmp_path / "s").exists()
+
+
+def test_the_problem_checker_refuses_a_bad_name():
+    @dataclass(frozen=True)
+    class BadName(ToyNamed):
+        specs = {"Efficient": "C3/4-F8"}  # upper case: it would read as a layer token
+
+    with pytest.raises(ProblemCheckError, match="rule 'attributes': specs must map lower-case names"):
+        check_problem(BadName())
+    check_problem(ToyNamed())
