@@ -90,12 +90,13 @@ def test_a_device_or_folder_is_never_replaced(tmp_path):
         checkpoints.save(tmp_path, {"model": {}})
 
 
-def test_a_symlink_output_replaces_the_file_it_names(tmp_path):
+def test_a_symlink_output_is_refused_not_written_through(tmp_path):
+    # Issue 21: following the link replaced a file elsewhere (and gave it mode 0600).
     (tmp_path / "real.h5").write_text("old")
     (tmp_path / "link.h5").symlink_to(tmp_path / "real.h5")
-    write_dataset(tmp_path / "link.h5", BLOCK, 10, 0, workers=1, progress=False)
-    assert (tmp_path / "link.h5").is_symlink()
-    assert len(open_dataset(tmp_path / "real.h5")) == 10
+    with pytest.raises(UserError, match=r"link\.h5 is a symbolic link to .*real\.h5; refusing to write through it"):
+        write_dataset(tmp_path / "link.h5", BLOCK, 10, 0, workers=1, progress=False)
+    assert (tmp_path / "link.h5").is_symlink() and (tmp_path / "real.h5").read_text() == "old"
 
 
 _FULL_DISK = textwrap.dedent(

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from sidechannel.errors import UserError
-from sidechannel.fsio import atomic_write, os_error
+from sidechannel.fsio import atomic_write, check_file_target, os_error
 
 
 def state_digest(state: Any) -> str:
@@ -61,7 +61,7 @@ def previous_path(path: Path) -> Path:
 def save(path: str | Path, state: dict) -> None:
     """Write `state` with its checksum to `path` atomically, keeping the checkpoint it
     replaces as `previous_path(path)` (a hard link, so no copy where links work)."""
-    path = Path(path)
+    path = check_file_target(path)  # before the previous one is kept: a link there is refused, not followed
     state = {**state, "sha256": state_digest(state)}
     if path.is_file():
         prev = previous_path(path)

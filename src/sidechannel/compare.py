@@ -33,13 +33,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
 from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.fsio import locks_folder
+from sidechannel.fsio import check_file_target, locks_folder, write_text
 from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
 from sidechannel.precision import pick_device
 from sidechannel.presets import PRESETS, Preset, recipe_overrides
 from sidechannel.problems import Problem, get_problem, problem_spec
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import (
+    COMPARISON_META,
+    check_comparison_files,
     clear_failure,
     has_checkpoint,
     has_config,
@@ -611,6 +613,7 @@ def compare(
     meta, runs = plan(
         problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds, data=data, overrides=overrides, device=device
     )
+    check_comparison_files(out)  # before the runs: a link in place of report.md is refused, not found after hours
     _write_meta(Path(out), meta)
     outcomes = execute(runs, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
     write_report(Path(out))
@@ -639,6 +642,9 @@ def reproduce(
         raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
     problem_ids = parse_problems(",".join(problem_ids))  # registered ids with their version: the folders' names
     plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
+    check_file_target(out / "table2.md")
+    for meta, _ in plans:
+        check_comparison_files(out / meta["problem"])
     for meta, _ in plans:
         _write_meta(out / meta["problem"], meta)
     every = [run for _, runs in plans for run in runs]
@@ -685,7 +691,7 @@ def failed_runs(folders: list[Path]) -> tuple[list[str], int]:
 
 def _write_meta(folder: Path, meta: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
+    write_text(folder / COMPARISON_META, json.dumps(meta, indent=2) + "\n")
 
 
 def machine_description() -> str:

@@ -14,7 +14,8 @@ Every file is checked before it is moved into place: run on fresh inputs at batc
 sizes other than the one traced, it must give the Predictor's outputs (fp32, 1e-5). An
 architecture whose graph cannot be exported, or whose traced graph fixes the batch size
 (e.g. a per-example Python loop), fails that check and raises a UserError naming it;
-nothing is left at the output path.
+nothing is left at the output path. The file is written under the output policy
+(sidechannel.fsio): into a temporary file, renamed over the output only once checked.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import os
 import re
 import warnings
 from pathlib import Path
@@ -31,7 +31,9 @@ import numpy as np
 import torch
 
 from sidechannel.errors import UserError
+from sidechannel.fsio import check_output, replacing
 from sidechannel.predict import Predictor
+from sidechannel.runs import run_inputs
 
 FORMATS = ("onnx", "torchscript")
 ATOL = 1e-5  # the fp32 agreement an exported file must reach
@@ -142,23 +144,16 @@ def export_predictor(predictor: Predictor, fmt: str, out: str | Path, *, optimiz
     optimize: let the ONNX exporter fold and fuse the graph (slower to export, faster to
     run; the file is checked either way)."""
     check_format(fmt)
-    out = Path(out)
-    if out.is_dir():
-        raise UserError(f"{out} is a folder; give a file name such as {out / ('model.' + ('onnx' if fmt == 'onnx' else 'pt'))}")
+    out = check_output(out)
     if predictor.precision != "fp32":
         raise UserError(f"export writes fp32 files; load the run with precision fp32, not {predictor.precision}")
     arch = predictor.arch
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
+    with replacing(out) as tmp:
         try:
             (_write_onnx if fmt == "onnx" else _write_torchscript)(predictor, tmp, optimize)
         except Exception as err:
             raise UserError(f"architecture {arch!r} cannot be exported to {fmt}: {_first_line(err)}") from None
         _verify(predictor, fmt, tmp)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out
 
 
@@ -193,6 +188,5 @@ def _verify(predictor: Predictor, fmt: str, path: Path) -> None:
 def export_run(run: str | Path, fmt: str, out: str | Path, *, optimize: bool = True) -> Path:
     """`sidechannel export`: the run folder's model as one file (see the module docstring)."""
     check_format(fmt)
-    if Path(out).is_dir():
-        raise UserError(f"{out} is a folder; give a file name")
+    check_output(out, inputs=run_inputs(run))
     return export_predictor(Predictor.from_run(run, device="cpu", precision="fp32"), fmt, out, optimize=optimize)

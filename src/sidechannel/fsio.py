@@ -1,18 +1,36 @@
-"""Safe output files and folders: what every writer of the package shares (dataset
-files, checkpoints, run and comparison folders). Not in the paper; it keeps a long
-experiment from losing data to a full disk, a typo in a path or a second process.
+"""Safe output files and folders: the one output policy of every writer in the package
+(dataset files, checkpoints, predictions, exports, figures, reports, run and comparison
+folders). Not in the paper; it keeps a long experiment from losing data to a full disk,
+a typo in a path, a link or a second process.
 
-- `check_file_target` / `check_folder_target`: an existing output path must be of the
-  right kind; a device, pipe or socket is refused, never replaced.
-- `atomic_write`: write into a temporary file beside the target, flush it to disk
-  (fsync), and rename it into place; on any failure (a full or read-only disk
-  included) the temporary file is removed and the OS error becomes one line naming
-  the path. Writers never see a failed write: they write into a `RecordingFile`,
-  which keeps the first OS error and drops later writes, and the error is reported
-  once the writer is done (or stopped by `check()`). HDF5 is not safe against failed
-  writes (on a full disk it raised from destructors, then crashed with a segfault) and
-  torch.save turned one into a cryptic RuntimeError; through `RecordingFile` both
-  finish normally. `atomic_h5` is the same for an HDF5 file.
+The policy, applied by `check_output` before a command does any work, and again by the
+writers at write time (`atomic_write` and the helpers on it), where a path may have
+changed since:
+
+- A file output may be missing or a regular file. A folder, a device, a pipe (FIFO) or a
+  socket is refused, never replaced; so is a path given with a trailing separator
+  (`zz/` names a folder), and a path under something that is not a folder.
+- A symbolic link is never written through: it is refused, naming where it points.
+  Files a writer puts in its own folder (a run's summary.json, a comparison's
+  report.md) are refused the same way when a link stands there.
+- An output that is one of the command's inputs (the same file, however named) is
+  refused, and so is a file that a run or comparison folder owns (`RUN/checkpoint.pt`,
+  `CMP/table.json`; `sidechannel.runs.owner_of` knows them) unless the writer is its
+  owner (train, compare and report write those through `atomic_write` directly).
+- A file is replaced atomically: written into a temporary file beside it, flushed to
+  disk (fsync) and renamed into place, so the path holds the old content or the whole
+  new one. The new file gets the permissions any new file gets under the umask
+  (mkstemp's 0600 is widened to 0o666 & ~umask before the rename).
+- A failed write (a full or read-only disk included) removes the temporary file and
+  becomes one line naming the path and the OS error (`os_error`). Writers never see a
+  failed write: they write into a `RecordingFile`, which keeps the first OS error and
+  drops later writes, and the error is reported once the writer is done (or stopped by
+  `check()`). HDF5 is not safe against failed writes (on a full disk it raised from
+  destructors, then crashed with a segfault) and torch.save turned one into a cryptic
+  RuntimeError; through `RecordingFile` both finish normally. `atomic_h5` is the same
+  for an HDF5 file; `write_text`, `save_figure` and `replacing` (for writers that need
+  a file name) the same for text, figures and exported models; `append_text` appends
+  without following a link.
 - `folder_lock`: one writer per folder, by an OS-level lock (`flock` on POSIX,
   `msvcrt.locking` on Windows) that the kernel releases when the process dies, however it dies.
 """
@@ -20,11 +38,12 @@ experiment from losing data to a full disk, a typo in a path or a second process
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from sidechannel.errors import UserError
@@ -40,30 +59,112 @@ def os_error(path: str | Path, err: OSError, action: str = "write") -> UserError
     return UserError(f"cannot {action} {path}: {reason}{code}")
 
 
+class _TypedPath(type(Path())):
+    """A path as typed on the command line. pathlib drops a trailing separator (`zz/`
+    becomes `zz`), which named a folder; `names_folder` keeps that for `check_output`.
+    Paths derived from one (`.parent`, `/`) say False."""
+
+    names_folder = False
+
+
+def output_path(text: str) -> Path:
+    """The parser of every output option (`typer.Option(parser=output_path)`): the path,
+    remembering a trailing separator."""
+    path = _TypedPath(text)
+    path.names_folder = text.endswith(tuple({os.sep, os.altsep or os.sep}))
+    return path
+
+
+def check_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (), kind: str = "file") -> Path:
+    """The output policy (module docstring), checked before any work: `path` as an output
+    `kind` "file" or "folder" of a command that reads `inputs` (paths; None skipped).
+
+    A file output must be missing or a regular file, not a symbolic link, not given with a
+    trailing separator, not one of `inputs` (os.path.samefile, else the resolved path), and
+    not a file a run or comparison folder owns. A folder output must be missing or a
+    folder (a link to a folder is followed). Anything else is a `UserError`; returns `path`."""
+    if kind == "folder":
+        return check_folder_target(path)
+    if kind != "file":
+        raise ValueError(f"kind must be 'file' or 'folder', not {kind!r}")
+    if getattr(path, "names_folder", False):
+        raise UserError(f"{path}{os.sep} ends in {os.sep}, which names a folder; give a file path")
+    path = check_file_target(path)
+    for item in inputs:
+        if item is not None and _same_file(path, Path(item)):
+            named = "" if str(item) == str(path) else f" (given as {item})"
+            raise UserError(f"{path} is an input of this command{named}; write the output to another file")
+    from sidechannel.runs import owner_of  # runs owns the folders' file names and writes through this module
+
+    owner = owner_of(path)
+    if owner is not None:
+        raise UserError(f"{path} is a file of {owner}; refusing to replace it: write the output to another file")
+    return path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them is missing
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
 def check_file_target(path: str | Path) -> Path:
-    """`path` as an output file: it may be missing or a regular file (then it gets
-    replaced); a folder, device, pipe or socket is refused. A symbolic link is
-    followed, so the file it names is replaced and the link kept."""
+    """`path` as an output file at write time: missing (its nearest existing parent must be
+    a folder) or a regular file, which gets replaced. A folder, device, pipe, socket or
+    symbolic link is refused; a link is named with where it points, and never followed."""
     path = Path(path)
     try:
-        st = os.stat(path)
+        st = os.lstat(path)
     except FileNotFoundError:
+        _check_parents(path)
         return path
     except OSError as err:
+        if isinstance(err, NotADirectoryError):
+            _check_parents(path)  # names the file that stands where a folder should
         raise os_error(path, err) from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(_link_message(path))
     if stat.S_ISDIR(st.st_mode):
         raise UserError(f"{path} is a folder; give a file path")
     if not stat.S_ISREG(st.st_mode):
         raise UserError(f"{path} exists and is not a regular file (a device, pipe or socket); refusing to replace it")
-    return path.resolve() if path.is_symlink() else path
+    return path
+
+
+def _link_message(path: Path) -> str:
+    try:
+        target = os.readlink(path)
+    except OSError:
+        target = "?"
+    return f"{path} is a symbolic link to {target}; refusing to write through it: give the file itself, or remove the link"
+
+
+def _check_parents(path: Path) -> None:
+    """The nearest existing folder above `path` must be a folder (`x.h5/out.h5` is refused)."""
+    for parent in path.parents:
+        try:
+            st = os.stat(parent)
+        except FileNotFoundError:
+            continue
+        except OSError as err:
+            raise os_error(path, err) from None
+        if not stat.S_ISDIR(st.st_mode):
+            raise UserError(f"cannot write {path}: {parent} is not a folder")
+        return
 
 
 def check_folder_target(path: str | Path) -> Path:
-    """`path` as an output folder: missing (created later) or a folder; anything else
-    (a file, a device) is refused."""
+    """`path` as an output folder: missing (created later; what is above it must be a
+    folder) or a folder, a link to one included; anything else (a file, a device, a
+    dangling link) is refused."""
     path = Path(path)
+    if os.path.islink(path) and not path.exists():
+        raise UserError(f"{path} is a symbolic link to {os.readlink(path)}, which does not exist; give a folder path")
     if path.exists() and not path.is_dir():
         raise UserError(f"{path} exists and is not a folder; give a folder path")
+    if not path.exists():
+        _check_parents(path)
     return path
 
 
@@ -78,16 +179,47 @@ def check_free_space(folder: str | Path, need: int, path: str | Path) -> None:
         raise UserError(f"cannot write {path}: it needs up to {need / 1e6:,.1f} MB and {folder} has {free / 1e6:,.1f} MB free")
 
 
+_STATUS = Path("/proc/self/status")  # where Linux tells a process its umask
+
+
+def new_file_mode() -> int:
+    """The permissions a new file gets here: 0o666 less the process's umask. The umask is
+    read where the OS tells it (Linux's /proc/self/status), else set and reset, to a
+    strict value meanwhile so that no file another thread makes then is more open."""
+    try:
+        for line in _STATUS.read_text().splitlines():
+            if line.startswith("Umask:"):
+                return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _temp_beside(path: Path) -> Path:
     """A new, empty temporary file in the folder of `path` (created there, so the
-    final rename stays on one file system)."""
+    final rename stays on one file system), with a new file's permissions."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as err:
         raise os_error(path, err) from None
+    try:
+        os.chmod(name, new_file_mode())  # mkstemp's 0600 would become the file's
+    except OSError as err:
+        os.close(fd)
+        Path(name).unlink(missing_ok=True)
+        raise os_error(path, err) from None
     os.close(fd)
     return Path(name)
+
+
+def _replace(tmp: Path, path: Path) -> None:
+    """Rename `tmp` over `path`, checked again (a link or folder may have appeared there
+    since; a rename replaces a link, never what it names)."""
+    check_file_target(path)
+    os.replace(tmp, path)
 
 
 class WriteFailed(Exception):
@@ -181,7 +313,7 @@ def atomic_write(path: str | Path, write: Callable[[RecordingFile], None], *, ne
         sink.close()
         if sink.error is not None:
             raise sink.error
-        os.replace(tmp, path)
+        _replace(tmp, path)
     except OSError as err:
         _discard(sink, tmp)
         raise os_error(path, sink.error if sink is not None and sink.error is not None else err) from None
@@ -216,6 +348,62 @@ def atomic_h5(path: str | Path, fill: Callable, *, need: int = 0) -> Path:
             f.attrs["complete"] = True  # last: a file without it was cut short
 
     return atomic_write(path, write, need=need)
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Replace the file `path` by `text` (UTF-8) through `atomic_write`."""
+    data = text.encode()
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def save_figure(fig, path: str | Path, **savefig) -> Path:
+    """Save a matplotlib figure through `atomic_write`, in the format its suffix names
+    (png where it names none matplotlib writes); `savefig` are its keyword arguments."""
+    fmt = Path(path).suffix.lstrip(".").lower()
+    if fmt not in fig.canvas.get_supported_filetypes():
+        fmt = "png"
+    return atomic_write(path, lambda f: fig.savefig(f, format=fmt, **savefig))
+
+
+def append_text(path: str | Path, text: str) -> None:
+    """Append `text` to the file `path`, created if missing. Checked as `atomic_write`
+    checks, and opened without following a link (O_NOFOLLOW), so a link put there
+    since is refused too."""
+    path = check_file_target(path)
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise UserError(_link_message(path)) from None
+        raise os_error(path, err) from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise UserError(f"{path} exists and is not a regular file (a device, pipe or socket); refusing to write to it")
+        data = text.encode()
+        while data:
+            data = data[os.write(fd, data) :]
+    except OSError as err:
+        raise os_error(path, err) from None
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def replacing(path: str | Path) -> Iterator[Path]:
+    """For a writer that needs a file name (an exporter): yields a temporary file beside
+    `path` to write, which replaces `path` when the block ends normally (checked again
+    first) and is removed when it raises. `path` is checked on entry (`check_file_target`)."""
+    path = check_file_target(path)
+    tmp = _temp_beside(path)
+    try:
+        yield tmp
+        try:
+            _replace(tmp, path)
+        except OSError as err:
+            raise os_error(path, err) from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _existing_parent(path: Path) -> Path:
@@ -258,7 +446,7 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
     lock_path = folder / LOCK_NAME
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)  # never a link's target
     except OSError as err:
         raise os_error(lock_path, err, "create") from None
     try:

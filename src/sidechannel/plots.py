@@ -19,6 +19,7 @@ import torch  # noqa: E402
 
 from sidechannel.datasets import open_dataset  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.fsio import save_figure  # noqa: E402
 from sidechannel.models import is_paper_arch  # noqa: E402
 from sidechannel.runs import data_fingerprints, load_run, read_config, read_metrics, read_predictions, read_source, run_dirs, run_problem  # noqa: E402
 from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
@@ -66,7 +67,7 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     axes[0].legend(fontsize=8)
     fig.suptitle(title or f"learning curves: {Path(folder).name}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -121,7 +122,7 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
             ax.set_title("500 largest values")
     fig.suptitle(f"{problem.name}: {cfg.arch}")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return path
 
@@ -150,6 +151,6 @@ def plot_regression(run_dir: Path, path: Path) -> Path:
     b.grid(alpha=0.3)
     fig.suptitle(f"{cfg['arch']} on {cfg['problem']}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path

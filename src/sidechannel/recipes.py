@@ -45,12 +45,13 @@ import numpy as np  # noqa: E402
 from sidechannel.compare import check_run_options, execute, parse_seeds, plan  # noqa: E402
 from sidechannel.config import CLOCKS  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.fsio import check_folder_target, save_figure, write_text  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
 from sidechannel.probe import probe_costs  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
-from sidechannel.runs import read_metrics, read_predictions, read_summary, run_name  # noqa: E402
+from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
 
 EVALUATIONS = 60  # per run, about
@@ -106,9 +107,7 @@ def recipe_comparison(
     seeds = parse_seeds(list(seeds))
     check_run_options(preset="quick", jobs=jobs, threads=threads, executor="local", device="cpu")
     problem = get_problem(problem_id)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a folder")
+    out = check_folder_target(out)
     common = {
         "batch_size": batch_size,
         "val_size": val_size,
@@ -148,11 +147,11 @@ def recipe_comparison(
                 plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
             )
     out.mkdir(parents=True, exist_ok=True)
-    plan_file.write_text(json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
+    write_text(plan_file, json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
     for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
         folder = _folder(out, recipe, arch)
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "compare.json").write_text(json.dumps(meta, indent=2) + "\n")
+        write_text(folder / COMPARISON_META, json.dumps(meta, indent=2) + "\n")
     execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
     return write_recipe_report(out, problem, archs, seeds)
 
@@ -268,12 +267,13 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         ax.legend(fontsize=8)
     ax.set_title(f"{problem.name}: paper recipe (solid) vs fast recipe (dashed)")
     fig.tight_layout()
-    fig.savefig(out / "recipes.png", dpi=110)
+    save_figure(fig, out / "recipes.png", dpi=110)
     plt.close(fig)
     lines += ["", "![validation curves against time](recipes.png)", ""]
     path = out / "recipes.md"
-    path.write_text("\n".join(lines))
-    (out / "recipes.json").write_text(
+    write_text(path, "\n".join(lines))
+    write_text(
+        out / "recipes.json",
         json.dumps(
             {
                 "budget": budget,
@@ -293,6 +293,6 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
             },
             indent=2,
         )
-        + "\n"
+        + "\n",
     )
     return path

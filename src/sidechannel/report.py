@@ -17,15 +17,29 @@ chosen on the test error, and the report says so.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
 
 from sidechannel.datasets import config_problem
+from sidechannel.fsio import write_text
 from sidechannel.models import PAPER_FAMILIES, arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
-from sidechannel.runs import has_checkpoint, has_predictions, read_config, read_failure, read_predictions, read_summary, run_dirs
+from sidechannel.runs import (
+    REPORT,
+    TABLE_CSV,
+    TABLE_JSON,
+    check_comparison_files,
+    has_checkpoint,
+    has_predictions,
+    read_config,
+    read_failure,
+    read_predictions,
+    read_summary,
+    run_dirs,
+)
 from sidechannel.stats import format_p
 from sidechannel.tasks import Task, get_task
 
@@ -214,23 +228,25 @@ def _data_sentence(c: dict) -> str:
 
 def write_report(folder: Path) -> Path:
     folder = Path(folder)
+    check_comparison_files(folder)  # a link in place of report.md is refused before any work
     meta, table, records = table_rows(folder)
     problem = config_problem(meta["config"])
     best, basis = choose_best(table)
     paired = paired_rows(folder, table, records, problem.task, best) if best is not None else []
     choice = {"best": None if best is None else best["arch"], "chosen_on": basis}
-    (folder / "table.json").write_text(
-        json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n"
+    write_text(
+        folder / TABLE_JSON, json.dumps({"meta": meta, "rows": table, "runs": records, "choice": choice, "paired": paired}, indent=2) + "\n"
     )
-    with open(folder / "table.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow([key for key, _ in COLUMNS] + [f"{k}_std" for k in ERRORS] + ["seeds"])
-        for r in table:
-            w.writerow(
-                [json.dumps(r.get(k)) if isinstance(r.get(k), dict) else r.get(k) for k, _ in COLUMNS]
-                + [r["std"][k] for k in ERRORS]
-                + [" ".join(map(str, r["seeds"]))]
-            )
+    csv_text = io.StringIO(newline="")
+    w = csv.writer(csv_text)
+    w.writerow([key for key, _ in COLUMNS] + [f"{k}_std" for k in ERRORS] + ["seeds"])
+    for r in table:
+        w.writerow(
+            [json.dumps(r.get(k)) if isinstance(r.get(k), dict) else r.get(k) for k, _ in COLUMNS]
+            + [r["std"][k] for k in ERRORS]
+            + [" ".join(map(str, r["seeds"]))]
+        )
+    write_text(folder / TABLE_CSV, csv_text.getvalue())
 
     done = [r for r in records if r["state"] == "done"]
     figures = []
@@ -295,8 +311,8 @@ def write_report(folder: Path) -> Path:
     if failures:
         lines += ["Failed runs:", ""] + [f"- `{rec['run']}`: {rec['error']}" for rec in failures] + [""]
     lines += [f"![{fig.stem}]({fig.name})" for fig in figures]
-    path = folder / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    path = folder / REPORT
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -416,5 +432,5 @@ def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()
     for section in sections:
         if section:
             lines += [""] + section
-    path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path

@@ -13,7 +13,13 @@ A run folder (trained by `sidechannel.train`, which writes it through this modul
     predictions.npz the full test set's targets and predictions
 
 and a run that a comparison saw fail also holds failed.json with the error's message. A
-comparison folder holds one run folder per (architecture, seed), named by `run_name`.
+comparison folder holds one run folder per (architecture, seed), named by `run_name`, and
+compare.json (what it plans), table.json, table.csv and report.md (its report).
+
+Those files belong to their folder: only train writes a run's, only compare and report a
+comparison's, and the output policy (sidechannel.fsio) refuses any other command's output
+that names one (`owner_of`). Every file here is written through fsio, so a symbolic link
+standing in a run folder is refused, never written through.
 
 This module is the one owner of that layout, below everything that trains or reads
 runs: train, compare, report, plots, predict, tune and the command line ask it, and it
@@ -23,21 +29,28 @@ imports none of them.
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from sidechannel import __version__, checkpoints
+from sidechannel import __version__
 from sidechannel.config import TrainConfig, config_from_dict
 from sidechannel.datasets import config_problem, fingerprint
 from sidechannel.errors import UserError
-from sidechannel.models import build_model
-from sidechannel.normalize import Normalizer
+from sidechannel.fsio import LOCK_NAME, append_text, atomic_write, check_file_target, write_text
 from sidechannel.problems import Problem, get_problem
 from sidechannel.problems.imported import ImportedProblem
+
+if TYPE_CHECKING:
+    import torch
+
+# torch, the checkpoints and the models are imported where a run is loaded or saved:
+# the output policy asks this module about every output path, and `generate`, `import`
+# or `show` should not wait for torch to be told their output is safe.
 
 # The files of a run folder; no other module spells these names.
 CONFIG = "config.json"
@@ -47,6 +60,15 @@ CHECKPOINT = "checkpoint.pt"
 SUMMARY = "summary.json"
 PREDICTIONS = "predictions.npz"
 FAILED = "failed.json"
+PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"  # checkpoints.previous_path of CHECKPOINT
+RUN_FILES = (CONFIG, SOURCE, METRICS, CHECKPOINT, PREVIOUS_CHECKPOINT, SUMMARY, PREDICTIONS, FAILED)
+
+# The files of a comparison folder (compare.json its plan, the rest its report).
+COMPARISON_META = "compare.json"
+TABLE_JSON = "table.json"
+TABLE_CSV = "table.csv"
+REPORT = "report.md"
+COMPARISON_FILES = (COMPARISON_META, TABLE_JSON, TABLE_CSV, REPORT)
 
 
 def run_name(problem_id: str, arch: str, seed: int) -> str:
@@ -59,7 +81,51 @@ def _json(path: Path) -> dict | None:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2) + "\n")
+    write_text(path, json.dumps(data, indent=2) + "\n")
+
+
+# --------------------------------------------------------------------------- what owns a file
+
+
+def owner_of(path: str | Path) -> str | None:
+    """The folder that owns the file `path`, in words ("the run folder runs/x"), when
+    `path` names one of a run folder's files (RUN_FILES) or a comparison folder's
+    (COMPARISON_FILES), or the writer's lock of either, else None. A folder is a run folder when it holds config.json,
+    metrics.jsonl, checkpoint.pt or summary.json; a comparison folder when it holds
+    compare.json or table.json. Names compare case-insensitively (as some file systems do)."""
+    path = Path(path)
+    folder, name = Path(os.path.realpath(path.parent)), path.name.casefold()
+    for what, files, markers in (
+        ("run folder", RUN_FILES, (CONFIG, METRICS, CHECKPOINT, SUMMARY)),
+        ("comparison folder", COMPARISON_FILES, (COMPARISON_META, TABLE_JSON)),
+    ):
+        if name in {f.casefold() for f in (*files, LOCK_NAME)} and any(os.path.lexists(folder / m) for m in markers):
+            return f"the {what} {path.parent}"
+    return None
+
+
+def check_run_files(run_dir: str | Path) -> None:
+    """Refuse, before training, a link, folder or device standing where the run will
+    write one of its files (`fsio.check_file_target`)."""
+    for name in RUN_FILES:
+        check_file_target(Path(run_dir) / name)
+
+
+def check_comparison_files(folder: str | Path) -> None:
+    """`check_run_files` for the files of a comparison folder, before its runs start."""
+    for name in COMPARISON_FILES:
+        check_file_target(Path(folder) / name)
+
+
+def run_inputs(run_dir: str | Path) -> list[Path]:
+    """What a command that uses the run reads, for the output policy's `inputs`: the run
+    folder and the dataset files its config names (only the folder when there is no
+    readable config)."""
+    try:
+        cfg = read_config(run_dir)
+    except (UserError, OSError, ValueError):
+        return [Path(run_dir)]
+    return [Path(run_dir)] + [Path(cfg[k]) for k in ("data", "test_data") if isinstance(cfg.get(k), str)]
 
 
 # --------------------------------------------------------------------------- config.json
@@ -157,8 +223,7 @@ def run_problem(run_dir: Path) -> Problem:
 
 
 def append_metrics(run_dir: Path, row: dict) -> None:
-    with open(Path(run_dir) / METRICS, "a") as f:
-        f.write(json.dumps(row) + "\n")
+    append_text(Path(run_dir) / METRICS, json.dumps(row) + "\n")
 
 
 def truncate_metrics(run_dir: Path, step: int) -> None:
@@ -167,7 +232,7 @@ def truncate_metrics(run_dir: Path, step: int) -> None:
     if not path.exists():
         return
     rows = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    path.write_text("".join(r + "\n" for r in rows))
+    write_text(path, "".join(r + "\n" for r in rows))
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
@@ -207,6 +272,8 @@ def has_checkpoint(run_dir: Path) -> bool:
 def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: dict, source: dict | None = None) -> None:
     """Write the checkpoint with its checksum; the one it replaces is kept as
     checkpoint.prev.pt (sidechannel.checkpoints). `source`: `data_source`'s."""
+    from sidechannel import checkpoints
+
     state = {
         "format": 2,
         "config": asdict(cfg),
@@ -223,6 +290,8 @@ def save_checkpoint(path: Path, cfg: TrainConfig, step: int, model, opt, extra: 
 def load_checkpoint(path: Path) -> dict:
     """Load without executing code (weights_only) and verify the checksum; a bad file
     is a one-line UserError naming the last good alternative, if any."""
+    from sidechannel import checkpoints
+
     return checkpoints.load(path)
 
 
@@ -240,6 +309,8 @@ def load_weights(model: torch.nn.Module, weights: dict, path: Path, cfg: TrainCo
     """`model.load_state_dict(weights)` where a config that does not build the stored
     weights (another architecture, spec or problem) is one line naming the first
     mismatch, not torch's page of size mismatches."""
+    import torch
+
     if not isinstance(weights, dict):
         raise UserError(f"{path}: its model entry is {type(weights).__name__}, not a dict of weights")
     own = model.state_dict()
@@ -268,6 +339,11 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     """Rebuild a finished or checkpointed run: (model in eval mode, problem, config,
     normalizer). Needs only the checkpoint: a run on dataset files keeps what it
     needs of them (`data_source`)."""
+    import torch
+
+    from sidechannel.models import build_model
+    from sidechannel.normalize import Normalizer
+
     path = checkpoint_path(run_dir)
     state = load_checkpoint(path)
     cfg = checkpoint_config(state, path)
@@ -313,7 +389,7 @@ def finished_run(run: str | Path) -> Path:
 
 
 def write_predictions(run_dir: Path, prediction: np.ndarray, target: np.ndarray) -> None:
-    np.savez_compressed(Path(run_dir) / PREDICTIONS, prediction=prediction, target=target)
+    atomic_write(Path(run_dir) / PREDICTIONS, lambda f: np.savez_compressed(f, prediction=prediction, target=target))
 
 
 def has_predictions(run_dir: Path) -> bool:

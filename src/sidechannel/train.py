@@ -328,6 +328,7 @@ def train(
 
 
 def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool, on_evaluation=None, test: bool = True) -> dict:
+    runs.check_run_files(out)  # a link where summary.json goes is refused now, not after the training
     run = Run(cfg, out, resume=resume)
     cfg, state, writer = run.cfg, run.state, run.rank == 0
     log = _Log(run, enabled=writer, progress=progress, on_evaluation=on_evaluation)

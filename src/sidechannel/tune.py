@@ -41,7 +41,7 @@ from sidechannel.compare import check_run_options, cpu_cores, machine_descriptio
 from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
 from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock
+from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock, write_text
 from sidechannel.models import list_models, model_options, parse_arch
 from sidechannel.presets import PRESETS
 from sidechannel.problems import problem_spec
@@ -462,7 +462,7 @@ def tune(
             opened.set_user_attr("setup", attrs)
         else:
             _check_same(saved, attrs, study_name)
-    (out / "tune.json").write_text(json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
+    write_text(out / "tune.json", json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
     deadline = None if timeout is None else time.time() + timeout
     module = type(problem).__module__
     board = _Board(setup, trials, progress)
@@ -608,5 +608,5 @@ def finish(setup: Setup, trials: int) -> Path:
             if finished_summary(run).get("test_error") is None:
                 evaluate_test(run)
         cfg = load_config(run)
-        (Path(setup.out) / "best.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        write_text(Path(setup.out) / "best.json", json.dumps(asdict(cfg), indent=2) + "\n")
     return write_tune_report(setup, study, best, run)

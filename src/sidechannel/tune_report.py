@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 
 from sidechannel.config import train_command  # noqa: E402
 from sidechannel.datasets import resolve_problem  # noqa: E402
+from sidechannel.fsio import save_figure, write_text  # noqa: E402
 from sidechannel.runs import load_config, read_predictions  # noqa: E402
 
 
@@ -26,7 +27,7 @@ def _save(ax, path: Path) -> Path | None:
     fig = ax.figure if hasattr(ax, "figure") else np.ravel(ax)[0].figure
     fig.set_size_inches(8, 4.8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path
 
@@ -93,7 +94,7 @@ def _draw_pareto(trials, path: Path) -> Path:
     ax.legend()
     ax.set_title("validation error against cost per step")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path
 
@@ -171,13 +172,14 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         lines += ["Failed trials:", ""] + [f"- trial {t.number}: {t.user_attrs.get('error', 'no message')}" for t in failed] + [""]
     lines += [f"![{f.stem}]({f.name})" for f in figures] + ([""] + [f"- {n}" for n in notes] if notes else [])
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    (out / "tune_trials.json").write_text(
+    write_text(path, "\n".join(lines) + "\n")
+    write_text(
+        out / "tune_trials.json",
         json.dumps(
             [{"number": t.number, "state": t.state.name, "value": t.value, "params": t.params, "user_attrs": t.user_attrs} for t in trials],
             indent=2,
             default=str,
         )
-        + "\n"
+        + "\n",
     )
     return path

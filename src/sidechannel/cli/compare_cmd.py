@@ -13,6 +13,7 @@ from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
+from sidechannel.fsio import output_path
 from sidechannel.presets import PAPER_PROBLEMS, PRESETS
 
 plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", no_args_is_help=True)
@@ -175,38 +176,45 @@ app.command("reproduce")(with_parameters(reproduce, _run_parameters(_REPRODUCE_S
 @plot_app.command("curves")
 def plot_curves(
     folder: Annotated[Path, typer.Argument(help="A comparison folder or one run folder.")],
-    out: Annotated[Optional[Path], typer.Option(help="PNG path; default FOLDER/learning_curves.png.")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="PNG path; default FOLDER/learning_curves.png.", parser=output_path)] = None,
 ) -> None:
     """Fig. 9: learning curves of every run in FOLDER."""
     from sidechannel import plots
+    from sidechannel.fsio import check_output
+    from sidechannel.runs import run_dirs, run_inputs
 
-    path = plots.plot_curves(folder, out or folder / "learning_curves.png")
+    out = check_output(out or folder / "learning_curves.png", inputs=[p for run in run_dirs(folder) for p in run_inputs(run)])
+    path = plots.plot_curves(folder, out)
     typer.echo(f"wrote {path}")
 
 
 @plot_app.command("maps")
 def plot_maps(
     run: Annotated[Path, typer.Argument(help="A run folder of a model with an activation map.")],
-    out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/maps.png.")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/maps.png.", parser=output_path)] = None,
     n: Annotated[int, typer.Option(help="Examples to draw.")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the examples drawn.")] = 0,
 ) -> None:
     """Figs. 11-14: the learned activation maps for a few side inputs."""
     from sidechannel import plots
+    from sidechannel.fsio import check_output
+    from sidechannel.runs import run_inputs
 
-    path = plots.plot_maps(run, out or run / "maps.png", n=n, seed=seed)
+    path = plots.plot_maps(run, check_output(out or run / "maps.png", inputs=run_inputs(run)), n=n, seed=seed)
     typer.echo(f"wrote {path}")
 
 
 @plot_app.command("regression")
 def plot_regression(
     run: Annotated[Path, typer.Argument(help="A finished regression run folder.")],
-    out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/regression.png.")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/regression.png.", parser=output_path)] = None,
 ) -> None:
     """Fig. 10: prediction against ground truth, and the CDF of absolute errors."""
     from sidechannel import plots
+    from sidechannel.fsio import check_output
+    from sidechannel.runs import run_inputs
 
-    path = plots.plot_regression(run, out or run / "regression.png")
+    path = plots.plot_regression(run, check_output(out or run / "regression.png", inputs=run_inputs(run)))
     typer.echo(f"wrote {path}")
 
 

@@ -13,6 +13,7 @@ import typer
 from sidechannel.cli import app
 from sidechannel.cli.checks import SEED_MAX, in_range
 from sidechannel.errors import UserError
+from sidechannel.fsio import output_path
 
 N_MAX = 10**12  # examples in one file (the free disk space is checked too)
 CHUNK_MAX = 2**20  # examples per chunk; 2 x workers chunks are in memory at once
@@ -31,7 +32,7 @@ def _problem(problem: str, params: Optional[list[str]]):
 def generate(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1 (or 2d-block for the latest version).")],
     n: Annotated[int, typer.Option("--n", help=f"Number of examples (1 to {N_MAX:,}).")],
-    out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).")],
+    out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).", parser=output_path)],
     seed: Annotated[int, typer.Option(help="Seed (>= 0); the file depends only on problem, parameters, seed and chunk.")] = 0,
     workers: Annotated[int, typer.Option(help=f"Generator processes (1 to {WORKERS_MAX}).")] = 2,
     chunk: Annotated[
@@ -42,13 +43,13 @@ def generate(
 ) -> None:
     """Write N labelled examples of PROBLEM to a dataset file."""
     from sidechannel.datasets import write_dataset
-    from sidechannel.fsio import check_file_target
+    from sidechannel.fsio import check_output
 
     in_range("--n", n, 1, N_MAX)
     in_range("--seed", seed, 0, SEED_MAX)
     in_range("--workers", workers, 1, WORKERS_MAX)
     in_range("--chunk", chunk, 1, CHUNK_MAX)
-    check_file_target(out)
+    check_output(out)
     p = _problem(problem, param)
     start = time.perf_counter()
     write_dataset(out, p, n, seed, chunk=chunk, workers=workers, progress=progress)
@@ -65,19 +66,19 @@ def show(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1.")],
     n: Annotated[int, typer.Option("--n", help="Number of samples (1 to 64).")] = 6,
     seed: Annotated[int, typer.Option(help="Seed of the samples (>= 0).")] = 0,
-    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default: PROBLEM_ID.png here).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="PNG to write (default: PROBLEM_ID.png here).", parser=output_path)] = None,
     data: Annotated[Optional[Path], typer.Option(help="Show the first rows of this dataset file instead of new samples.")] = None,
     param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
 ) -> None:
     """Save a PNG of a few samples: grid, segment or path, and label (paper Figs. 6, 8)."""
     from matplotlib.figure import Figure
 
-    from sidechannel.fsio import atomic_write, check_file_target
+    from sidechannel.fsio import check_output, save_figure
 
     in_range("--n", n, 1, 64)
     in_range("--seed", seed, 0, SEED_MAX)
     if out is not None:
-        check_file_target(out)
+        check_output(out, inputs=[data])
     if data is not None:
         from sidechannel.datasets import open_dataset
 
@@ -91,7 +92,7 @@ def show(
         p = _problem(problem, param)
         batch = p.generate(n, np.random.default_rng(seed))
         subtitle = f"seed {seed}"
-    out = check_file_target(out or Path(f"{p.id}.png"))
+    out = check_output(out or Path(f"{p.id}.png"), inputs=[data])
     cols = min(len(batch), 3)
     rows = math.ceil(len(batch) / cols)
     fig = Figure(figsize=(3.3 * cols, 3.7 * rows + 0.4), layout="constrained")
@@ -100,7 +101,7 @@ def show(
         ax = fig.add_subplot(rows, cols, i + 1, **p.axes_kwargs())
         p.draw(ax, batch, i)
     fig.suptitle(f"{p.name} ({p.id}), {subtitle}")
-    atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=110))
+    save_figure(fig, out, dpi=110)
     typer.echo(f"wrote {out}")
 
 
@@ -108,7 +109,7 @@ def show(
 def import_(
     name: Annotated[str, typer.Option(help="Your problem's name (letters, digits, . _ -); not a registered problem's id.")],
     task: Annotated[str, typer.Option(help="classification (integer labels 0, 1, ...) or regression (values).")],
-    out: Annotated[Path, typer.Option(help="HDF5 file to write (only once every check has passed).")],
+    out: Annotated[Path, typer.Option(help="HDF5 file to write (only once every check has passed).", parser=output_path)],
     main: Annotated[
         Optional[Path], typer.Option(help=".npy of occupancy grids, (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype.")
     ] = None,
@@ -134,7 +135,9 @@ def import_(
 ) -> None:
     """Write your own arrays as a self-describing dataset file, to train and compare on."""
     from sidechannel.datasets import import_arrays, load_arrays
+    from sidechannel.fsio import check_output
 
+    check_output(out, inputs=[main, side, target, npz])
     arrays = load_arrays(main, side, target, npz)
     p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range, side_range=side_range, spec=spec)
     kind = p.task.targets(p.num_classes, p.target_range)

@@ -13,6 +13,7 @@ from rich.table import Table
 from sidechannel.cli import app, console
 from sidechannel.cli.checks import in_range
 from sidechannel.errors import UserError
+from sidechannel.fsio import output_path
 
 
 def parse_shape(text: str) -> tuple[int, ...]:
@@ -49,19 +50,19 @@ def models(
     arch: Annotated[
         Optional[list[str]], typer.Option(help="Architectures with options, e.g. activation:hidden=10 (repeatable; default all).")
     ] = None,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the table as JSON here.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the table as JSON here.", parser=output_path)] = None,
 ) -> None:
     """Print parameters, forward+backward FLOPs and activation memory per example."""
     import torch
 
-    from sidechannel.fsio import check_file_target
+    from sidechannel.fsio import check_output, write_text
     from sidechannel.models import build_model, list_models
     from sidechannel.models.summary import model_size
 
     in_range("--side", side, 1, 10**6)
     in_range("--out-dim", out_dim, 1, 10**6)
     if json_out is not None:
-        check_file_target(json_out)
+        check_output(json_out)
 
     if problem is not None:
         from sidechannel.problems import get_problem, problem_spec
@@ -87,7 +88,7 @@ def models(
         table.add_row(r["arch"], f"{r['params']:,}", _human(r["flops_per_example"]), _human(r["activation_bytes_per_example"], "B"))
     console().print(table)
     if json_out is not None:
-        json_out.write_text(json.dumps({"title": title, "rows": rows}, indent=2) + "\n")
+        write_text(json_out, json.dumps({"title": title, "rows": rows}, indent=2) + "\n")
         typer.echo(f"wrote {json_out}")
 
 

@@ -13,16 +13,12 @@ from rich.table import Table
 
 from sidechannel.cli import app, console
 from sidechannel.errors import UserError
+from sidechannel.fsio import output_path
 
 _RUN = typer.Argument(help="A finished run folder of `sidechannel train`.")
 _DEVICE = typer.Option(help="auto (CUDA, then MPS, then CPU), cpu, cuda:0, ...")
 _PRECISION = typer.Option(help="fp32 or bf16 (autocast).")
 _BATCH = typer.Option(help="Examples per forward pass.", min=1)
-
-
-def _out_file(path: Path) -> None:
-    if path.is_dir():
-        raise UserError(f"{path} is a folder; give a file name")
 
 
 def _predictions(predictor, ds, batch_size: int):
@@ -37,7 +33,7 @@ def _predictions(predictor, ds, batch_size: int):
 def predict(
     run: Annotated[Path, _RUN],
     data: Annotated[Path, typer.Option(help="Dataset file of the run's problem (`sidechannel generate`).")],
-    out: Annotated[Path, typer.Option(help="HDF5 file of predictions to write (atomically).")],
+    out: Annotated[Path, typer.Option(help="HDF5 file of predictions to write (atomically).", parser=output_path)],
     device: Annotated[str, _DEVICE] = "auto",
     precision: Annotated[str, _PRECISION] = "fp32",
     batch_size: Annotated[int, _BATCH] = 1024,
@@ -45,10 +41,11 @@ def predict(
     """Predict every row of a dataset file; write `prediction` (n,) and, for
     classification, `probabilities` (n, C) to an HDF5 file."""
     from sidechannel.datasets import open_dataset
-    from sidechannel.fsio import atomic_h5
+    from sidechannel.fsio import atomic_h5, check_output
     from sidechannel.predict import Predictor
+    from sidechannel.runs import run_inputs
 
-    _out_file(out)
+    check_output(out, inputs=[data, *run_inputs(run)])
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
     with open_dataset(data, problem.id) as ds:
@@ -127,7 +124,7 @@ def evaluate(
 def export(
     run: Annotated[Path, _RUN],
     fmt: Annotated[str, typer.Option("--format", help="onnx or torchscript.")],
-    out: Annotated[Path, typer.Option(help="File to write (replaced atomically when checked).")],
+    out: Annotated[Path, typer.Option(help="File to write (replaced atomically when checked).", parser=output_path)],
 ) -> None:
     """Write the run's model as one ONNX or TorchScript file: inputs main (B, *grid) and
     side (B, d) float32 in problem units, normalization inside; output probabilities
@@ -148,22 +145,23 @@ def plan(
     rounds: Annotated[int, typer.Option(help="Roadmap rounds before a query counts as failed.", min=1)] = 3,
     device: Annotated[str, _DEVICE] = "cpu",
     precision: Annotated[str, _PRECISION] = "fp32",
-    picture: Annotated[Optional[Path], typer.Option(help="PNG of one plan (default RUN/plan.png).")] = None,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Results as JSON (default RUN/plan.json).")] = None,
+    picture: Annotated[Optional[Path], typer.Option(help="PNG of one plan (default RUN/plan.png).", parser=output_path)] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Results as JSON (default RUN/plan.json).", parser=output_path)] = None,
 ) -> None:
     """Lazy PRM with the run's model as edge checker, against the same planner with exact
     checks only (and lazy PRM without a model); every returned path is checked exactly."""
     from sidechannel import planner as pl
+    from sidechannel.fsio import check_output, write_text
     from sidechannel.predict import Predictor
-    from sidechannel.runs import finished_summary
+    from sidechannel.runs import finished_summary, run_inputs
 
+    picture = check_output(picture or run / "plan.png", inputs=run_inputs(run))
+    json_out = check_output(json_out or run / "plan.json", inputs=run_inputs(run))
+    if picture.resolve() == json_out.resolve():
+        raise UserError(f"--picture and --json name the same file, {picture}; give two files")
     predictor = Predictor.from_run(run, device=device, precision=precision)
     check = pl.learned_edge_check(predictor)
     queries = pl.scenes(predictor.problem, scenes, seed)
-    picture = picture or run / "plan.png"
-    json_out = json_out or run / "plan.json"
-    _out_file(picture)
-    _out_file(json_out)
     check(queries[0].grid, queries[0].start[None], queries[0].goal[None])  # warm up (first call allocates)
     results: dict[str, list] = {c: [] for c in pl.CHECKERS}
     for i, scene in enumerate(queries):
@@ -229,8 +227,7 @@ def plan(
         "drawn_scene": shown,
         "checkers": rows,
     }
-    json_out.parent.mkdir(parents=True, exist_ok=True)
-    json_out.write_text(json.dumps(payload, indent=2) + "\n")
+    write_text(json_out, json.dumps(payload, indent=2) + "\n")
     typer.echo(f"wrote {picture} (scene {shown}) and {json_out}")
 
 
@@ -260,6 +257,7 @@ def _draw_plan(path: Path, queries, results, predictor) -> int:
     from matplotlib.figure import Figure
 
     from sidechannel import planner as pl
+    from sidechannel.fsio import save_figure
 
     pick = 0
     for i, s in enumerate(queries):
@@ -276,6 +274,5 @@ def _draw_plan(path: Path, queries, results, predictor) -> int:
         f"{predictor.problem.name}, scene {pick}: roadmap (grey checked free, red checked blocked, blue predicted free), path green",
         fontsize=9,
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     return pick

@@ -32,6 +32,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
+from sidechannel.fsio import new_file_mode
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry3d import capsule_hits_cylinder, point_segment_dist2
 from sidechannel.robots import tx90l
@@ -214,6 +215,7 @@ def _save(path: Path, geom: PathGeometry) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
     try:
+        os.chmod(tmp, new_file_mode())  # a new file's permissions, not mkstemp's 0600
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **{k: getattr(geom, k) for k in _FIELDS})
         os.replace(tmp, path)
