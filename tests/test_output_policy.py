@@ -229,7 +229,7 @@ def test_a_link_in_a_comparison_folder_is_refused_before_any_run(tmp_path, monke
     assert _snapshot(target, cmp / "report.md") == before
 
 
-def test_appending_to_a_run_log_never_follows_a_link(tmp_path):
+def test_appending_to_a_run_log_never_follows_a_link(tmp_path, monkeypatch):
     target = tmp_path / "precious"
     target.write_text("keep")
     (tmp_path / "log").symlink_to(target)
@@ -237,17 +237,29 @@ def test_appending_to_a_run_log_never_follows_a_link(tmp_path):
         fsio.append_text(tmp_path / "log", "row\n")
     # A link that appears after the check (a race) is refused by O_NOFOLLOW at the open.
     (tmp_path / "log2").symlink_to(target)
-    real_check = fsio.check_file_target
-    try:
-        fsio.check_file_target = lambda p: Path(p)
-        with pytest.raises(UserError, match="is a symbolic link to"):
-            fsio.append_text(tmp_path / "log2", "row\n")
-    finally:
-        fsio.check_file_target = real_check
+    monkeypatch.setattr(fsio, "check_file_target", Path)  # as if the link came after the check
+    with pytest.raises(UserError, match="is a symbolic link to"):
+        fsio.append_text(tmp_path / "log2", "row\n")
+    monkeypatch.undo()
     assert target.read_text() == "keep"
     fsio.append_text(tmp_path / "new.log", "a\n")
     fsio.append_text(tmp_path / "new.log", "b\n")
     assert (tmp_path / "new.log").read_text() == "a\nb\n"
+
+
+def test_a_link_that_appears_while_writing_is_refused_at_the_rename(tmp_path):
+    target = tmp_path / "precious"
+    target.write_bytes(b"keep")
+    out = tmp_path / "out.bin"
+
+    def write(f):
+        f.write(b"new")
+        out.symlink_to(target)  # another process, between the check and the rename
+
+    with pytest.raises(UserError, match=r"out\.bin is a symbolic link to .*precious; refusing to write through it"):
+        fsio.atomic_write(out, write)
+    assert target.read_bytes() == b"keep" and out.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin", "precious"]  # no temporary file left
 
 
 # --- outputs that are inputs, or files a run or comparison folder owns ------------------

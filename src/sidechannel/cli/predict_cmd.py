@@ -153,8 +153,9 @@ def plan(
     from sidechannel import planner as pl
     from sidechannel.fsio import check_output, write_text
     from sidechannel.predict import Predictor
-    from sidechannel.runs import finished_summary, run_inputs
+    from sidechannel.runs import finished_run, finished_summary, run_inputs
 
+    finished_run(run)  # before the outputs, which default to files in it
     picture = check_output(picture or run / "plan.png", inputs=run_inputs(run))
     json_out = check_output(json_out or run / "plan.json", inputs=run_inputs(run))
     if picture.resolve() == json_out.resolve():
