@@ -328,7 +328,7 @@ def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
         (["compare", "toy-lookup", "--seeds", "0,x"], "--seeds 0,x: 'x' is not a seed"),
         (["compare", "toy-lookup", "--seeds", "1,1"], "a seed is repeated"),
         (["compare", "toy-lookup", "--seeds", "-1"], "'-1' is not a seed"),
-        (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, paper"),
+        (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, fast, paper"),
         (["compare", "toy-lookup", "--executor", "dask"], "--executor 'dask': known executors are local, ray"),
         (["compare", "toy-lookup", "--steps", "0"], "steps=0: must be an integer >= 1"),
         (["compare", "toy-lookup", "--time-limit", "-5"], "time_limit=-5.0: must be a number of seconds > 0"),
@@ -340,7 +340,7 @@ def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
         (["reproduce", "--problems", "2d-block,2d-block-v1"], "a problem is named twice"),
         (["reproduce", "--jobs", "-2"], "--jobs -2: runs at once must be an integer >= 1"),
         (["reproduce", "--seeds", ""], "'' is not a seed"),
-        (["reproduce", "--preset", "fast"], "unknown preset 'fast'"),
+        (["reproduce", "--preset", "slow"], "unknown preset 'slow'"),
     ],
 )
 def test_compare_and_reproduce_options_are_checked_before_any_folder(tmp_path, args, message):
