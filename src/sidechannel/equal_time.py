@@ -29,13 +29,12 @@ from sidechannel.compare import PlannedRun, plan
 from sidechannel.datasets import config_problem
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
-from sidechannel.probe import probe_costs
+from sidechannel.probe import EVALUATIONS, probe_costs
 from sidechannel.report import choose_best, table_rows
 from sidechannel.runs import has_predictions, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
 CAP = 1.25  # the Table I run's CPU-time cap, as a multiple of the efficient runs' mean
-EVALUATIONS = 60  # validation evaluations per run, about (as the fast preset's budgets)
 
 
 def table1_folder(folder: Path) -> Path:
@@ -61,8 +60,8 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     out = table1_folder(folder)
     saved = json.loads((out / "compare.json").read_text()).get("equal_time") if (out / "compare.json").exists() else None
     if saved is None or saved["arch"] != best["arch"]:
-        fields = {k: c[k] for k in ("batch_size", "eval_subset", "online", "augment", "schedule", "warmup", "precision", "problem_params")}
-        fields = {**fields, "spec": c["spec"], "steps": c["steps"], "val_size": c["val_size"], "test_size": 10}
+        kept = ("batch_size", "eval_subset", "online", "augment", "schedule", "warmup", "precision", "problem_params", "spec", "steps")
+        fields = {k: c[k] for k in kept}  # the probe sizes its own data sets
         costs = {
             "efficient": probe_costs(problem.id, best["arch"], fields, threads, "cpu"),
             "table1": probe_costs(problem.id, best["arch"], {**fields, "spec": problem.spec}, threads, "cpu"),

@@ -17,6 +17,7 @@ from sidechannel.config import TrainConfig
 from sidechannel.train import Run, RunState
 
 PROBE_STEPS = 8  # steps a probe measures, at most
+EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps
 
 
 def probe_costs(

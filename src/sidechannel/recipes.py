@@ -48,13 +48,12 @@ from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.fsio import check_folder_target, save_figure, write_text  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
-from sidechannel.probe import probe_costs  # noqa: E402
+from sidechannel.probe import EVALUATIONS, probe_costs  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
 from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
 
-EVALUATIONS = 60  # per run, about
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
