@@ -259,3 +259,37 @@ def test_train_command_and_best_json_round_trip(tmp_path):
     assert saved == json.loads(json.dumps({**dataclasses.asdict(cfg), "steps": 10}))  # the flag given beside the file wins
     bad = run_cli("train", "--config", "nope.json", cwd=tmp_path)
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_path, monkeypatch):
+    """The race CI met: a process lists the RUNNING trials, the trial's own process tells its
+    end and lets go of its lock, and only then is the lock seen free. Recovering it would
+    update a finished trial (Optuna refuses) or queue a finished trial again."""
+    import types
+
+    import optuna
+
+    import sidechannel.tune as tune_module
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="s", storage=url)
+    trial = study.ask()
+    other = optuna.load_study(study_name="s", storage=optuna.storages.RDBStorage(url))  # the trial's own process
+
+    def finished_meanwhile(folder):
+        other.tell(trial.number, 0.5)
+        return False
+
+    monkeypatch.setattr(tune_module, "lock_is_held", finished_meanwhile)
+    setup = types.SimpleNamespace(trial_dir=lambda n: tmp_path / "trials" / f"{n:04d}")
+    tune_module._recover(study, setup)
+    trials = optuna.load_study(study_name="s", storage=url).trials
+    assert [(t.state.name, t.value) for t in trials] == [("COMPLETE", 0.5)]  # kept, nothing queued
+
+    dead = study.ask()  # a trial whose process really died: failed and queued again
+    monkeypatch.setattr(tune_module, "lock_is_held", lambda folder: False)
+    tune_module._recover(study, setup)
+    trials = optuna.load_study(study_name="s", storage=url).trials
+    assert [t.state.name for t in trials] == ["COMPLETE", "FAIL", "WAITING"]
+    assert trials[1].number == dead.number and trials[1].user_attrs["interrupted"]
+    assert trials[2].user_attrs["rerun_of"] == dead.number

@@ -292,7 +292,12 @@ def _recover(study, setup: Setup) -> None:
     optuna = _optuna()
     storage = study._storage  # the study's own storage object (Optuna's storage API is public)
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        if not lock_is_held(_trial_dir(setup, t.number)):
+        if lock_is_held(_trial_dir(setup, t.number)):
+            continue
+        # The list above may be stale: its process may have told the trial's end and let go
+        # of the lock since. It tells before it lets go, so a fresh read after the lock was
+        # seen free is the truth (a running trial is never served from Optuna's cache).
+        if storage.get_trial(t._trial_id).state == optuna.trial.TrialState.RUNNING:
             storage.set_trial_user_attr(t._trial_id, "interrupted", True)
             storage.set_trial_user_attr(t._trial_id, "error", "interrupted: its process ended before the trial finished")
             study.tell(t.number, state=optuna.trial.TrialState.FAIL)
