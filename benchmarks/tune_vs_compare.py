@@ -7,6 +7,10 @@ For each problem (2D Block; the README's own-data example, "fuller"):
               batch size (the default space with batch_size fixed, so steps mean the same
               examples), median pruner
     tune      the same study with no pruner (same seed), for the steps the pruner saves
+    tune      --start-from paper --total-steps (compare's steps): compare's set queued
+              first, then TPE for whatever the pruner saved (at most 4x the trials)
+    tune      --start-from paper, twice compare's trials, with and without the median
+              pruner: the steps it saves at the same start
 Each arm's best is chosen on validation and its test error read once; the two bests are
 compared on the same test examples (exact McNemar). Prints a table and writes
 benchmarks/results/tune_vs_compare.json; the study and comparison folders go to
@@ -87,9 +91,9 @@ def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
     }
 
 
-def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str) -> dict:
+def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str, **options) -> dict:
     t0 = time.perf_counter()
-    tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False)
+    tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False, **options)
     study = optuna.load_study(study_name=json.loads((out / "tune.json").read_text())["study"], storage=f"sqlite:///{out / 'study.db'}")
     ts = [t for t in study.trials if counted(t)]
     best = min((t for t in ts if t.state.name == "COMPLETE"), key=lambda t: t.value)
@@ -128,8 +132,18 @@ def main() -> None:
         per_trial = steps or 1500
         space = space_with_batch(problem, data, 100)
         arms = {"compare": c}
-        for pruner in ("median", "none"):
+        for pruner in ("median", "none"):  # as many trials as compare has runs, sampled from the start
             arms[f"tune ({pruner})"] = tune_arm(problem_id, data, folder / f"tune_{pruner}", c["runs"], per_trial, space, pruner)
+        # Compare's total steps as the study's budget, its paper set queued first; the pruner's
+        # savings buy more trials (at most 4x compare's runs).
+        arms["tune, paper start, step budget (median)"] = tune_arm(
+            problem_id, data, folder / "tune_paper_budget", 4 * c["runs"], per_trial, space, "median",
+            start_from="paper", total_steps=c["steps"],
+        )  # fmt: skip
+        for pruner in ("median", "none"):  # the pruner's saving: twice compare's runs, paper set first
+            arms[f"tune, paper start, {2 * c['runs']} trials ({pruner})"] = tune_arm(
+                problem_id, data, folder / f"tune_paper_{pruner}", 2 * c["runs"], per_trial, space, pruner, start_from="paper"
+            )
         ref_pred, target = read_predictions(Path(c["run"]))
         for arm, r in arms.items():
             pred, t = read_predictions(Path(r["run"]))
@@ -149,7 +163,7 @@ def main() -> None:
                 }
             )
     print(f"machine: {machine_description()} ({cpu_flags()})")
-    print(f"{'problem':10} {'arm':14} {'best':34} {'val':>7} {'test [95%]':>22} {'steps':>8} {'pruned':>6} {'s':>6}  vs compare (McNemar)")
+    print(f"{'problem':10} {'arm':44} {'best':34} {'val':>7} {'test [95%]':>22} {'steps':>8} {'pruned':>6} {'s':>6}  vs compare (McNemar)")
     for r in rows:
         vs = (
             ""
@@ -157,15 +171,17 @@ def main() -> None:
             else f"{r['vs_compare']['only_this_wrong']}/{r['vs_compare']['only_compare_wrong']} p={r['vs_compare']['p']:.3g}"
         )
         print(
-            f"{r['problem']:10} {r['arm']:14} {r['best'][:34]:34} {100 * r['val_error']:6.2f}% "
+            f"{r['problem']:10} {r['arm']:44} {r['best'][:34]:34} {100 * r['val_error']:6.2f}% "
             f"{100 * r['test_error']:6.2f}% [{100 * r['low']:.2f}, {100 * r['high']:.2f}] {r['steps']:8,} {r.get('pruned', '-')!s:>6} {r['seconds']:6.0f}  {vs}"
         )
     for name in dict.fromkeys(r["problem"] for r in rows):
-        med, none = (next(r for r in rows if r["problem"] == name and r["arm"] == f"tune ({p})") for p in ("median", "none"))
-        print(
-            f"{name}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
-            f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%"
-        )
+        pairs = sorted({r["arm"].rsplit(" (", 1)[0] for r in rows if r["problem"] == name and r["arm"].endswith("(none)")})
+        for pair in pairs:
+            med, none = (next(r for r in rows if r["problem"] == name and r["arm"] == f"{pair} ({p})") for p in ("median", "none"))
+            print(
+                f"{name}, {pair}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
+                f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%"
+            )
     path = ROOT / "benchmarks" / "results" / "tune_vs_compare.json"
     path.write_text(json.dumps({"machine": machine_description(), "cpu": cpu_flags(), "rows": rows}, indent=2) + "\n")
     print(f"wrote {path}")

@@ -293,3 +293,63 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
     assert [t.state.name for t in trials] == ["COMPLETE", "FAIL", "WAITING"]
     assert trials[1].number == dead.number and trials[1].user_attrs["interrupted"]
     assert trials[2].user_attrs["rerun_of"] == dead.number
+
+
+def test_start_from_paper_queues_compares_set_first(tmp_path):
+    """The first trials are compare's quick-preset set (the baseline aside: the space has no
+    grid-only family), written out by hand, at the budget's training settings."""
+    tune("toy-lookup", tmp_path / "s", trials=6, steps=30, overrides=SMALL, progress=False, isolate=False, start_from="paper")
+    trials = _study(tmp_path / "s").trials
+    configs = [t.user_attrs["config"] for t in trials]
+    assert [c["arch"] for c in configs[:5]] == [
+        "activation:hidden=10,depth=2",
+        "activation:hidden=1000,depth=2",
+        "mixin",
+        "stack:at=0",
+        "kernel:hidden=32",
+    ]
+    assert all(t.user_attrs.get("start") == "paper" for t in trials[:5]) and "start" not in trials[5].user_attrs
+    base = {**dataclasses.asdict(TrainConfig()), **json.loads((tmp_path / "s" / "tune.json").read_text())["base"]}
+    fields = ("lr", "batch_size", "weight_decay", "schedule", "online")
+    assert all([c[f] for f in fields] == [base[f] for f in fields] for c in configs[:5])
+    assert "started from compare's paper set: its first 5 trials" in (tmp_path / "s" / "report.md").read_text()
+    # The queue is made once: a rerun with a larger total adds sampled trials, not the set again.
+    tune("toy-lookup", tmp_path / "s", trials=7, steps=30, overrides=SMALL, progress=False, isolate=False, start_from="paper")
+    assert sum("start" in t.user_attrs for t in _study(tmp_path / "s").trials) == 5
+    with pytest.raises(UserError, match=r"another start \(--start-from\) \(\"paper\", not \"none\"\)"):
+        tune("toy-lookup", tmp_path / "s", trials=7, steps=30, overrides=SMALL, progress=False, isolate=False)
+
+
+def test_total_steps_stops_the_study_before_it_would_go_past(tmp_path):
+    # 3 trials of 40 steps spend 120; a 4th would reach 160 > 130. The trial cap (10) is not reached.
+    tune("toy-lookup", tmp_path / "s", trials=10, steps=40, total_steps=130, pruner="none", overrides=SMALL, progress=False, isolate=False)
+    trials = _study(tmp_path / "s").trials
+    assert [(t.state.name, t.user_attrs["steps"]) for t in trials] == [("COMPLETE", 40)] * 3
+    assert "120 steps run in all (the study's budget: 130 steps" in (tmp_path / "s" / "report.md").read_text()
+    with pytest.raises(UserError, match="--total-steps 39: less than one trial's 40 steps"):
+        tune("toy-lookup", tmp_path / "t", trials=2, steps=40, total_steps=39, overrides=SMALL, progress=False, isolate=False)
+    with pytest.raises(UserError, match="--start-from 'best': one of none, paper"):
+        tune("toy-lookup", tmp_path / "t", trials=2, steps=40, start_from="best", overrides=SMALL, progress=False, isolate=False)
+    assert not (tmp_path / "t").exists()
+
+
+def test_a_pruned_trial_spends_only_the_steps_it_ran():
+    """The budget by hand: pruned at 30 and 10, one complete (100), one interrupted (not
+    counted), one running (holds its full 100)."""
+    import types
+
+    from sidechannel.tune import _over_budget
+
+    def trial(state, steps=None, last=None, **attrs):
+        return types.SimpleNamespace(
+            state=types.SimpleNamespace(name=state), user_attrs={**({"steps": steps} if steps else {}), **attrs}, last_step=last
+        )
+
+    done = [trial("PRUNED", last=30), trial("PRUNED", last=10), trial("COMPLETE", steps=100), trial("FAIL", last=70, interrupted=True)]
+    live = [trial("RUNNING", last=50)]
+    setup = types.SimpleNamespace(total_steps=340, base={"steps": 100})  # spent 140 + 100 held: a 4th fits in 340
+    assert not _over_budget(setup, done + live, live)
+    setup.total_steps = 339
+    assert _over_budget(setup, done + live, live)
+    setup.total_steps = None
+    assert not _over_budget(setup, done + live, live)

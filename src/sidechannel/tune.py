@@ -47,7 +47,7 @@ from sidechannel.presets import PRESETS
 from sidechannel.problems import problem_spec
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
-from sidechannel.tune_report import counted, write_tune_report
+from sidechannel.tune_report import counted, steps_spent, write_tune_report
 
 try:
     import tomllib
@@ -236,6 +236,8 @@ class Setup:
     storage: str
     study: str
     threads: int
+    total_steps: int | None = None  # training steps the study may spend in all (beside --trials)
+    start_from: str = "none"  # "paper": compare's set queued first (see `paper_start`)
 
     def trial_dir(self, number: int) -> Path:
         return Path(self.out) / "trials" / f"{number:04d}"
@@ -304,6 +306,56 @@ def _recover(study, setup: Setup) -> None:
             study.enqueue_trial(t.params, user_attrs={"rerun_of": t.number})
 
 
+START_FROM = ("none", "paper")
+
+
+def _accepts(param: Param, value: Any) -> bool:
+    """Whether a dimension can hold `value` (Optuna refuses a fixed value outside a
+    categorical's choices)."""
+    if param.choices is not None:
+        return value in param.choices
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    return param.low <= value <= param.high and (not param.integer or float(value).is_integer())
+
+
+def paper_start(space: Space, problem, base: dict, preset: str) -> list[dict]:
+    """The trials that `compare` would run at this budget (the paper's set of the preset,
+    at its widths, default options and the budget's training settings), as fixed
+    parameters to queue first. A family the space lacks is left out (the baseline always:
+    the default space has no grid-only family); a value the space cannot hold (an option's
+    default outside its range, say) is left to the sampler."""
+    from sidechannel.compare import default_archs
+
+    settings = asdict(config_from_dict(base))  # the budget's fields over TrainConfig's defaults, as compare's runs
+    queued = []
+    for arch in default_archs(problem, PRESETS[preset]):
+        family, options = parse_arch(arch)
+        if family not in space.families:
+            continue
+        values = {**model_options(family), **options}
+        params = {"arch": family} if len(space.families) > 1 else {}
+        for p in space.families[family]:
+            value = values.get(p.name.split(".", 1)[1])
+            if _accepts(p, value):
+                params[p.name] = value
+        for p in space.train:
+            if _accepts(p, settings[p.name]):
+                params[p.name] = settings[p.name]
+        if params not in queued:
+            queued.append(params)
+    return queued
+
+
+def _over_budget(setup: Setup, everything, live) -> bool:
+    """Whether one more trial (its full steps) would take the study past --total-steps;
+    a running trial holds its full steps until it ends."""
+    if setup.total_steps is None:
+        return False
+    spent = sum(steps_spent(t) for t in everything if counted(t)) + setup.base["steps"] * len(live)
+    return spent + setup.base["steps"] > setup.total_steps
+
+
 def _claim(setup: Setup, trials: int, deadline: float | None):
     """Under the study's lock: recover dead trials, and ask for a new one if the study is
     short of `trials`; returns (study, trial, the trial's lock) or None. The trial's lock
@@ -315,7 +367,7 @@ def _claim(setup: Setup, trials: int, deadline: float | None):
         _recover(study, setup)
         everything = study.get_trials(deepcopy=False)
         live = [t for t in everything if t.state.name == "RUNNING"]
-        if sum(counted(t) for t in everything) + len(live) >= trials:
+        if sum(counted(t) for t in everything) + len(live) >= trials or _over_budget(setup, everything, live):
             return None
         study.sampler = _sampler(setup.seed, len(everything), trials)
         trial = study.ask()
@@ -420,11 +472,16 @@ def tune(
     overrides: dict | None = None,
     progress: bool = True,
     isolate: bool = True,
+    total_steps: int | None = None,
+    start_from: str = "none",
 ) -> Path:
     """Run (or continue) the study until it holds `trials` trials, then evaluate the best on
     the test set once and write the report; returns report.md.
 
-    overrides: TrainConfig fields every trial takes instead of the preset's (e.g. train_size)."""
+    overrides: TrainConfig fields every trial takes instead of the preset's (e.g. train_size).
+    total_steps: the training steps the study may spend in all; no trial starts that would
+    go past it (a pruned trial spends only the steps it ran, so pruning buys more trials).
+    start_from: "paper" queues compare's paper set (`paper_start`) as the first trials."""
     optuna = _optuna()
     for name, value in (("trials", trials), ("jobs", jobs)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -433,13 +490,19 @@ def tune(
         raise UserError(f"--steps {steps}: must be an integer >= 1")
     if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
         raise UserError(f"--timeout {timeout}: must be a number of seconds > 0")
+    if total_steps is not None and (not isinstance(total_steps, int) or isinstance(total_steps, bool) or total_steps < 1):
+        raise UserError(f"--total-steps {total_steps}: must be an integer >= 1")
+    if start_from not in START_FROM:
+        raise UserError(f"--start-from {start_from!r}: one of {', '.join(START_FROM)}")
     if pruner not in PRUNERS:
         raise UserError(f"--pruner {pruner!r}: known pruners are {', '.join(PRUNERS)}")
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device="cpu")
     problem = resolve_problem(problem_id, None, data)
     out = check_folder_target(out)
     raw_space = read_space(space, problem, data)
-    parse_space(raw_space, problem, data, "the default space" if space is None else "the space" if isinstance(space, dict) else str(space))
+    space_obj = parse_space(
+        raw_space, problem, data, "the default space" if space is None else "the space" if isinstance(space, dict) else str(space)
+    )
     budget = PRESETS[preset].budget(problem.id).config_fields()
     if data is not None:
         fifth = max(1, min(budget["test_size"], dataset_rows(data) // 5))
@@ -450,21 +513,28 @@ def tune(
     config_from_dict(base).validate()  # an override that is not a field, or a bad value, fails here
     if base.get("spec"):
         base["spec"] = problem_spec(problem, base["spec"])  # a network name the problem lacks fails here, not in every trial
+    if total_steps is not None and total_steps < base["steps"]:
+        raise UserError(f"--total-steps {total_steps:,}: less than one trial's {base['steps']:,} steps")
+    queue = paper_start(space_obj, problem, base, preset) if start_from == "paper" else []
     study_name = study or f"{problem.id}"
     url = storage or f"sqlite:///{(out / 'study.db').resolve()}"
     threads = threads or max(1, cpu_cores() // jobs)
     data = None if data is None else str(Path(data).resolve())
     base["data"] = data
-    setup = Setup(problem.id, data, base, raw_space, seed, pruner, str(out.resolve()), url, study_name, threads)
+    setup = Setup(problem.id, data, base, raw_space, seed, pruner, str(out.resolve()), url, study_name, threads, total_steps, start_from)
     if storage is not None:
         _storage(url)  # a URL that cannot be opened is refused before any folder exists
     out.mkdir(parents=True, exist_ok=True)
     attrs = {"problem": problem.id, "data": data, "base": base, "space": setup.space, "seed": seed, "pruner": pruner}
+    if start_from != "none":  # absent for "none", as in studies made before the option
+        attrs["start_from"] = start_from
     with waiting_lock(out / ".claim.lock"):
         opened = optuna.create_study(study_name=study_name, storage=_storage(url), direction="minimize", load_if_exists=True)
         saved = opened.user_attrs.get("setup")
         if saved is None:
             opened.set_user_attr("setup", attrs)
+            for params in queue:  # once, when the study is made: a rerun finds them queued or run
+                opened.enqueue_trial(params, user_attrs={"start": start_from})
         else:
             _check_same(saved, attrs, study_name)
     write_text(out / "tune.json", json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
@@ -493,11 +563,13 @@ def _check_same(saved: dict, wanted: dict, name: str) -> None:
         ("space", "search space"),
         ("pruner", "pruner"),
         ("seed", "seed"),
+        ("start_from", "start (--start-from)"),
     ):
-        if saved.get(key) != wanted.get(key):
+        default = "none" if key == "start_from" else None  # studies made before --start-from have no entry
+        was, now = saved.get(key, default), wanted.get(key, default)
+        if was != now:
             raise UserError(
-                f"study {name!r} was started with another {label} ({_short(saved.get(key))}, not {_short(wanted.get(key))}); "
-                "use another --study or --out"
+                f"study {name!r} was started with another {label} ({_short(was)}, not {_short(now)}); use another --study or --out"
             )
 
 

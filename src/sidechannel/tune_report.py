@@ -107,6 +107,12 @@ def counted(trial) -> bool:
     return trial.state.name in COUNTED and not trial.user_attrs.get("interrupted")
 
 
+def steps_spent(trial) -> int:
+    """Training steps a finished trial ran: all of them if it completed, up to its last
+    report if it was pruned or failed."""
+    return int(trial.user_attrs.get("steps") or trial.last_step or 0)
+
+
 def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
     """report.md of the study in `setup.out`; `best_run` is the best trial's run folder."""
     out = Path(setup.out)
@@ -115,7 +121,8 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
     trials = study.get_trials(deepcopy=False)
     states = [t.state.name for t in trials if counted(t)]
     interrupted = sum(bool(t.user_attrs.get("interrupted")) for t in trials)
-    steps_run = sum(int(t.user_attrs.get("steps") or (t.last_step or 0)) for t in trials if counted(t))
+    steps_run = sum(steps_spent(t) for t in trials if counted(t))
+    started = [t for t in trials if t.user_attrs.get("start") and counted(t)]
     b = setup.base
     lines = [
         f"# Tuning study `{setup.study}` on {problem.name} ({problem.id})",
@@ -126,7 +133,16 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         + f". Each trial: at most {b['steps']:,} steps, "
         + (f"the training rows of {setup.data}" if setup.data else f"{b['train_size']:,} training examples (or online ones)")
         + f", validation set {b['val_size']:,}, test set {b['test_size']:,}; "
-        f"{steps_run:,} steps run in all. TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
+        f"{steps_run:,} steps run in all"
+        + (f" (the study's budget: {setup.total_steps:,} steps; no trial starts that would go past it)" if setup.total_steps else "")
+        + ". "
+        + (
+            f"The study started from compare's paper set: its first {len(started)} trials were queued with "
+            "the paper's architectures at the preset's widths, default options and the budget's training settings. "
+            if setup.start_from == "paper"
+            else ""
+        )
+        + f"TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
         "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.",
         "",
     ]
@@ -162,7 +178,7 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         for t in ranked:
             c = t.user_attrs.get("config", {})
             lines.append(
-                f"| {t.number} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
+                f"| {t.number}{' (paper)' if t.user_attrs.get('start') else ''} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
                 f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
                 f"{t.user_attrs.get('params', 0):,} |"
             )

@@ -33,6 +33,15 @@ def tune(
     ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Study folder; default runs/tune__{problem}.")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Steps per trial; default the quick preset's.")] = None,
+    total_steps: Annotated[
+        Optional[int],
+        typer.Option(
+            help="Training steps the study may spend in all; no trial starts that would go past it (pruned trials spend less, so pruning buys more trials)."
+        ),
+    ] = None,
+    start_from: Annotated[
+        str, typer.Option(help="none, or paper: queue compare's paper set (the preset's widths, default options) as the first trials.")
+    ] = "none",
     timeout: Annotated[Optional[float], typer.Option(help="Start no trial after this many seconds.")] = None,
     jobs: Annotated[int, typer.Option(help="Trials at once (processes, or Ray tasks in flight at most).")] = 1,
     threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per trial (default: cores // jobs).")] = None,
@@ -81,6 +90,8 @@ def tune(
         seed=seed,
         overrides=overrides,
         progress=progress,
+        total_steps=total_steps,
+        start_from=start_from,
     )
     text = path.read_text()
     typer.echo(text.split("Leading trials")[0].rstrip())
