@@ -91,9 +91,19 @@ def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
     }
 
 
+def _finished(out: Path, trials: int) -> bool:
+    """Whether the study in `out` holds its `trials` and its report."""
+    if not (out / "report.md").exists():
+        return False
+    name = json.loads((out / "tune.json").read_text())["study"]
+    study = optuna.load_study(study_name=name, storage=f"sqlite:///{out / 'study.db'}")
+    return sum(counted(t) for t in study.trials) >= trials
+
+
 def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str, **options) -> dict:
     t0 = time.perf_counter()
-    tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False, **options)
+    if not _finished(out, trials):  # a finished arm is read (its folder may come from another checkout)
+        tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False, **options)
     study = optuna.load_study(study_name=json.loads((out / "tune.json").read_text())["study"], storage=f"sqlite:///{out / 'study.db'}")
     ts = [t for t in study.trials if counted(t)]
     best = min((t for t in ts if t.state.name == "COMPLETE"), key=lambda t: t.value)
