@@ -167,6 +167,15 @@ def test_stack_at_pooling_layer(at):
         make("stack", "2d", 2, at=2)
 
 
+def test_stack_after_the_last_conv_layer_feeds_the_head_the_side_channels():
+    """at = the last pooling layer with no conv layer after it: the tiled side channels go
+    straight to the head. Main 1x10x10, side 2, C3/4-M2-F8: conv 40; flat (4 + 2) * 4 * 4 = 96;
+    F8: 96 * 8 + 8 = 776; out 8 * 3 + 3 = 27 (tune met the shape error this once was)."""
+    model = build_model("stack", main_shape=(1, 10, 10), side_dim=2, out_dim=3, spec="C3/4-M2-F8", at=1)
+    assert sum(p.numel() for p in model.parameters()) == 40 + 776 + 27
+    assert model(torch.zeros(5, 1, 10, 10), torch.zeros(5, 2)).shape == (5, 3)
+
+
 def test_parameter_count_by_hand():
     # main 1x10x10, side 2, 3 outputs, spec C3/4-M2-F8:
     # conv 1*9*4 + 4 = 40; 8x8 -> pool -> 4x4, flat 64; F8: 64*8 + 8 = 520; out 8*3 + 3 = 27.

@@ -5,6 +5,8 @@ where stacking onto the input ran out of GPU memory."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from sidechannel.errors import UserError
@@ -36,7 +38,9 @@ class Stack(SideChannelNet):
         self.before = ConvStage(r.conv[:split], self.main_shape[0])
         mid_ch = r.shapes[split][0]
         self.after = ConvStage(r.conv[split:], mid_ch + side_dim)
-        self.head = Head(r.flat_features, r.fc, out_dim)
+        # Stacked after the last conv-stage layer, the side channels reach the head as they are.
+        flat = r.flat_features if split < len(r.conv) else math.prod((mid_ch + side_dim, *r.shapes[split][1:]))
+        self.head = Head(flat, r.fc, out_dim)
 
     def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
         x = self.before(main)  # (B, c', *s)
