@@ -25,7 +25,6 @@ import argparse
 import json
 import platform
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +74,6 @@ def space_with_batch(problem, data, batch: int) -> dict:
 
 
 def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
-    t0 = time.perf_counter()
     overrides = {"time_limit": None, **({"steps": steps} if steps else {})}
     summaries = compare(problem_id, out, data=data, overrides=overrides, progress=False, threads=1)
     table = json.loads((out / "table.json").read_text())
@@ -86,7 +84,7 @@ def compare_arm(problem_id, data, out: Path, steps: int | None) -> dict:
         "run": str(out / run),
         "steps": sum(s["steps"] for s in summaries),
         "runs": len(summaries),
-        "seconds": time.perf_counter() - t0,
+        "seconds": sum(s["seconds"] for s in summaries),  # each run's own, so a reused run keeps its time
         "val_error": next(r["val_error"] for r in table["rows"] if r["arch"] == best),
     }
 
@@ -101,7 +99,6 @@ def _finished(out: Path, trials: int) -> bool:
 
 
 def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, pruner: str, **options) -> dict:
-    t0 = time.perf_counter()
     if not _finished(out, trials):  # a finished arm is read (its folder may come from another checkout)
         tune(problem_id, out, trials=trials, data=data, steps=steps, space=space, pruner=pruner, threads=1, progress=False, **options)
     study = optuna.load_study(study_name=json.loads((out / "tune.json").read_text())["study"], storage=f"sqlite:///{out / 'study.db'}")
@@ -114,7 +111,8 @@ def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, 
         "run": str(run),
         "steps": steps_run,
         "pruned": sum(t.state.name == "PRUNED" for t in ts),
-        "seconds": time.perf_counter() - t0,
+        # Each trial's start to end in the study (a study read again keeps its time).
+        "seconds": sum((t.datetime_complete - t.datetime_start).total_seconds() for t in ts),
         "val_error": best.value,
     }
 
