@@ -9,8 +9,8 @@ For each problem (2D Block; the README's own-data example, "fuller"):
     tune      the same study with no pruner (same seed), for the steps the pruner saves
     tune      --start-from paper --total-steps (compare's steps): compare's set queued
               first, then TPE for whatever the pruner saved (at most 4x the trials)
-    tune      --start-from paper, twice compare's trials, with and without the median
-              pruner: the steps it saves at the same start
+    tune      --start-from paper, twice compare's trials, with the median pruner, with
+              successive halving and without a pruner: the steps each saves at the same start
 Each arm's best is chosen on validation and its test error read once; the two bests are
 compared on the same test examples (exact McNemar). Prints a table and writes
 benchmarks/results/tune_vs_compare.json; the study and comparison folders go to
@@ -148,7 +148,7 @@ def main() -> None:
             problem_id, data, folder / "tune_paper_budget", 4 * c["runs"], per_trial, space, "median",
             start_from="paper", total_steps=c["steps"],
         )  # fmt: skip
-        for pruner in ("median", "none"):  # the pruner's saving: twice compare's runs, paper set first
+        for pruner in ("median", "halving", "none"):  # the pruners' saving: twice compare's runs, paper set first
             arms[f"tune, paper start, {2 * c['runs']} trials ({pruner})"] = tune_arm(
                 problem_id, data, folder / f"tune_paper_{pruner}", 2 * c["runs"], per_trial, space, pruner, start_from="paper"
             )
@@ -185,11 +185,15 @@ def main() -> None:
     for name in dict.fromkeys(r["problem"] for r in rows):
         pairs = sorted({r["arm"].rsplit(" (", 1)[0] for r in rows if r["problem"] == name and r["arm"].endswith("(none)")})
         for pair in pairs:
-            med, none = (next(r for r in rows if r["problem"] == name and r["arm"] == f"{pair} ({p})") for p in ("median", "none"))
-            print(
-                f"{name}, {pair}: the median pruner ran {med['steps']:,} steps against {none['steps']:,} without it "
-                f"({100 * (1 - med['steps'] / none['steps']):.0f}% saved); best validation {100 * med['val_error']:.2f}% vs {100 * none['val_error']:.2f}%"
-            )
+            arm = {r["arm"]: r for r in rows if r["problem"] == name}
+            none = arm[f"{pair} (none)"]
+            for pruner in ("median", "halving"):
+                if (r := arm.get(f"{pair} ({pruner})")) is None:
+                    continue
+                print(
+                    f"{name}, {pair}: the {pruner} pruner ran {r['steps']:,} steps against {none['steps']:,} without one "
+                    f"({100 * (1 - r['steps'] / none['steps']):.0f}% saved); best validation {100 * r['val_error']:.2f}% vs {100 * none['val_error']:.2f}%"
+                )
     path = ROOT / "benchmarks" / "results" / "tune_vs_compare.json"
     path.write_text(json.dumps({"machine": machine_description(), "cpu": cpu_flags(), "rows": rows}, indent=2) + "\n")
     print(f"wrote {path}")
