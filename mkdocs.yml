@@ -69,6 +69,7 @@ nav:
   - Results:
       - results/index.md
       - Table II on a CPU: results/table2.md
+      - Table II at the fast preset: results/table2-fast.md
       - 2D Block at a longer budget: results/long-runs.md
       - The calibrated variants: results/paperbase.md
       - Every architecture: results/beyond-the-paper.md
