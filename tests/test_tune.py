@@ -298,7 +298,8 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
 def test_start_from_paper_queues_compares_set_first(tmp_path):
     """The first trials are compare's quick-preset set (the baseline aside: the space has no
     grid-only family), written out by hand, at the budget's training settings."""
-    tune("toy-lookup", tmp_path / "s", trials=6, steps=30, overrides=SMALL, progress=False, isolate=False, start_from="paper")
+    TINY = {**SMALL, "eval_every": 5}  # 10 steps a trial: the queue is what is tested, not the training
+    tune("toy-lookup", tmp_path / "s", trials=6, steps=10, overrides=TINY, progress=False, isolate=False, start_from="paper")
     trials = _study(tmp_path / "s").trials
     configs = [t.user_attrs["config"] for t in trials]
     assert [c["arch"] for c in configs[:5]] == [
@@ -314,10 +315,10 @@ def test_start_from_paper_queues_compares_set_first(tmp_path):
     assert all([c[f] for f in fields] == [base[f] for f in fields] for c in configs[:5])
     assert "started from compare's paper set: its first 5 trials" in (tmp_path / "s" / "report.md").read_text()
     # The queue is made once: a rerun with a larger total adds sampled trials, not the set again.
-    tune("toy-lookup", tmp_path / "s", trials=7, steps=30, overrides=SMALL, progress=False, isolate=False, start_from="paper")
+    tune("toy-lookup", tmp_path / "s", trials=7, steps=10, overrides=TINY, progress=False, isolate=False, start_from="paper")
     assert sum("start" in t.user_attrs for t in _study(tmp_path / "s").trials) == 5
     with pytest.raises(UserError, match=r"another start \(--start-from\) \(\"paper\", not \"none\"\)"):
-        tune("toy-lookup", tmp_path / "s", trials=7, steps=30, overrides=SMALL, progress=False, isolate=False)
+        tune("toy-lookup", tmp_path / "s", trials=7, steps=10, overrides=TINY, progress=False, isolate=False)
 
 
 def test_total_steps_stops_the_study_before_it_would_go_past(tmp_path):
