@@ -36,6 +36,7 @@ from sidechannel.problems import get_problem
 from sidechannel.runs import read_predictions
 from sidechannel.stats import error_interval, mcnemar_exact
 from sidechannel.tune import counted, default_space_dict, tune
+from sidechannel.tune_report import steps_spent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -105,7 +106,7 @@ def tune_arm(problem_id, data, out: Path, trials: int, steps: int, space: dict, 
     ts = [t for t in study.trials if counted(t)]
     best = min((t for t in ts if t.state.name == "COMPLETE"), key=lambda t: t.value)
     run = out / "trials" / f"{best.number:04d}" / "run"
-    steps_run = sum(int(t.user_attrs.get("steps") or t.last_step or 0) for t in ts)
+    steps_run = sum(steps_spent(t) for t in ts)
     return {
         "best": json.loads((run / "config.json").read_text())["arch"],
         "run": str(run),
