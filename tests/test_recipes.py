@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from sidechannel.problems import get_problem
-from sidechannel.recipes import recipe_comparison, recipe_overrides
+from sidechannel.recipes import FAST_STEP_CAP, recipe_comparison, recipe_overrides, step_budget
 
 
 def test_recipes_are_what_they_say():
@@ -40,16 +40,15 @@ def test_a_recipe_comparison_writes_its_report(tmp_path):
     assert text.count("| paper | mixin | 0 |") == 1 and text.count("| fast | mixin | 0 |") == 1
     assert (tmp_path / "r" / "recipes.png").stat().st_size > 0
     fast = json.loads((tmp_path / "r" / "fast" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
-    assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine"
+    assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine-time"
     paper = json.loads((tmp_path / "r" / "paper" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
-    # Both arms run the whole budget: the paper arm's clock stops it, the fast arm's steps fill it.
+    # Both arms run the whole budget: the clock stops both (the fast arm's cosine follows it),
+    # unless the fast arm's step came out more than FAST_STEP_CAP times cheaper than probed.
     assert paper["status"] == "time limit" and paper["cpu_seconds"] >= 2
-    assert fast["steps"] == fast_steps(tmp_path / "r") or fast["status"] == "time limit"
+    assert fast["status"] == "time limit" and fast["cpu_seconds"] >= 2 or fast["steps"] == FAST_STEP_CAP * fast_steps(tmp_path / "r")
 
 
 def fast_steps(out):
-    from sidechannel.recipes import step_budget
-
     plan = json.loads((out / "plan.json").read_text())
     return step_budget(plan["seconds"], plan["costs"]["fast mixin"])
 

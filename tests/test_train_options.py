@@ -73,6 +73,28 @@ def test_schedules_by_hand():
     assert {lr_at(const, s, 14) for s in range(14)} == {0.1}
 
 
+def test_cosine_time_decays_over_whichever_budget_is_further_along():
+    cfg = replace(BASE, lr=0.1, warmup=4, schedule="cosine-time", time_limit=10.0)
+    assert lr_at(cfg, 2, 14, time_used=9.0) == pytest.approx(0.075)  # the warm-up is in steps
+    assert lr_at(cfg, 5, 14, time_used=5.0) == pytest.approx(0.05)  # a tenth of the steps, half the time
+    assert lr_at(cfg, 9, 14, time_used=1.0) == pytest.approx(0.05)  # half the steps, a tenth of the time
+    assert lr_at(cfg, 5, 14, time_used=10.0) == pytest.approx(0.0, abs=1e-12)
+    assert lr_at(replace(cfg, schedule="cosine"), 5, 14, time_used=5.0) == pytest.approx(0.1 * 0.5 * (1 + math.cos(math.pi / 10)))
+    with pytest.raises(UserError, match="give a time_limit"):
+        replace(cfg, time_limit=None).validate()
+
+
+def test_a_cosine_time_run_the_clock_stops_ends_annealed(tmp_path):
+    from sidechannel.runs import load_checkpoint
+
+    cfg = replace(BASE, steps=10**6, eval_every=10**5, schedule="cosine-time", warmup=5, time_limit=1.5, clock="cpu")
+    summary = train(cfg, tmp_path / "t", progress=False)
+    assert summary["status"] == "time limit" and summary["steps"] < 10**6
+    last = load_checkpoint(tmp_path / "t" / "checkpoint.pt")["optim"]["param_groups"][0]["lr"]
+    assert last < 0.05 * cfg.lr  # the cosine (over the steps, still near its peak) followed the clock to ~0
+    assert summary["recipe"]["schedule"] == "cosine-time"
+
+
 def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
     from sidechannel.runs import load_checkpoint
 

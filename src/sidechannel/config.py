@@ -20,7 +20,7 @@ PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # sidechannel.precision says what
 MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 # The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
 INFERENCE_PRECISIONS = ("fp32", "bf16")
-SCHEDULES = ("constant", "cosine")
+SCHEDULES = ("constant", "cosine", "cosine-time")
 CLOCKS = ("wall", "cpu")
 
 
@@ -79,7 +79,9 @@ class TrainConfig:
     augment: bool = False
     """Apply a random symmetry of the problem (rotation, mirror) to each training example."""
     schedule: str = "constant"
-    """Learning-rate schedule: `constant` (the paper's) or `cosine` (decay to 0 over the step budget)."""
+    """Learning-rate schedule: `constant` (the paper's), `cosine` (decay to 0 over the step budget) or
+    `cosine-time` (decay to 0 over whichever budget runs out first: its progress is the larger of
+    the steps done and the `time_limit` used on `clock`, so a run the clock stops ends annealed)."""
     warmup: int = 0
     """Steps of linear learning-rate warm-up from 0 (any schedule)."""
     weight_decay: float = 0.0
@@ -125,6 +127,8 @@ class TrainConfig:
         for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES), ("clock", CLOCKS)):
             if getattr(self, name) not in allowed:
                 raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.schedule == "cosine-time" and self.time_limit is None:
+            raise UserError("schedule cosine-time decays over the time budget; give a time_limit too")
         if self.online and (self.data is not None or self.test_data is not None):
             raise UserError(
                 "online draws fresh examples from the problem's generator; it cannot be combined with a dataset file (--data/--test-data)"

@@ -18,10 +18,16 @@ error first reached it) and recipes.png (validation curves against time).
 Like for like: both arms run the whole budget. The budget is counted on a clock (`cpu`:
 CPU seconds of the run's process, all its threads, so that other load on the machine
 does not change what a run gets; or `wall`), and it stops both arms. The paper arm's
-constant rate needs no step count; the fast arm's cosine schedule does, so it is the
-budget divided by the cost of a step measured in a probe of the fast arm's own kind
-(online generation and augmentation included, with its prefetch thread) plus its share
-of an evaluation. The probes are measured once and kept in plan.json, so a re-run resumes.
+constant rate needs no step count. The fast arm's cosine follows the same clock
+(`cosine-time`: its progress is the larger of the steps done and the budget used), so it
+ends at 0 exactly when the budget is spent, whether the step came out slower or faster
+than planned. Its step count, FAST_STEP_CAP times the budget divided by the cost of a step
+measured in a probe of the fast arm's own kind (online generation and augmentation
+included, with its prefetch thread) plus its share of an evaluation, only caps it and sets
+the warm-up and the evaluation interval. (Until version 0.2.0's results/recipes-10min/2d-block
+the fast arm decayed over the probed step count alone, and ended 20-27% early or was cut
+at 85-90% of its cosine when the probe was off.) The probes are measured once and kept in
+plan.json, so a re-run resumes.
 A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
 of one run's budget on the clock, so the probes of both recipes take at most about a
 fifth of one run's time per architecture (beyond their floor of two steps and one
@@ -55,6 +61,7 @@ from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, re
 from sidechannel.stats import format_p  # noqa: E402
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
+FAST_STEP_CAP = 2  # the fast arm's step cap, in probed budgets: the clock, not the cap, ends it
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
 
@@ -141,7 +148,7 @@ def recipe_comparison(
                 # Constant rate: no schedule to fit, so the clock alone ends the run.
                 fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
             else:
-                fields.update(steps=n, checkpoint_every=max(10, n // 10))
+                fields.update(schedule="cosine-time", steps=FAST_STEP_CAP * n, checkpoint_every=max(10, n // 10))
             planned.append(
                 plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
             )

@@ -218,7 +218,8 @@ def _data_sentence(c: dict) -> str:
     """Where the training examples and the test pool came from, and the recipe's extras."""
     if c.get("online"):
         recipe = "fresh examples every step" + (", a random symmetry each" if c.get("augment") else "")
-        schedule = f", {c.get('warmup', 0)} warm-up steps then cosine" if c.get("schedule") == "cosine" else ""
+        decay = {"cosine": "cosine", "cosine-time": "cosine over the time budget"}.get(c.get("schedule"))
+        schedule = f", {c.get('warmup', 0)} warm-up steps then {decay}" if decay else ""
         return f"{recipe}{schedule}, test pool {c['test_size']:,}"
     if c.get("data") is None:
         return f"{c['train_size']:,} training examples, test pool {c['test_size']:,}"

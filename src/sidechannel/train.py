@@ -79,13 +79,18 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def lr_at(cfg: TrainConfig, step: int, total: int) -> float:
-    """The learning rate of step `step`: linear warm-up, then constant or cosine to 0."""
+def lr_at(cfg: TrainConfig, step: int, total: int, time_used: float = 0.0) -> float:
+    """The learning rate of step `step`: linear warm-up, then constant or cosine to 0.
+
+    time_used: seconds of `cfg.time_limit` spent on its clock; `cosine-time` decays over
+    whichever of the step and the time budget is further along."""
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
     if cfg.schedule == "constant":
         return cfg.lr
     progress = (step - cfg.warmup) / max(1, total - cfg.warmup)
+    if cfg.schedule == "cosine-time":
+        progress = max(progress, time_used / cfg.time_limit)
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
@@ -220,15 +225,16 @@ class Run:
                 self._test_set = Examples(self._train_file, np.arange(n - cfg.test_size, n))
         return self._test_set
 
-    def train_step(self, step: int) -> torch.Tensor:
-        """One optimizer step on step `step`'s mini-batch (this rank's share); the loss, detached."""
+    def train_step(self, step: int, time_used: float = 0.0) -> torch.Tensor:
+        """One optimizer step on step `step`'s mini-batch (this rank's share); the loss, detached.
+        time_used: seconds of the time budget spent (what `cosine-time` decays over)."""
         batch = self.train_source.batch(step)
         if self.cfg.augment:
             batch = self.problem.augment(batch, seeded(self.cfg.seed, STREAM_AUGMENT, step))
         rows = slice(self.rank, None, self.world)
         batch = Batch(batch.main[rows], batch.side[rows], batch.target[rows])
         for group in self.opt.param_groups:
-            group["lr"] = lr_at(self.cfg, step, self.total)
+            group["lr"] = lr_at(self.cfg, step, self.total, time_used)
         main, side = self.norm.inputs(batch)
         with autocast(self.precision, self.device):
             out = self.net(main, side)
@@ -337,11 +343,12 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool, on_eval
     c_start = time.process_time() - state.cpu_elapsed
     try:
         while state.step < run.total:
-            if stop.requested or _out_of_time(cfg, t_start, c_start, run.world):
+            used = _time_used(cfg, t_start, c_start, run.world)
+            if stop.requested or (cfg.time_limit is not None and used >= cfg.time_limit):
                 status = "interrupted" if stop.requested else "time limit"
                 break
             t_step = time.perf_counter()
-            losses.add(run.train_step(state.step))
+            losses.add(run.train_step(state.step, used))
             state.step += 1
             state.train_seconds += time.perf_counter() - t_step
             state.elapsed = time.perf_counter() - t_start
@@ -416,15 +423,17 @@ class _Log:
             self.board = None
 
 
-def _out_of_time(cfg: TrainConfig, t_start: float, c_start: float, world: int) -> bool:
-    """Whether the time budget (on the config's clock) is spent; under DDP rank 0 decides for every rank."""
+def _time_used(cfg: TrainConfig, t_start: float, c_start: float, world: int) -> float:
+    """Seconds of the time budget spent, on the config's clock (0 without a time_limit);
+    under DDP rank 0's reading, so every rank stops at the same step with the same rate."""
     if cfg.time_limit is None:
-        return False
+        return 0.0
     used = time.perf_counter() - t_start if cfg.clock == "wall" else time.process_time() - c_start
-    flag = torch.tensor([float(used >= cfg.time_limit)])
     if world > 1:
-        dist.broadcast(flag, src=0)
-    return bool(flag.item())
+        reading = torch.tensor([used], dtype=torch.float64)
+        dist.broadcast(reading, src=0)
+        used = float(reading.item())
+    return used
 
 
 def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test: bool = True) -> dict:
