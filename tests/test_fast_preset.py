@@ -65,7 +65,7 @@ def test_equal_time_trains_the_best_architecture_on_the_table1_network(tmp_path,
         "toy-lookup-v1",
         folder,
         archs=["mixin", "stack"],
-        overrides={**TINY, "spec": "C2/4s2-F8"},
+        overrides={**TINY, "spec": "C2/4s2-F8", "schedule": "cosine", "warmup": 8},
         progress=False,
         isolate=False,
         device="cpu",
@@ -78,14 +78,27 @@ def test_equal_time_trains_the_best_architecture_on_the_table1_network(tmp_path,
     assert run.path.parent == tmp_path / "toy-table1"
     assert run.config.arch == best["arch"] == t_meta["equal_time"]["arch"]
     assert run.config.spec == get_problem("toy-lookup-v1").spec
-    assert run.config.steps == 10  # 40 steps x 0.01 / 0.04
-    assert run.config.time_limit == pytest.approx(equal_time.CAP * best["cpu_seconds"]) and run.config.clock == "cpu"
-    assert (run.config.test_size, run.config.val_size, run.config.seed) == (150, 120, 0)
+    # The efficient runs' CPU time on the CPU clock, the cosine over it; 40 steps x 0.01 / 0.04
+    # = 10 steps should fill it: they set the evaluation interval and the warm-up (8 x 1/4),
+    # and STEP_CAP times them caps the run.
+    cfg = run.config
+    assert cfg.time_limit == pytest.approx(best["cpu_seconds"]) and cfg.clock == "cpu" and cfg.schedule == "cosine-time"
+    assert (cfg.steps, cfg.warmup, cfg.eval_every) == (equal_time.STEP_CAP * 10, 2, max(1, 10 // equal_time.EVALUATIONS))
+    assert (cfg.test_size, cfg.val_size, cfg.seed) == (150, 120, 0)
     # Planned again, the stored probe is reused (a rerun resumes the same plan).
     run.path.parent.mkdir()
     (run.path.parent / "compare.json").write_text(json.dumps(t_meta))
     again = equal_time.plan_table1(folder, threads=1, device="cpu")  # the iterator is spent: a probe would fail
-    assert again[1][0].config.steps == 10
+    assert again[1][0].config == cfg
+    # A plan made before the rule (no "rule" stored) keeps its own: the probed steps, the
+    # preset's schedule (the quick preset's: constant; the fast preset's: a cosine over them),
+    # CAP times the CPU time.
+    old = {**t_meta, "equal_time": {k: v for k, v in t_meta["equal_time"].items() if k != "rule"}}
+    (run.path.parent / "compare.json").write_text(json.dumps(old))
+    before = equal_time.plan_table1(folder, threads=1, device="cpu")[1][0].config
+    assert (before.steps, before.schedule, before.warmup) == (10, "constant", 0)
+    assert before.time_limit == pytest.approx(equal_time.CAP * best["cpu_seconds"])
+    (run.path.parent / "compare.json").write_text(json.dumps(t_meta))
     execute(runs, threads=1, progress=False, isolate=False)
     write_report(run.path.parent)
     lines = equal_time.equal_time_section([(folder, run.path.parent)])

@@ -6,11 +6,20 @@ is not the Table I network) picks its best architecture on the validation error.
 architecture is then trained again, per seed, on the Table I network for the CPU time the
 efficient runs took, so that the two networks are compared like for like:
 
-- its step count is the efficient runs' steps times the ratio of the two networks' step
-  costs, measured side by side in one probe (`sidechannel.probe`: the ratio is what other
-  load on the machine changes least), so that its cosine schedule ends where its time does;
-- the efficient runs' mean CPU seconds, times `CAP`, stop it on the `cpu` clock in case the
-  probe was wrong; the table states the CPU seconds each run really took.
+- the efficient runs' mean CPU seconds stop it on the `cpu` clock, and its cosine follows
+  that clock (`cosine-time`), so it gets the same CPU time and ends annealed whatever the
+  probe's error;
+- the two networks' step costs, measured side by side in one probe (`sidechannel.probe`),
+  give the steps that time should hold (the efficient runs' steps times the cost ratio):
+  they set the warm-up (the efficient run's, scaled by the ratio) and the evaluation
+  interval, and STEP_CAP times them caps the run.
+
+Plans made before that rule (`"rule"` absent from compare.json's `equal_time`: the
+`steps` rule, results/table2-fast) ran the probed steps with a cosine over them and a cap
+of CAP times the efficient CPU seconds; under load the probe overestimated the Table I
+step and those runs got 73-87% of the efficient runs' CPU time. Their folders keep that
+rule, so they resume and are reused as planned. The table states the CPU seconds each run
+really took.
 
 The runs go to `<problem>-table1` beside the comparison, an ordinary comparison folder
 (compare.json with the probe under `equal_time`, report.md), so that an interrupted
@@ -34,7 +43,8 @@ from sidechannel.report import choose_best, table_rows
 from sidechannel.runs import has_predictions, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
-CAP = 1.25  # the Table I run's CPU-time cap, as a multiple of the efficient runs' mean
+STEP_CAP = 2  # the `cpu-time` rule's step cap, in probed equal-time steps: the clock ends the run
+CAP = 1.25  # the `steps` rule's CPU-time cap, as a multiple of the efficient runs' mean
 
 
 def table1_folder(folder: Path) -> Path:
@@ -73,15 +83,25 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
             "efficient_steps": round(float(np.mean([s["steps"] for s in done]))),
             "efficient_cpu_seconds": float(np.mean([s["cpu_seconds"] for s in done])),
             "costs": costs,
+            "rule": "cpu-time",
         }
     ratio = saved["costs"]["efficient"]["step"] / saved["costs"]["table1"]["step"]
-    steps = max(10, round(saved["efficient_steps"] * ratio))
+    steps = max(10, round(saved["efficient_steps"] * ratio))  # what the efficient runs' CPU time should hold
+    if saved.get("rule", "steps") == "cpu-time":
+        warmup = c.get("warmup", 0)
+        timing = {
+            "steps": STEP_CAP * steps,
+            "time_limit": saved["efficient_cpu_seconds"],
+            "schedule": "constant" if c.get("schedule", "constant") == "constant" else "cosine-time",
+            "warmup": max(1, round(warmup * ratio)) if warmup else 0,
+        }
+    else:
+        timing = {"steps": steps, "time_limit": CAP * saved["efficient_cpu_seconds"]}
     same = ("batch_size", "lr", "train_size", "val_size", "test_size", "eval_subset", "smooth", "problem_params", "weight_decay")
     overrides = {
         **{k: c[k] for k in same if k in c},
         "spec": problem.spec,
-        "steps": steps,
-        "time_limit": CAP * saved["efficient_cpu_seconds"],
+        **timing,
         "clock": "cpu",
         "eval_every": max(1, steps // EVALUATIONS),
         "checkpoint_every": max(1, steps // 10),
@@ -105,9 +125,10 @@ def equal_time_section(pairs: list[tuple[Path, Path]]) -> list[str]:
     lines = [
         "## The efficient network against Table I's, at equal CPU time",
         "",
-        "The best architecture of each problem (chosen on validation) trained again on the paper's Table I network, "
-        "its steps scaled by the two networks' measured step-cost ratio so that it gets the efficient runs' CPU time "
-        f"(capped at {CAP:g}x). Test error on the same test examples; 95% intervals; p: paired test.",
+        "The best architecture of each problem (chosen on validation) trained again on the paper's Table I network "
+        "for the efficient runs' CPU time: stopped by the CPU clock there, its cosine over that time "
+        f"(plans made before version 0.2.0's cosine-time: its steps scaled by the two networks' measured step-cost ratio, capped at {CAP:g}x "
+        "the CPU time). Test error on the same test examples; 95% intervals; p: paired test.",
         "",
         "| problem | arch | seed | efficient: test error | 95% interval | CPU s | steps | Table I: test error | 95% interval | CPU s | steps | FLOPs/ex efficient : Table I | p |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
