@@ -38,6 +38,7 @@ def test_a_recipe_comparison_writes_its_report(tmp_path):
     )
     text = path.read_text()
     assert text.count("| paper | mixin | 0 |") == 1 and text.count("| fast | mixin | 0 |") == 1
+    assert "warm-up + cosine over the time budget" in text
     assert (tmp_path / "r" / "recipes.png").stat().st_size > 0
     fast = json.loads((tmp_path / "r" / "fast" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
     assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine-time"

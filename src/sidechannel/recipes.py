@@ -184,6 +184,12 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     budget = json.loads((out / "plan.json").read_text())
     clock = budget["clock"]
     meta = json.loads((_folder(out, RECIPES[0], archs[0]) / "compare.json").read_text())
+    fast_meta = json.loads((_folder(out, "fast", archs[0]) / "compare.json").read_text())
+    decay = (
+        "cosine over the time budget (it reaches 0 when the budget is spent)"
+        if fast_meta["config"]["schedule"] == "cosine-time"
+        else "cosine over the probed step count (made before version 0.2.0's cosine-time: it ends early or is cut when the probe errs)"
+    )
     lines = [
         f"# Training recipes on {problem.name} ({problem.id})",
         "",
@@ -191,7 +197,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         + ("(CPU seconds of the run's process, all threads)" if clock == "cpu" else "(wall seconds)")
         + f"; seeds {', '.join(map(str, seeds))}. `paper`: a fixed training set of {meta['config']['train_size']:,}, constant Adam, fp32. "
         "`fast`: fresh examples every step, a random symmetry per example (where the problem has a group), "
-        "warm-up + cosine, bf16 autocast where the hardware has it. Validation: the curve and the full validation set "
+        f"warm-up + {decay}, bf16 autocast where the hardware has it. Validation: the curve and the full validation set "
         "at the end; test: the full test set, once per run, with its 95% Wilson interval"
         + ("" if task.classification else " (RMSE: the MSE's normal interval through the square root)")
         + f". Paper's best Table II cell: {task.format(best_paper)}.",
