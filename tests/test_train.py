@@ -169,6 +169,18 @@ def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     assert not torch.allclose(init["head.fc.0.weight"], wa["head.fc.0.weight"])
 
 
+def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
+    # Each rank's own clock would stop them at different steps and hang the gradient
+    # all-reduce; rank 0's reading is broadcast, so both stop together, annealed.
+    cfg = replace(BASE, steps=10**6, batch_size=16, eval_every=10**5, schedule="cosine-time", time_limit=1.0, clock="cpu")
+    torch.multiprocessing.spawn(toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
+    summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    assert summary["status"] == "time limit" and 0 < summary["steps"] < 10**6
+    from sidechannel.runs import load_checkpoint
+
+    assert load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")["optim"]["param_groups"][0]["lr"] < 0.05 * cfg.lr
+
+
 def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen(
