@@ -6,8 +6,9 @@ import json
 import subprocess
 import sys
 
+from sidechannel.probe import STEP_CAP
 from sidechannel.problems import get_problem
-from sidechannel.recipes import FAST_STEP_CAP, recipe_comparison, recipe_overrides, step_budget
+from sidechannel.recipes import recipe_comparison, recipe_overrides, step_budget
 
 
 def test_recipes_are_what_they_say():
@@ -44,9 +45,9 @@ def test_a_recipe_comparison_writes_its_report(tmp_path):
     assert fast["recipe"]["online"] and fast["recipe"]["augment"] and fast["recipe"]["schedule"] == "cosine-time"
     paper = json.loads((tmp_path / "r" / "paper" / "mixin" / "2d-block-v1__mixin__0" / "summary.json").read_text())
     # Both arms run the whole budget: the clock stops both (the fast arm's cosine follows it),
-    # unless the fast arm's step came out more than FAST_STEP_CAP times cheaper than probed.
+    # unless the fast arm's step came out more than STEP_CAP times cheaper than probed.
     assert paper["status"] == "time limit" and paper["cpu_seconds"] >= 2
-    assert fast["status"] == "time limit" and fast["cpu_seconds"] >= 2 or fast["steps"] == FAST_STEP_CAP * fast_steps(tmp_path / "r")
+    assert fast["status"] == "time limit" and fast["cpu_seconds"] >= 2 or fast["steps"] == STEP_CAP * fast_steps(tmp_path / "r")
 
 
 def fast_steps(out):

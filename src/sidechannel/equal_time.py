@@ -38,12 +38,11 @@ from sidechannel.compare import PlannedRun, plan
 from sidechannel.datasets import config_problem
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
-from sidechannel.probe import EVALUATIONS, probe_costs
+from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs
 from sidechannel.report import choose_best, table_rows
 from sidechannel.runs import has_predictions, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
-STEP_CAP = 2  # the `cpu-time` rule's step cap, in probed equal-time steps: the clock ends the run
 CAP = 1.25  # the `steps` rule's CPU-time cap, as a multiple of the efficient runs' mean
 
 

@@ -18,6 +18,9 @@ from sidechannel.train import Run, RunState
 
 PROBE_STEPS = 8  # steps a probe measures, at most
 EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps
+# A run whose cosine follows the clock (`cosine-time`) is capped at this many times the steps
+# its probed budget holds: the clock, not the cap, ends it, whichever way the probe erred.
+STEP_CAP = 2
 
 
 def probe_costs(

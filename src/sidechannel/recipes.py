@@ -21,7 +21,7 @@ does not change what a run gets; or `wall`), and it stops both arms. The paper a
 constant rate needs no step count. The fast arm's cosine follows the same clock
 (`cosine-time`: its progress is the larger of the steps done and the budget used), so it
 ends at 0 exactly when the budget is spent, whether the step came out slower or faster
-than planned. Its step count, FAST_STEP_CAP times the budget divided by the cost of a step
+than planned. Its step count, STEP_CAP times the budget divided by the cost of a step
 measured in a probe of the fast arm's own kind (online generation and augmentation
 included, with its prefetch thread) plus its share of an evaluation, only caps it and sets
 the warm-up and the evaluation interval. (Until version 0.2.0's results/recipes-10min/2d-block
@@ -54,14 +54,13 @@ from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.fsio import check_folder_target, save_figure, write_text  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
 from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
-from sidechannel.probe import EVALUATIONS, probe_costs  # noqa: E402
+from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
 from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
 from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name  # noqa: E402
 from sidechannel.stats import format_p  # noqa: E402
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
-FAST_STEP_CAP = 2  # the fast arm's step cap, in probed budgets: the clock, not the cap, ends it
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
 
 
@@ -148,7 +147,7 @@ def recipe_comparison(
                 # Constant rate: no schedule to fit, so the clock alone ends the run.
                 fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
             else:
-                fields.update(schedule="cosine-time", steps=FAST_STEP_CAP * n, checkpoint_every=max(10, n // 10))
+                fields.update(schedule="cosine-time", steps=STEP_CAP * n, checkpoint_every=max(10, n // 10))
             planned.append(
                 plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
             )
