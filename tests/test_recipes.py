@@ -6,9 +6,12 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+from sidechannel.errors import UserError
 from sidechannel.probe import STEP_CAP
 from sidechannel.problems import get_problem
-from sidechannel.recipes import recipe_comparison, recipe_overrides, step_budget
+from sidechannel.recipes import plan_machine, recipe_comparison, recipe_overrides, step_budget
 
 
 def test_recipes_are_what_they_say():
@@ -53,6 +56,18 @@ def test_a_recipe_comparison_writes_its_report(tmp_path):
 def fast_steps(out):
     plan = json.loads((out / "plan.json").read_text())
     return step_budget(plan["seconds"], plan["costs"]["fast mixin"])
+
+
+def test_a_plan_from_another_machine_is_refused_before_any_work(tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "plan.json").write_text(
+        json.dumps({"seconds": 2.0, "clock": "cpu", "machine": "Some Other CPU, 64 cores, bf16 native", "overrides": {}, "costs": {}})
+    )
+    with pytest.raises(UserError, match="was planned on Some Other CPU"):
+        recipe_comparison("2d-block", out, archs=["mixin"], seconds=2, isolate=False)
+    assert sorted(p.name for p in out.iterdir()) == ["plan.json"]
+    assert plan_machine().endswith(("bf16 native", "bf16 emulated"))
 
 
 def test_bad_recipe_arguments_are_one_line():

@@ -27,7 +27,9 @@ included, with its prefetch thread) plus its share of an evaluation, only caps i
 the warm-up and the evaluation interval. (Until version 0.2.0's results/recipes-10min/2d-block
 the fast arm decayed over the probed step count alone, and ended 20-27% early or was cut
 at 85-90% of its cosine when the probe was off.) The probes are measured once and kept in
-plan.json, so a re-run resumes.
+plan.json, with the machine they were measured on, so a re-run resumes; a re-run on another
+machine (another CPU model, core count or bf16 support) is refused, since its runs would not
+compare like for like with those already done.
 A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
 of one run's budget on the clock, so the probes of both recipes take at most about a
 fifth of one run's time per architecture (beyond their floor of two steps and one
@@ -48,11 +50,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sidechannel.compare import check_run_options, execute, parse_seeds, plan  # noqa: E402
+from sidechannel.compare import check_run_options, execute, machine_description, parse_seeds, plan  # noqa: E402
 from sidechannel.config import CLOCKS  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
 from sidechannel.fsio import check_folder_target, save_figure, write_text  # noqa: E402
 from sidechannel.models import parse_arch  # noqa: E402
+from sidechannel.precision import cpu_native_bf16  # noqa: E402
 from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
 from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs  # noqa: E402
 from sidechannel.problems import get_problem  # noqa: E402
@@ -131,6 +134,11 @@ def recipe_comparison(
         raise UserError(f"{out} was planned for {saved.get('seconds')} s on the {saved.get('clock')} clock; use another --out")
     if saved and saved.get("overrides", {}) != json.loads(json.dumps(overrides or {})):
         raise UserError(f"{out} was planned with other options ({saved.get('overrides', {})}); use another --out")
+    machine = plan_machine()
+    if saved and saved.get("machine", machine) != machine:  # plans before 0.2.0 name no machine
+        raise UserError(
+            f"{out} was planned on {saved['machine']}, this is {machine}: its runs would not compare like for like; use another --out"
+        )
     costs = saved.get("costs", {})
     for recipe in RECIPES:
         for arch in archs:
@@ -152,13 +160,21 @@ def recipe_comparison(
                 plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
             )
     out.mkdir(parents=True, exist_ok=True)
-    write_text(plan_file, json.dumps({"seconds": seconds, "clock": clock, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n")
+    write_text(
+        plan_file,
+        json.dumps({"seconds": seconds, "clock": clock, "machine": machine, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n",
+    )
     for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
         folder = _folder(out, recipe, arch)
         folder.mkdir(parents=True, exist_ok=True)
         write_text(folder / COMPARISON_META, json.dumps(meta, indent=2) + "\n")
     execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
     return write_recipe_report(out, problem, archs, seeds)
+
+
+def plan_machine() -> str:
+    """The machine a plan's costs hold for: CPU model, cores (and GPU), and whether bf16 is native."""
+    return f"{machine_description()}, bf16 {'native' if cpu_native_bf16() else 'emulated'}"
 
 
 def _runs(out: Path, problem_id: str, recipe: str, arch: str, seeds: list[int]) -> list[tuple[int, Path]]:
