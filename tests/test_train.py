@@ -21,6 +21,7 @@ from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.models import build_model
 from sidechannel.runs import load_checkpoint
+from sidechannel.streams import STREAM_ORDER, seeded
 from sidechannel.tasks import CLASSIFICATION
 from sidechannel.train import train
 
@@ -84,6 +85,18 @@ def test_batches_are_epoch_permutations():
     seen = np.concatenate([batch_indices(7, s, 100, 10) for s in range(10)])
     assert sorted(seen) == list(range(100))  # one epoch visits every example once
     assert not np.array_equal(batch_indices(7, 0, 100, 10), batch_indices(7, 10, 100, 10))
+
+
+def test_an_epoch_permutation_is_drawn_once_and_is_the_streams(monkeypatch):
+    import sidechannel.batches as batches
+
+    draws = []
+    monkeypatch.setattr(batches, "seeded", lambda *key: draws.append(key) or seeded(*key))
+    batches.epoch_order.cache_clear()
+    got = np.concatenate([batch_indices(3, s, 1000, 10) for s in range(150)])  # one and a half epochs
+    assert draws == [(3, STREAM_ORDER, 0), (3, STREAM_ORDER, 1)]
+    expected = [seeded(3, STREAM_ORDER, e).permutation(1000) for e in (0, 1)]
+    np.testing.assert_array_equal(got, np.concatenate([expected[0], expected[1][:500]]))
 
 
 def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> subprocess.Popen:

@@ -7,6 +7,7 @@ function of (seed, step), which is what makes a resumed run exact."""
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 import math
 
 import numpy as np
@@ -38,8 +39,17 @@ def batch_indices(seed: int, step: int, n: int, batch_size: int) -> np.ndarray:
     (seed, step), so a resumed run sees the same batches."""
     per_epoch = max(1, n // batch_size)
     epoch, pos = divmod(step, per_epoch)
+    return epoch_order(seed, epoch, n)[pos * batch_size : (pos + 1) * batch_size]
+
+
+@functools.lru_cache(maxsize=2)
+def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
+    """The permutation of epoch `epoch` (read-only), drawn once per epoch and kept: drawing
+    it every step cost 13 ms of CPU per step at the paper's 1,000,000 examples, about a
+    third of a 2D Indep step (benchmarks/batch_order.py)."""
     perm = seeded(seed, STREAM_ORDER, epoch).permutation(n)
-    return perm[pos * batch_size : (pos + 1) * batch_size]
+    perm.flags.writeable = False
+    return perm
 
 
 class EpochBatches:
