@@ -40,6 +40,7 @@ bench: $(BIN)/sidechannel
 	$(BIN)/python benchmarks/kernel_speed.py
 	$(BIN)/python benchmarks/inference_speed.py
 	$(BIN)/python benchmarks/preset_steps.py
+	$(BIN)/python benchmarks/batch_order.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

@@ -17,7 +17,8 @@ error first reached it) and recipes.png (validation curves against time).
 
 Like for like: both arms run the whole budget. The budget is counted on a clock (`cpu`:
 CPU seconds of the run's process, all its threads, so that other load on the machine
-does not change what a run gets; or `wall`), and it stops both arms. The paper arm's
+changes what a run gets far less than on `wall`, though not to nothing: processes sharing
+the caches make a step cost more CPU), and it stops both arms. The paper arm's
 constant rate needs no step count. The fast arm's cosine follows the same clock
 (`cosine-time`: its progress is the larger of the steps done and the budget used), so it
 ends at 0 exactly when the budget is spent, whether the step came out slower or faster
