@@ -22,15 +22,15 @@ from tune_vs_compare import cpu_flags
 from sidechannel.batches import Examples, batch_indices, epoch_order
 from sidechannel.compare import machine_description
 from sidechannel.problems import get_problem
-from sidechannel.streams import STREAM_ORDER, STREAM_TRAIN_SET, seeded
+from sidechannel.streams import STREAM_TRAIN_SET, seeded
 
 SIZES = (20_000, 200_000, 1_000_000)  # the cpu preset's Col sets, its grid sets, the paper's
 
 
 def fresh_indices(seed: int, step: int, n: int, batch_size: int) -> np.ndarray:
-    per_epoch = max(1, n // batch_size)
-    epoch, pos = divmod(step, per_epoch)
-    return seeded(seed, STREAM_ORDER, epoch).permutation(n)[pos * batch_size : (pos + 1) * batch_size]
+    """batch_indices with nothing kept: the permutation drawn again, as before the cache."""
+    epoch_order.cache_clear()
+    return batch_indices(seed, step, n, batch_size)
 
 
 def per_step_ms(fn, steps: int) -> float:
