@@ -282,7 +282,7 @@ def _probe_fields() -> dict:
 
 
 def test_the_recipe_probe_stops_at_its_limit(monkeypatch):
-    """Steps counted in the trainer: without a limit, 2 of warm-up and 8 measured; with a
+    """Steps counted in the trainer: without a limit, 2 of warm-up and 5 rounds of 8; with a
     spent limit, the floor of 1 and 1; with steps of 0.1 s and a limit of 0.35 s, no step
     starts after the limit (at most 4 before it, and the one running when it passes)."""
     from sidechannel.train import Run
@@ -296,7 +296,8 @@ def test_the_recipe_probe_stops_at_its_limit(monkeypatch):
 
     monkeypatch.setattr(Run, "train_step", counted)
     costs = probe_module.probe_costs("toy-lookup-v1", "mixin", _probe_fields(), 1, "wall")
-    assert calls == list(range(2 + probe_module.PROBE_STEPS)) and costs["step"] > 0 and costs["evaluation"] > 0
+    assert calls == list(range(2 + probe_module.PROBE_ROUNDS * probe_module.PROBE_STEPS))
+    assert costs["step"] > 0 and costs["evaluation"] > 0
     calls.clear()
     probe_module.probe_costs("toy-lookup-v1", "mixin", _probe_fields(), 1, "wall", limit=0.0)
     assert calls == [0, 1]
@@ -306,6 +307,25 @@ def test_the_recipe_probe_stops_at_its_limit(monkeypatch):
     costs = probe_module.probe_costs("toy-lookup-v1", "mixin", _probe_fields(), 1, "wall", limit=0.35)
     assert 2 <= len(calls) <= 5 and costs["step"] >= 0.1
     assert time.perf_counter() - t0 < 0.35 + 0.1 + 5  # the limit, the step running at it, the set-up and one evaluation
+
+
+def test_a_probe_takes_the_median_round_so_a_burst_of_load_is_not_the_plan(monkeypatch):
+    """Two of the five rounds slowed by 0.1 s a step (the first two, as when the probe starts
+    while other work is still ending): their mean would be above 0.04 s a step, the median
+    round is one of the three untouched ones."""
+    from sidechannel.train import Run
+
+    real_step = Run.train_step
+    slow = range(2, 2 + 2 * probe_module.PROBE_STEPS)
+
+    def loaded(self, step):
+        if step in slow:
+            time.sleep(0.1)
+        return real_step(self, step)
+
+    monkeypatch.setattr(Run, "train_step", loaded)
+    costs = probe_module.probe_costs("toy-lookup-v1", "mixin", _probe_fields(), 1, "wall")
+    assert costs["step"] < 0.02
 
 
 def test_recipes_caps_each_probe_by_its_budget_before_any_folder(tmp_path, monkeypatch):

@@ -7,6 +7,7 @@ fast` (the Table I network's steps at the efficient network's CPU time)."""
 from __future__ import annotations
 
 import math
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -16,19 +17,32 @@ import torch
 from sidechannel.config import TrainConfig
 from sidechannel.train import Run, RunState
 
-PROBE_STEPS = 8  # steps a probe measures, at most
+PROBE_STEPS = 8  # steps in one round of a probe
+PROBE_ROUNDS = 5  # rounds a probe measures, at most; the step cost is their median
 EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps
 # A run whose cosine follows the clock (`cosine-time`) is capped at this many times the steps
 # its probed budget holds: the clock, not the cap, ends it, whichever way the probe erred.
-STEP_CAP = 2
+# (It was 2 until a probe taken while the machine was still busy measured 2.1-2.5 times
+# the real step: results/recipes-10min/2d-indep-paperbase's first fast runs hit the cap.)
+STEP_CAP = 4
 
 
 def probe_costs(
-    problem_id: str, arch: str, fields: dict, threads: int | None, clock: str, steps: int = PROBE_STEPS, limit: float = math.inf
+    problem_id: str,
+    arch: str,
+    fields: dict,
+    threads: int | None,
+    clock: str,
+    steps: int = PROBE_STEPS,
+    limit: float = math.inf,
+    rounds: int = PROBE_ROUNDS,
 ) -> dict:
     """Seconds (on `clock`) of one training step and of one evaluation, for a run of these
-    fields: `steps` steps after 2 of warm-up, on the recipe's own data path (an online run
-    draws and augments its batches, in its prefetch thread, as the real run does).
+    fields, on the recipe's own data path (an online run draws and augments its batches, in
+    its prefetch thread, as the real run does): after 2 steps of warm-up, `rounds` rounds of
+    `steps` steps, and the step's cost is the median of the rounds' means, so that a burst of
+    other load during one round does not become the plan (a partial last round counts only
+    when it is the only one).
 
     limit: seconds on `clock`; once the probe has used them it takes no further step (the
     second warm-up step included), so it spends at most `limit` plus its floor: one warm-up
@@ -47,13 +61,19 @@ def probe_costs(
             if now() - start < limit:
                 run.train_step(s)
                 s += 1
-            t0, measured = now(), 0
-            while measured < steps and (measured == 0 or now() - start < limit):
-                run.train_step(s + measured)
-                measured += 1
-            step = (now() - t0) / measured
+            means = []  # seconds per step of each round
+            while len(means) < rounds and (not means or now() - start < limit):
+                t0, measured = now(), 0
+                while measured < steps and (measured == 0 or now() - start < limit):
+                    run.train_step(s)
+                    s += 1
+                    measured += 1
+                if measured < steps and means:
+                    break  # a partial round after full ones: the limit cut it
+                means.append((now() - t0) / measured)
+            step = statistics.median(means)
             t0 = now()
-            run.evaluate(RunState(step=s + measured), 0.0)
+            run.evaluate(RunState(step=s), 0.0)
             evaluation = now() - t0
         finally:
             run.train_source.close()
