@@ -25,9 +25,11 @@ ends at 0 exactly when the budget is spent, whether the step came out slower or 
 than planned. Its step count, STEP_CAP times the budget divided by the cost of a step
 measured in a probe of the fast arm's own kind (online generation and augmentation
 included, with its prefetch thread) plus its share of an evaluation, only caps it and sets
-the warm-up and the evaluation interval. (Until version 0.2.0's results/recipes-10min/2d-block
-the fast arm decayed over the probed step count alone, and ended 20-27% early or was cut
-at 85-90% of its cosine when the probe was off.) The probes are measured once and kept in
+the warm-up and the evaluation interval; the probe is the median of several rounds, so a
+burst of other load in one of them is not the plan. (Until commit 0bf4e08 the fast arm
+decayed over the probed step count alone, and in results/recipes-10min/2d-block's first runs,
+now in git history, it ended 20-27% early or was cut at 85-90% of its cosine when the probe
+was off.) The probes are measured once and kept in
 plan.json, with the machine they were measured on, so a re-run resumes; a re-run on another
 machine (another CPU model, core count or bf16 support) is refused, since its runs would not
 compare like for like with those already done.
