@@ -356,6 +356,18 @@ def write_text(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda f: f.write(data))
 
 
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only; no display is needed or assumed),
+    imported on first use: its second or two of start-up is paid by the commands that draw,
+    not by every command (a refused argument is answered before it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def save_figure(fig, path: str | Path, **savefig) -> Path:
     """Save a matplotlib figure through `atomic_write`, in the format its suffix names
     (png where it names none matplotlib writes); `savefig` are its keyword arguments."""

@@ -10,19 +10,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import torch
 
-matplotlib.use("Agg")  # files only; no display is needed or assumed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from sidechannel.datasets import open_dataset  # noqa: E402
-from sidechannel.errors import UserError  # noqa: E402
-from sidechannel.fsio import save_figure  # noqa: E402
-from sidechannel.models import is_paper_arch  # noqa: E402
-from sidechannel.runs import data_fingerprints, load_run, read_config, read_metrics, read_predictions, read_source, run_dirs, run_problem  # noqa: E402
-from sidechannel.streams import STREAM_FIGURES, seeded  # noqa: E402
+from sidechannel.datasets import open_dataset
+from sidechannel.errors import UserError
+from sidechannel.fsio import pyplot, save_figure
+from sidechannel.models import is_paper_arch
+from sidechannel.runs import data_fingerprints, load_run, read_config, read_metrics, read_predictions, read_source, run_dirs, run_problem
+from sidechannel.streams import STREAM_FIGURES, seeded
 
 
 def _arch(run_dir: Path) -> str:
@@ -45,6 +41,7 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     order = json.loads(meta.read_text()).get("archs", []) if meta.exists() else []
     runs.sort(key=lambda r: order.index(_arch(r)) if _arch(r) in order else len(order))
     ylabel, percent = _error_label(runs[0])
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     colors = plt.get_cmap("tab20").colors
     archs = list(dict.fromkeys(_arch(r) for r in runs))
@@ -99,6 +96,7 @@ def plot_maps(run_dir: Path, path: Path, n: int = 4, seed: int = 0) -> Path:
         maps = model.activation_map(side)[:, 0].cpu().numpy()  # (n, *grid), channel 0
     three_d = len(problem.grid_shape) == 3
     cols = 3 if three_d else 2
+    plt = pyplot()
     fig = plt.figure(figsize=(4 * cols, 3.8 * n))
     for i in range(n):
         ax = fig.add_subplot(n, cols, cols * i + 1, **problem.axes_kwargs())
@@ -136,6 +134,7 @@ def plot_regression(run_dir: Path, path: Path) -> Path:
         raise UserError(f"{run_dir} is a run on {cfg['problem']}, which is not a regression problem")
     err = np.sort(np.abs(pred - truth))
     q95 = float(np.quantile(err, 0.95))
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
     a.scatter(truth, pred, s=3, alpha=0.4)
     lim = [min(truth.min(), pred.min()), max(truth.max(), pred.max())]

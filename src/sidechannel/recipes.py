@@ -47,24 +47,20 @@ import json
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sidechannel.compare import check_run_options, execute, machine_description, parse_seeds, plan  # noqa: E402
-from sidechannel.config import CLOCKS  # noqa: E402
-from sidechannel.errors import UserError  # noqa: E402
-from sidechannel.fsio import check_folder_target, save_figure, write_text  # noqa: E402
-from sidechannel.models import parse_arch  # noqa: E402
-from sidechannel.precision import cpu_native_bf16  # noqa: E402
-from sidechannel.presets import RECIPES, recipe_overrides  # noqa: E402
-from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs  # noqa: E402
-from sidechannel.problems import get_problem  # noqa: E402
-from sidechannel.report import fmt_mean_std, mean_std  # noqa: E402
-from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name  # noqa: E402
-from sidechannel.stats import format_p  # noqa: E402
+from sidechannel.compare import check_run_options, execute, machine_description, parse_seeds, plan
+from sidechannel.config import CLOCKS
+from sidechannel.errors import UserError
+from sidechannel.fsio import check_folder_target, pyplot, save_figure, write_text
+from sidechannel.models import parse_arch
+from sidechannel.precision import cpu_native_bf16
+from sidechannel.presets import RECIPES, recipe_overrides
+from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs
+from sidechannel.problems import get_problem
+from sidechannel.report import fmt_mean_std, mean_std
+from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name
+from sidechannel.stats import format_p
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
@@ -224,6 +220,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
         f"| recipe | arch | seed | steps | examples seen | {clock} s | wall s | validation | test | 95% interval | train | first reached paper's best ({clock} s, smoothed validation) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.8))
     colors = plt.get_cmap("tab10").colors
     summary_rows, paired_lines, data = [], [], {}

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats as _scipy_stats
 
 Z95 = 1.959964
 
@@ -83,7 +82,9 @@ def paired_squared(pred_a: np.ndarray, pred_b: np.ndarray, target: np.ndarray) -
     worse_a, worse_b = int(np.sum(d > 0)), int(np.sum(d < 0))
     if worse_a + worse_b == 0:
         return Paired(0, 0, 1.0, "Wilcoxon signed-rank")
-    p = float(_scipy_stats.wilcoxon(d, zero_method="wilcox", alternative="two-sided").pvalue)
+    from scipy import stats  # two seconds of start-up, paid by the reports that test a regression
+
+    p = float(stats.wilcoxon(d, zero_method="wilcox", alternative="two-sided").pvalue)
     return Paired(worse_a, worse_b, p, "Wilcoxon signed-rank")
 
 

@@ -11,16 +11,12 @@ import json
 import warnings
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sidechannel.config import train_command  # noqa: E402
-from sidechannel.datasets import resolve_problem  # noqa: E402
-from sidechannel.fsio import save_figure, write_text  # noqa: E402
-from sidechannel.runs import load_config, read_predictions  # noqa: E402
+from sidechannel.config import train_command
+from sidechannel.datasets import resolve_problem
+from sidechannel.fsio import pyplot, save_figure, write_text
+from sidechannel.runs import load_config, read_predictions
 
 
 def _save(ax, path: Path) -> Path | None:
@@ -28,7 +24,7 @@ def _save(ax, path: Path) -> Path | None:
     fig.set_size_inches(8, 4.8)
     fig.tight_layout()
     save_figure(fig, path, dpi=100)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -65,6 +61,7 @@ def _figures(setup, study, out: Path) -> tuple[list[Path], list[str]]:
 
 
 def _pareto(trials, path: Path) -> Path:
+    plt = pyplot()
     with plt.style.context("default"):  # Optuna's plots set a style of their own
         return _draw_pareto(trials, path)
 
@@ -80,6 +77,7 @@ def _draw_pareto(trials, path: Path) -> Path:
         if err[i] < best:
             front.append(i)
             best = err[i]
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.8))
     ax.scatter(ms, err, s=18, color="0.6", label="trials")
     ax.plot(ms[front], err[front], "o-", color="C3", label="Pareto front")
