@@ -25,7 +25,7 @@ demo: $(BIN)/sidechannel
 # or API reference fails the tests.
 test: $(BIN)/sidechannel
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .  # the whole tree: the Markdown pages' code blocks too
-	$(BIN)/pytest -q -n 2 --dist loadgroup
+	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
 
 # The documentation site (docs/, mkdocs.yml) at http://127.0.0.1:8000, rebuilt on every change.

@@ -24,8 +24,18 @@ def private_col_arm_cache(tmp_path_factory):
     mp.undo()
 
 
+# The modules whose tests start processes or train the longest, most CPU first (measured
+# on the 2-core Skylake Xeon): run first, and handed out one test at a time (the Makefile's
+# --maxschedchunk 1), the two workers finish together instead of one running the last
+# long tests alone for minutes.
+FIRST = ("test_tune.py", "test_train.py", "test_compare.py", "test_robust.py", "test_import.py", "test_export.py")
+
+
 def pytest_collection_modifyitems(config, items):
-    """`slow` tests run only when asked for (`-m slow`), as the marker's description says."""
+    """The heavy modules first (FIRST); `slow` tests run only when asked for (`-m slow`),
+    as the marker's description says."""
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: each module keeps its order
     if "slow" in (config.getoption("markexpr") or ""):
         return
     skip = pytest.mark.skip(reason="slow: run with -m slow")

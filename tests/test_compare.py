@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from cli_batch import run_many
 
 from sidechannel.compare import compare
 from sidechannel.errors import UserError
@@ -61,21 +62,28 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sidechannel", *args], capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.parametrize(
-    "args,message",
-    [
-        (["compare", "no-such-problem"], "unknown problem 'no-such-problem'"),
-        (["train", "--problem", "2d-block", "--arch", "bogus"], "unknown architecture 'bogus'"),
-        (
-            ["train", "--problem", "2d-block", "--spec", "C30/5-F10", "--steps", "1"],
-            "kernel of 'C30/5' is larger than its input (1, 20, 20)",
-        ),
-        (["models", "--main", "1x20", "--side", "4", "--spec", "C3/5"], "bad shape '1x20'"),
-        (["plot", "curves", "/nonexistent"], "holds no runs"),
-    ],
-)
-def test_cli_errors_are_one_line_without_traceback(args, message):
-    result = run_cli(*args)
+CLI_ERRORS = [
+    (["compare", "no-such-problem"], "unknown problem 'no-such-problem'"),
+    (["train", "--problem", "2d-block", "--arch", "bogus"], "unknown architecture 'bogus'"),
+    (
+        ["train", "--problem", "2d-block", "--spec", "C30/5-F10", "--steps", "1"],
+        "kernel of 'C30/5' is larger than its input (1, 20, 20)",
+    ),
+    (["models", "--main", "1x20", "--side", "4", "--spec", "C3/5"], "bad shape '1x20'"),
+    (["plot", "curves", "/nonexistent"], "holds no runs"),
+]
+
+
+@pytest.fixture(scope="module")
+def cli_error_results(tmp_path_factory):
+    """Every CLI_ERRORS case in one fresh process (cli_batch)."""
+    folder = tmp_path_factory.mktemp("cli_errors")
+    return dict(zip((tuple(args) for args, _ in CLI_ERRORS), run_many([(args, folder) for args, _ in CLI_ERRORS])))
+
+
+@pytest.mark.parametrize("args,message", CLI_ERRORS)
+def test_cli_errors_are_one_line_without_traceback(cli_error_results, args, message):
+    result = cli_error_results[tuple(args)]
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr

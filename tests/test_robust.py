@@ -24,6 +24,7 @@ import pytest
 import torch
 import toy_problem  # noqa: F401  (registers the toy problems)
 import typer
+from cli_batch import run_many
 from typer.testing import CliRunner
 
 from sidechannel import checkpoints, fsio
@@ -486,42 +487,53 @@ def test_generator_parameters_are_bounded(pid, params, message):
 # --- arguments of generate, show, models -------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["generate", "2d-block", "--n", "0", "--out", "x.h5"], "error: --n must be >= 1 and <= 1,000,000,000,000, got 0"),
-        (
-            ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--seed", "-1"],
-            "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -1",
-        ),
-        (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--workers", "0"], "error: --workers must be >= 1 and <= 256, got 0"),
-        (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--chunk", "0"], "error: --chunk must be >= 1 and <= 1,048,576, got 0"),
-        (
-            ["generate", "2d-block", "--n", "5", "--out", "/dev/null"],
-            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
-        ),
-        (
-            ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=5000"],
-            "error: num_boxes must be in [0, 1000], got 5000",
-        ),
-        (["show", "2d-block", "--n", "0"], "error: --n must be >= 1 and <= 64, got 0"),
-        (["show", "2d-block", "--n", "65"], "error: --n must be >= 1 and <= 64, got 65"),
-        (["show", "2d-block", "--seed", "-3"], "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -3"),
-        (
-            ["show", "2d-block", "--out", "/dev/null"],
-            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
-        ),
-        (["models", "--main", "1x20x20", "--side", "0", "--spec", "F10"], "error: --side must be >= 1 and <= 1,000,000, got 0"),
-        (["models", "--problem", "2d-block", "--out-dim", "0"], "error: --out-dim must be >= 1 and <= 1,000,000, got 0"),
-        (
-            ["models", "--problem", "2d-block", "--json", "/dev/null"],
-            "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
-        ),
-    ],
-)
-def test_arguments_out_of_range_are_one_line_before_any_file(tmp_path, args, message):
-    assert one_line_error(cli(*args, cwd=tmp_path)) == message
-    assert not list(tmp_path.iterdir())
+OUT_OF_RANGE = [
+    (["generate", "2d-block", "--n", "0", "--out", "x.h5"], "error: --n must be >= 1 and <= 1,000,000,000,000, got 0"),
+    (
+        ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--seed", "-1"],
+        "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -1",
+    ),
+    (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--workers", "0"], "error: --workers must be >= 1 and <= 256, got 0"),
+    (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--chunk", "0"], "error: --chunk must be >= 1 and <= 1,048,576, got 0"),
+    (
+        ["generate", "2d-block", "--n", "5", "--out", "/dev/null"],
+        "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+    ),
+    (
+        ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=5000"],
+        "error: num_boxes must be in [0, 1000], got 5000",
+    ),
+    (["show", "2d-block", "--n", "0"], "error: --n must be >= 1 and <= 64, got 0"),
+    (["show", "2d-block", "--n", "65"], "error: --n must be >= 1 and <= 64, got 65"),
+    (["show", "2d-block", "--seed", "-3"], "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -3"),
+    (
+        ["show", "2d-block", "--out", "/dev/null"],
+        "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+    ),
+    (["models", "--main", "1x20x20", "--side", "0", "--spec", "F10"], "error: --side must be >= 1 and <= 1,000,000, got 0"),
+    (["models", "--problem", "2d-block", "--out-dim", "0"], "error: --out-dim must be >= 1 and <= 1,000,000, got 0"),
+    (
+        ["models", "--problem", "2d-block", "--json", "/dev/null"],
+        "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def out_of_range_results(tmp_path_factory):
+    """Every OUT_OF_RANGE case in one fresh process (cli_batch), each in an empty folder of its own."""
+    root = tmp_path_factory.mktemp("out_of_range")
+    cases = [(args, root / f"case{i}") for i, (args, _) in enumerate(OUT_OF_RANGE)]
+    for _, folder in cases:
+        folder.mkdir()
+    return {tuple(args): (result, folder) for (args, folder), result in zip(cases, run_many(cases, env=ENV))}
+
+
+@pytest.mark.parametrize("args, message", OUT_OF_RANGE)
+def test_arguments_out_of_range_are_one_line_before_any_file(out_of_range_results, args, message):
+    result, folder = out_of_range_results[tuple(args)]
+    assert one_line_error(result) == message
+    assert not list(folder.iterdir())
 
 
 # --- TrainConfig -> options ---------------------------------------------------------------

@@ -116,7 +116,7 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
     ids=["fp32", "bf16", "online-cosine-adamw"],
 )
 def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
-    cfg = replace(BASE, steps=1600, checkpoint_every=100, eval_every=200, **variant)
+    cfg = replace(BASE, steps=800, checkpoint_every=100, eval_every=200, **variant)
     run = tmp_path / "killed"
     straight = _train_in_subprocess(cfg, tmp_path / "straight")
     proc = _train_in_subprocess(cfg, run)
@@ -132,12 +132,15 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     assert straight.wait() == 0
     assert_same_weights(run, tmp_path / "straight")
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(200, 1601, 200))  # no duplicate or missing log lines
+    assert steps == list(range(200, 801, 200))  # no duplicate or missing log lines
 
 
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
-    cfg = replace(BASE, lr=1e6, steps=2000, checkpoint_every=1, arch="mixin", problem="toy-distance-v1")
-    with pytest.raises(UserError, match=r"loss became (nan|inf) at step \d+ .* last good checkpoint \(step \d+\)"):
+    # Adam moves every weight by about lr a step: after the first step, weights of 1e10
+    # (finite) give outputs past float32's range, so the second step's loss is inf, on any
+    # CPU. (lr=1e6 took 1,505 steps, one checkpoint each, 54 s on a Skylake Xeon.)
+    cfg = replace(BASE, lr=1e10, steps=2000, checkpoint_every=1, arch="mixin", problem="toy-distance-v1")
+    with pytest.raises(UserError, match=r"loss became (nan|inf) at step 1 .* last good checkpoint \(step 1\)"):
         train(cfg, tmp_path / "nan", progress=False)
     state = load_checkpoint(tmp_path / "nan" / "checkpoint.pt")
     assert all(torch.isfinite(v).all() for v in state["model"].values())
