@@ -336,7 +336,7 @@ def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
         (["compare", "toy-lookup", "--seeds", "0,x"], "--seeds 0,x: 'x' is not a seed"),
         (["compare", "toy-lookup", "--seeds", "1,1"], "a seed is repeated"),
         (["compare", "toy-lookup", "--seeds", "-1"], "'-1' is not a seed"),
-        (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, fast, paper"),
+        (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, fast, long, paper"),
         (["compare", "toy-lookup", "--executor", "dask"], "--executor 'dask': known executors are local, ray"),
         (["compare", "toy-lookup", "--steps", "0"], "steps=0: must be an integer >= 1"),
         (["compare", "toy-lookup", "--time-limit", "-5"], "time_limit=-5.0: must be a number of seconds > 0"),

@@ -15,7 +15,6 @@ import json
 import math
 import multiprocessing
 import os
-import platform
 import re
 import socket
 import sys
@@ -34,9 +33,11 @@ from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
 from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_file_target, locks_folder, write_text
-from sidechannel.models import PAPER_FAMILIES, list_models, parse_arch, resolve_spec
+from sidechannel.machine import cpu_cores, machine_description
+from sidechannel.models import PAPER_FAMILIES, arch_family, list_models, parse_arch, resolve_spec
 from sidechannel.precision import pick_device
 from sidechannel.presets import PRESETS, Preset, recipe_overrides
+from sidechannel.probe import clock_fields, probe_costs
 from sidechannel.problems import Problem, get_problem, problem_spec
 from sidechannel.report import write_report, write_table2
 from sidechannel.runs import (
@@ -59,7 +60,8 @@ from sidechannel.train import train
 
 def default_archs(problem: Problem, preset: Preset, *, everything: bool = False) -> list[str]:
     """The paper's set for `problem` (activation at the preset's widths, stacking where the
-    paper stacked); with `everything`, followed by every other registered architecture."""
+    paper stacked), then the preset's own architectures for it (`Budget.beyond`); with
+    `everything`, followed by every other registered architecture."""
     archs = []
     for name in PAPER_FAMILIES:
         if name == "activation":
@@ -68,8 +70,11 @@ def default_archs(problem: Problem, preset: Preset, *, everything: bool = False)
             archs.append(f"stack:at={problem.paper_stack_at}")  # the paper's "*" rows
         else:
             archs.append(name)
+    beyond = list(preset.budget(problem.id).beyond)
+    archs += beyond
     if everything:
-        archs += [name for name in list_models() if name not in PAPER_FAMILIES]
+        taken = {arch_family(a) for a in beyond}
+        archs += [name for name in list_models() if name not in PAPER_FAMILIES and name not in taken]
     return archs
 
 
@@ -101,14 +106,6 @@ _PLANNED_FIELDS = (
     "clock",
 )
 _POSITIVE_INTS = ("steps", "batch_size", "train_size", "val_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
-
-
-def cpu_cores() -> int:
-    """CPU cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
 
 
 def parse_seeds(text: str | list[int] | tuple[int, ...]) -> list[int]:
@@ -263,9 +260,15 @@ def plan(
     data: str | None = None,
     overrides: dict | None = None,
     device: str = "auto",
+    costs: Mapping[str, dict] | None = None,
 ) -> tuple[dict, list[PlannedRun]]:
     """The comparison's meta data (compare.json) and its runs; checks everything and
-    creates nothing."""
+    creates nothing.
+
+    costs: where the preset's budget is in CPU seconds, each architecture's probed step and
+    evaluation (`probe_costs`), which set its step cap, warm-up and evaluation interval
+    (`clock_fields`); without them the runs keep the budget's nominal steps and are not
+    yet checked against the folders there (`plan_on_clock` plans, probes, plans again)."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     p = PRESETS[preset]
@@ -294,6 +297,7 @@ def plan(
     base = TrainConfig(problem=problem.id, data=data, seed=seeds[0], device=device, **budget.config_fields())
     if p.recipe is not None:
         base = replace(base, **recipe_overrides(p.recipe, problem, overrides.get("steps", budget.steps)))
+    base = replace(base, **p.fixed)
     if overrides:
         unknown = sorted(set(overrides) - set(asdict(base)))
         if unknown:
@@ -306,11 +310,19 @@ def plan(
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
     module = type(problem).__module__
+    timed = {}  # per architecture: the fields its probed step sets under a CPU-second budget
+    if budget.cpu_seconds is not None and costs:
+        # An explicit step or time override is the user's budget: the probe sets only the rest.
+        keep = {k: overrides[k] for k in ("steps", "warmup", "eval_every", "checkpoint_every") if k in overrides}
+        timed = {a: {**clock_fields(base.time_limit, costs[a]), **keep} for a in archs if a in costs}
     runs = [
-        PlannedRun(replace(base, arch=arch, seed=seed), out / run_name(problem.id, arch, seed), module) for arch in archs for seed in seeds
+        PlannedRun(replace(base, arch=arch, seed=seed, **timed.get(arch, {})), out / run_name(problem.id, arch, seed), module)
+        for arch in archs
+        for seed in seeds
     ]
-    for run in runs:
-        _check_existing(run)
+    if budget.cpu_seconds is None or costs is not None:  # else the runs are not final: their steps await the probe
+        for run in runs:
+            _check_existing(run)
     meta = {
         "problem": problem.id,
         "problem_name": problem.name,
@@ -319,10 +331,42 @@ def plan(
         "seeds": seeds,
         "runs": [{"run": r.name, "arch": r.config.arch, "seed": r.config.seed} for r in runs],
         "config": asdict(base),
+        **({"costs": {a: dict(costs[a]) for a in archs if a in costs}} if timed else {}),
         "machine": machine_description(),
         "torch": torch.__version__,
     }
     return meta, runs
+
+
+PROBE_SHARE = 0.05  # of a CPU-second budget, the most one architecture's probe spends measuring beyond its floor
+PROBE_ROUNDS_PLAN = 3  # rounds of the probe that plans a CPU-second budget (it shapes only cap, warm-up, evaluations)
+
+
+def plan_on_clock(
+    problem_id: str, out: str | Path, *, threads: int | None, progress: bool = True, **kwargs
+) -> tuple[dict, list[PlannedRun]]:
+    """`plan`, and where the preset's budget is in CPU seconds, each architecture's step
+    probed (or read from the folder's compare.json, so that a re-run plans the same runs)
+    and the runs planned again with those costs."""
+    meta, runs = plan(problem_id, out, **kwargs)
+    seconds = meta["config"]["time_limit"]
+    if meta["preset"]["budget"].get("cpu_seconds") is None:
+        return meta, runs
+    saved_file = Path(out) / COMPARISON_META
+    saved = json.loads(saved_file.read_text()).get("costs", {}) if saved_file.is_file() else {}
+    costs = {}
+    for run in runs:
+        arch = run.config.arch
+        if arch in costs:
+            continue
+        if arch in saved:
+            costs[arch] = saved[arch]
+            continue
+        if progress:
+            print(f"{meta['problem']}: probing a step of {arch} ({seconds:g} CPU s a run)", file=sys.stderr, flush=True)
+        fields = {k: v for k, v in asdict(run.config).items() if k not in ("problem", "arch", "device", "seed")}
+        costs[arch] = probe_costs(meta["problem"], arch, fields, threads or 1, "cpu", rounds=PROBE_ROUNDS_PLAN, limit=PROBE_SHARE * seconds)
+    return plan(problem_id, out, **kwargs, costs=costs)
 
 
 def _check_existing(run: PlannedRun) -> None:
@@ -610,8 +654,17 @@ def compare(
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
     isolate: train each run in a fresh process (measures its own peak memory)."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
-    meta, runs = plan(
-        problem_id, out, preset=preset, archs=archs, seeds=[seed] if seeds is None else seeds, data=data, overrides=overrides, device=device
+    meta, runs = plan_on_clock(
+        problem_id,
+        out,
+        threads=threads or max(1, cpu_cores() // jobs),
+        progress=progress,
+        preset=preset,
+        archs=archs,
+        seeds=[seed] if seeds is None else seeds,
+        data=data,
+        overrides=overrides,
+        device=device,
     )
     check_comparison_files(out)  # before the runs: a link in place of report.md is refused, not found after hours
     _write_meta(Path(out), meta)
@@ -641,7 +694,19 @@ def reproduce(
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
     problem_ids = parse_problems(",".join(problem_ids))  # registered ids with their version: the folders' names
-    plans = [plan(pid, out / pid, preset=preset, seeds=list(seeds), overrides=overrides, device=device) for pid in problem_ids]
+    plans = [
+        plan_on_clock(
+            pid,
+            out / pid,
+            threads=threads or max(1, cpu_cores() // jobs),
+            progress=progress,
+            preset=preset,
+            seeds=list(seeds),
+            overrides=overrides,
+            device=device,
+        )
+        for pid in problem_ids
+    ]
     check_file_target(out / "table2.md")
     for meta, _ in plans:
         check_comparison_files(out / meta["problem"])
@@ -692,16 +757,3 @@ def failed_runs(folders: list[Path]) -> tuple[list[str], int]:
 def _write_meta(folder: Path, meta: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     write_text(folder / COMPARISON_META, json.dumps(meta, indent=2) + "\n")
-
-
-def machine_description() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        if names:
-            cpu = names[0]
-    except OSError:
-        pass
-    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
-    return f"{cpu}, {multiprocessing.cpu_count()} cores{gpu}"

@@ -40,7 +40,7 @@ from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
 from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs
 from sidechannel.report import choose_best, table_rows
-from sidechannel.runs import has_predictions, read_predictions, read_summary, run_name
+from sidechannel.runs import has_predictions, read_config, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
 CAP = 1.25  # the `steps` rule's CPU-time cap, as a multiple of the efficient runs' mean
@@ -87,7 +87,8 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     ratio = saved["costs"]["efficient"]["step"] / saved["costs"]["table1"]["step"]
     steps = max(10, round(saved["efficient_steps"] * ratio))  # what the efficient runs' CPU time should hold
     if saved.get("rule", "steps") == "cpu-time":
-        warmup = c.get("warmup", 0)
+        # The best run's own warm-up: under a CPU-second budget each architecture's comes from its probe.
+        warmup = read_config(folder / run_name(problem.id, best["arch"], meta["seeds"][0])).get("warmup", c.get("warmup", 0))
         timing = {
             "steps": STEP_CAP * steps,
             "time_limit": saved["efficient_cpu_seconds"],

@@ -1,6 +1,7 @@
 """The budgets of the comparison (paper Section V): what one run of each problem gets
-under each preset (`quick`, `cpu`, `fast`, `paper`), the training recipes a preset may
-take (`paper`, `fast`), and Table II's problems in its order.
+under each preset (`quick`, `cpu`, `fast`, `long`, `paper`), the training recipes a preset
+may take (`paper`, `fast`), the project's own architectures a preset runs beside the
+paper's (`Budget.beyond`), and Table II's problems in its order.
 
 Plain data, imported by the command line to write its help without loading torch."""
 
@@ -27,11 +28,23 @@ class Budget:
     smooth: int
     time_limit: float | None  # seconds of training per run, a safety net on slow machines
     spec: str | None = None  # the network: a named network of the problem (`efficient`) or a layer string; None: Table I's
+    # The budget in CPU seconds of the run's process (`clock` cpu, the cosine over that
+    # clock): every architecture of a problem gets the same; `steps` is then only a cap and
+    # the warm-up and evaluation interval come from a probe of each architecture's step
+    # (sidechannel.probe.clock_fields). None: the budget is `steps`.
+    cpu_seconds: float | None = None
+    # The project's own architectures (with options sized for the problem) run after the
+    # paper's set: Table II's "ours, any architecture" column chooses among all of them.
+    beyond: tuple[str, ...] = ()
 
     def config_fields(self) -> dict:
         """The TrainConfig fields of this budget (checkpoints about ten per run; a validation
-        set as large as the test set)."""
-        return {**asdict(self), "val_size": self.test_size, "checkpoint_every": max(self.eval_every, self.steps // 10)}
+        set as large as the test set; a CPU-second budget as time_limit on the cpu clock)."""
+        fields = {k: v for k, v in asdict(self).items() if k not in ("cpu_seconds", "beyond")}
+        fields.update(val_size=self.test_size, checkpoint_every=max(self.eval_every, self.steps // 10))
+        if self.cpu_seconds is not None:
+            fields.update(time_limit=self.cpu_seconds, clock="cpu")
+        return fields
 
 
 @dataclass(frozen=True)
@@ -46,6 +59,7 @@ class Preset:
     activation_widths: tuple[int, ...]
     per_problem: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     recipe: str | None = None  # the training recipe of every run (`recipe_overrides`); None: the trainer's defaults
+    fixed: Mapping[str, Any] = field(default_factory=dict)  # TrainConfig fields every run takes, after the recipe's
 
     def budget(self, problem_id: str) -> Budget:
         bare = re.sub(r"-v\d+$", "", problem_id)
@@ -151,6 +165,48 @@ _FAST_BUDGETS = {
     "col-arm": _fast(1500, 16, 1000, "efficient"),
 }
 
+# The `long` preset (beyond the paper; issue "Table II's large grids at the paper's cells"):
+# the same CPU seconds for every architecture of a problem, the fast recipe with its cosine
+# over that clock, fp32 on every machine (so that a table continued on another CPU is of the
+# same arithmetic; bf16 is the user's `--precision` to add), the large grids on their
+# `efficient` networks, and the project's own architectures beside the paper's. `steps` is
+# only the cap before a probe sets it (STEP_CAP times the probed budget).
+#
+# The beyond architectures and their sizes: the transposed-convolution map
+# (`activation-deconv`, the paper's Section VI proposal) and FiLM at their defaults on every
+# problem; the hybrid (activation map + mix-in) with the FC map's hidden width sized so that
+# its last layer (hidden x grid cells) holds at most about ten million weights: 1000 on
+# 20x20 (0.4M), 300 on 20^3 and 100x100 (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M).
+_LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film")
+_LONG_BEYOND_LARGE = ("activation-deconv", "hybrid:hidden=300", "film")
+
+
+def _long(seconds: float, batch: int, test: int, spec: str | None, beyond: tuple[str, ...]) -> dict:
+    return dict(
+        steps=1_000_000,  # a cap until the probe sets one
+        batch_size=batch,
+        train_size=1_000_000,  # online: unused; the number a fixed set would hold
+        test_size=test,
+        eval_every=100,  # until the probe sets about EVALUATIONS evaluations per run
+        eval_subset=500,
+        smooth=10,
+        time_limit=None,
+        spec=spec,
+        cpu_seconds=seconds,
+        beyond=beyond,
+    )
+
+
+_LONG_BUDGETS = {
+    "2d-block": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
+    "2d-indep": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
+    "3d-block": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "simulation": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "col2d-f": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "col2d-v": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "col-arm": _long(3600.0, 16, 1000, "efficient", ("activation-deconv", "hybrid:hidden=100", "film")),
+}
+
 PRESETS = {
     "quick": Preset(
         "quick",
@@ -172,6 +228,16 @@ PRESETS = {
         activation_widths=(1000,),
         per_problem=_FAST_BUDGETS,
         recipe="fast",
+    ),
+    "long": Preset(
+        "long",
+        "the same CPU seconds for every architecture (1,800 a run on the large grids, 3,600 on Col Arm, 600 on 20x20), "
+        "the paper's set and ours, fp32; under a day on 2 CPU cores (--jobs 2)",
+        Budget(**_long(600.0, 100, 5000, None, _LONG_BEYOND_20)),
+        activation_widths=(1000,),
+        per_problem=_LONG_BUDGETS,
+        recipe="fast",
+        fixed={"precision": "fp32", "schedule": "cosine-time"},
     ),
     "paper": Preset(
         "paper",

@@ -1,8 +1,9 @@
 """What a training step costs, measured: a short probe run of the real kind (its data
 path, precision and network), so that a budget in seconds becomes a step count.
 
-Used by `recipes` (the fast arm's cosine needs a step count) and by `reproduce --preset
-fast` (the Table I network's steps at the efficient network's CPU time)."""
+Used by `recipes` (the fast arm's cosine needs a step count), by `reproduce --preset
+fast` (the Table I network's steps at the efficient network's CPU time) and by the presets
+whose budget is in CPU seconds (`long`: `clock_fields` of each architecture's probe)."""
 
 from __future__ import annotations
 
@@ -25,6 +26,19 @@ EVALUATIONS = 60  # validation evaluations per run, about, where a budget in sec
 # (It was 2 until a probe taken while the machine was still busy measured 2.1-2.5 times
 # the real step: results/recipes-10min/2d-indep-paperbase's first fast runs hit the cap.)
 STEP_CAP = 4
+
+
+def step_budget(seconds: float, costs: dict) -> int:
+    """Steps that fill `seconds` with training and about EVALUATIONS evaluations."""
+    return max(10, int((seconds - EVALUATIONS * costs["evaluation"]) / costs["step"]))
+
+
+def clock_fields(seconds: float, costs: dict) -> dict:
+    """The TrainConfig fields of a run whose budget is `seconds` on its clock, for a step of
+    these probed `costs`: the steps they hold set the cap (STEP_CAP times), the warm-up (2%),
+    the evaluation interval (about EVALUATIONS a run) and the checkpoints (about ten)."""
+    n = step_budget(seconds, costs)
+    return {"steps": STEP_CAP * n, "warmup": max(1, n // 50), "eval_every": max(1, n // EVALUATIONS), "checkpoint_every": max(1, n // 10)}
 
 
 def probe_costs(

@@ -56,7 +56,7 @@ from sidechannel.fsio import check_folder_target, pyplot, save_figure, write_tex
 from sidechannel.models import parse_arch
 from sidechannel.precision import cpu_native_bf16
 from sidechannel.presets import RECIPES, recipe_overrides
-from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs
+from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.problems import get_problem
 from sidechannel.report import fmt_mean_std, mean_std
 from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name
@@ -64,11 +64,6 @@ from sidechannel.stats import format_p
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
-
-
-def step_budget(seconds: float, costs: dict) -> int:
-    """Steps that fill `seconds` with training and about EVALUATIONS evaluations."""
-    return max(10, int((seconds - EVALUATIONS * costs["evaluation"]) / costs["step"]))
 
 
 def _folder(out: Path, recipe: str, arch: str) -> Path:

@@ -27,6 +27,7 @@ from sidechannel.fsio import write_text
 from sidechannel.models import PAPER_FAMILIES, arch_family
 from sidechannel.models.registry import model_class
 from sidechannel.plots import plot_curves, plot_maps, plot_regression
+from sidechannel.probe import EVALUATIONS
 from sidechannel.runs import (
     REPORT,
     TABLE_CSV,
@@ -40,7 +41,7 @@ from sidechannel.runs import (
     read_summary,
     run_dirs,
 )
-from sidechannel.stats import format_p
+from sidechannel.stats import error_interval, format_p
 from sidechannel.tasks import Task, get_task
 
 COLUMNS = [
@@ -60,7 +61,7 @@ COLUMNS = [
     ("status", "status"),
 ]
 ERRORS = ("smoothed_val_error", "val_error", "test_error", "train_error", "gap")
-NUMBERS = ERRORS + ("params", "seconds", "seconds_per_step", "examples_per_second", "peak_memory_mb", "steps")
+NUMBERS = ERRORS + ("params", "seconds", "cpu_seconds", "seconds_per_step", "examples_per_second", "peak_memory_mb", "steps")
 
 
 NOT_CONVERGED = "T!"  # the paper's mark for "did not converge in a day"
@@ -202,10 +203,49 @@ def steps_got(config: dict, rows: list[dict]) -> str:
     return f"{lo:,} of {config['steps']:,}" if lo == hi else f"{lo:,}-{hi:,} of {config['steps']:,}"
 
 
+def cpu_seconds_got(rows: list[dict]) -> str:
+    """The CPU seconds the runs took: "1,802" or "1,799-1,815" (empty where none says)."""
+    got = [round(v) for r in rows for v in r["values"].get("cpu_seconds", []) if v is not None]
+    if not got:
+        return ""
+    return f"{min(got):,}" if min(got) == max(got) else f"{min(got):,}-{max(got):,}"
+
+
+def steps_reached(rows: list[dict]) -> str:
+    """The steps the runs reached, as a range ("4,210-15,880"): under a budget in CPU
+    seconds each architecture's step costs differ, and the cap is not the budget."""
+    got = [round(v) for r in rows for v in r["values"]["steps"] if v is not None]
+    if not got:
+        return "-"
+    return f"{min(got):,}" if min(got) == max(got) else f"{min(got):,}-{max(got):,}"
+
+
+def machine_line(meta: dict, records: list[dict]) -> str:
+    """The machines the runs trained on, as their summaries name them (with the CPU's
+    speed-deciding flags); the comparison's planning machine for runs made before summaries
+    named theirs."""
+    named = [r["summary"]["machine"] for r in records if r["state"] == "done" and r["summary"].get("machine")]
+    return ", and ".join(dict.fromkeys(named)) if named else meta["machine"]
+
+
+def on_cpu_clock(meta: dict) -> bool:
+    """Whether the comparison's budget is in CPU seconds (a preset such as `long`)."""
+    return meta["preset"].get("budget", {}).get("cpu_seconds") is not None
+
+
 def budget_text(meta: dict, rows: list[dict]) -> str:
     """The budget a comparison's runs got, in words (for the report and Table II)."""
     c = meta["config"]
     precision = sorted({p for r in rows for p in r.get("precision", [])})
+    if on_cpu_clock(meta):
+        got = cpu_seconds_got(rows)
+        return (
+            f"preset `{meta['preset']['name']}`: {c['time_limit']:g} CPU seconds per run"
+            + (f" (the runs took {got})" if got else "")
+            + f", batch {c['batch_size']}, {steps_reached(rows)} steps as each architecture's step allowed, "
+            + _data_sentence(c)
+            + (f", precision {'/'.join(precision)}" if precision else "")
+        )
     return (
         f"preset `{meta['preset']['name']}`: {steps_got(c, rows)} steps of batch {c['batch_size']}, "
         + _data_sentence(c)
@@ -219,7 +259,8 @@ def _data_sentence(c: dict) -> str:
     if c.get("online"):
         recipe = "fresh examples every step" + (", a random symmetry each" if c.get("augment") else "")
         decay = {"cosine": "cosine", "cosine-time": "cosine over the time budget"}.get(c.get("schedule"))
-        schedule = f", {c.get('warmup', 0)} warm-up steps then {decay}" if decay else ""
+        warm = "2% warm-up" if c.get("clock") == "cpu" and c.get("schedule") == "cosine-time" else f"{c.get('warmup', 0)} warm-up steps"
+        schedule = f", {warm} then {decay}" if decay else ""
         return f"{recipe}{schedule}, test pool {c['test_size']:,}"
     if c.get("data") is None:
         return f"{c['train_size']:,} training examples, test pool {c['test_size']:,}"
@@ -272,9 +313,10 @@ def write_report(folder: Path) -> Path:
         f"# {problem.name} ({problem.id}): architecture comparison",
         "",
         f"Network `{c['spec'] or problem.spec}`; {unit}. Budget: {budget_text(meta, table)}; Adam lr {c['lr']:g}; "
-        f"smoothed over {c['smooth']} evaluations of {c['eval_subset']} examples every {c['eval_every']} steps; "
+        f"smoothed over {c['smooth']} evaluations of {c['eval_subset']} examples "
+        + (f"about {EVALUATIONS} times a run; " if on_cpu_clock(meta) else f"every {c['eval_every']} steps; ")
         + (f"seed {seeds[0]}." if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))} (mean ± standard deviation)."),
-        f"Machine: {meta['machine']}; torch {meta['torch']}.",
+        f"Machine: {machine_line(meta, records)}; torch {meta['torch']}.",
         "",
         "| " + " | ".join(label for _, label in COLUMNS) + " |",
         "|" + "---|" * len(COLUMNS),
@@ -371,13 +413,29 @@ def has_activation_map(arch: str) -> bool:
     return hasattr(model_class(arch_family(arch)), "activation_map")
 
 
+def best_of_all_cell(folder: Path, table: list[dict], records: list[dict], task: Task) -> str:
+    """Table II's "ours, any architecture" cell: the row of all with the lowest validation
+    error, its test error (mean ± std over seeds) and each seed's 95% interval."""
+    best, basis = choose_best(table)
+    if best is None:
+        return "-"
+    intervals = []
+    for rec in records:
+        if rec["arch"] == best["arch"] and rec["state"] == "done" and has_predictions(folder / rec["run"]):
+            pred, target = read_predictions(folder / rec["run"])
+            _, low, high = error_interval(task.classification, pred, target)
+            intervals.append(f"[{task.format(low)}, {task.format(high)}]")
+    mean = fmt_mean_std(best["test_error"], best["std"]["test_error"], task)
+    return f"{mean} {' '.join(intervals)} `{best['arch']}`" + ("" if basis == "validation" else " †")
+
+
 def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()) -> Path:
     """Table II over several comparison folders: ours (paper) per problem and family;
     then each of `sections` (Markdown lines), e.g. the equal-time one of `reproduce`.
 
     For each family the architecture with the lowest mean validation error counts, as the
     paper's "Act" column does for widths; its cell is its test error."""
-    header = ["problem"] + list(PAPER_FAMILIES.values()) + ["range", "budget"]
+    header = ["problem"] + list(PAPER_FAMILIES.values()) + ["ours, any architecture", "range", "budget"]
     metas = [json.loads((Path(f) / "compare.json").read_text()) for f in folders]
     seeds = sorted({tuple(m.get("seeds", [m["config"]["seed"]])) for m in metas})
     lines = [
@@ -391,9 +449,12 @@ def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()
             if any(len(s) > 1 for s in seeds)
             else ""
         )
-        + ". Budget: steps x batch, training examples, time cap per run, precision.",
+        + ". Budget: steps x batch, training examples, time cap per run, precision. "
+        '"Ours, any architecture": the architecture of all those run (the paper\'s families and ours) with the lowest '
+        "validation error, its test error with the 95% interval of each seed's test set (Wilson; RMSE through the squared errors).",
         "",
-        f"Machine: {metas[0]['machine'] if metas else '-'}; torch {metas[0]['torch'] if metas else '-'}.",
+        f"Machine: {'; '.join(dict.fromkeys(machine_line(m, run_records(f)) for m, f in zip(metas, folders))) or '-'}; "
+        f"torch {metas[0]['torch'] if metas else '-'}.",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
@@ -414,14 +475,20 @@ def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()
             else:
                 ours = "failed" if any(r["errors"] for r in rows) else "-"
             cells.append(f"{ours} ({paper})")
+        cells.append(best_of_all_cell(folder, table, records, problem.task))
         cells.append(problem.task.error_range(problem.target_range))
         c = meta["config"]
         precision = sorted({p for r in table for p in r.get("precision", [])})
+        steps = (
+            f"{c['time_limit']:g} CPU s ({cpu_seconds_got(table) or '-'} taken), {steps_reached(table)} steps"
+            if on_cpu_clock(meta)
+            else f"{steps_got(c, table)}"
+        )
         cells.append(
-            f"{meta['preset']['name']}: {steps_got(c, table)} x {c['batch_size']}, "
+            f"{meta['preset']['name']}: {steps} x {c['batch_size']}, "
             + ("online" + (" + sym" if c.get("augment") else "") if c.get("online") else f"{c['train_size']:,} ex")
             + (f", net `{c['spec']}`" if c.get("spec") and c["spec"] != problem.spec else "")
-            + (f", ≤{c['time_limit']:g} s" if c.get("time_limit") else "")
+            + (f", ≤{c['time_limit']:g} s" if c.get("time_limit") and not on_cpu_clock(meta) else "")
             + (f", {'/'.join(precision)}" if precision else "")
         )
         lines.append("| " + " | ".join(cells) + " |")

@@ -49,6 +49,7 @@ from sidechannel.config import TrainConfig
 from sidechannel.datasets import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
+from sidechannel.machine import cpu_features, machine_description
 from sidechannel.models import arch_family, build_model
 from sidechannel.normalize import Normalizer, predict
 from sidechannel.precision import autocast, grad_scaler, memory_format, pick_device, resolve_precision, to_memory_format
@@ -477,6 +478,7 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test:
         "precision": run.precision,
         "memory_format": "channels_last" if run.layout is not torch.contiguous_format else "contiguous",
         "threads": torch.get_num_threads(),
+        "machine": f"{machine_description()} ({cpu_features()})",
         "recipe": {k: getattr(cfg, k) for k in ("online", "augment", "schedule", "warmup", "weight_decay")},
         "paper_error": problem.paper_errors.get(arch_family(cfg.arch)),
         "version": __version__,

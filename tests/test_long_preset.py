@@ -1,0 +1,92 @@
+"""The `long` preset: every architecture of a problem gets the same CPU seconds (steps only
+a cap, set with the warm-up and the evaluations from a probe of its step), the project's
+own architectures run beside the paper's, and Table II chooses among all of them."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+import toy_problem  # noqa: F401  (registers the toy problems)
+
+import sidechannel.compare as compare_module
+from sidechannel.compare import compare, plan
+from sidechannel.presets import PAPER_PROBLEMS, PRESETS, Budget, Preset
+from sidechannel.probe import EVALUATIONS, STEP_CAP
+from sidechannel.problems import get_problem
+from sidechannel.report import table_rows, write_table2
+
+SECONDS = {"2d-block": 600, "2d-indep": 600, "3d-block": 1800, "simulation": 1800, "col2d-f": 1800, "col2d-v": 1800, "col-arm": 3600}
+
+
+def _variant(pid: str) -> str:
+    try:
+        return get_problem(f"{pid}-paperbase").id
+    except Exception:
+        return get_problem(pid).id
+
+
+@pytest.mark.parametrize("pid", PAPER_PROBLEMS)
+def test_the_long_plan_gives_every_architecture_the_same_cpu_seconds(tmp_path, pid):
+    problem = get_problem(_variant(pid))
+    _, nominal = plan(problem.id, tmp_path / "c", preset="long")
+    archs = [r.config.arch for r in nominal]
+    assert {"activation:hidden=1000", "baseline", "mixin", "kernel", "activation-deconv", "film"} <= set(archs)
+    assert any(a.startswith("hybrid") for a in archs) and any(a.startswith("stack") for a in archs)
+    # Two architectures whose steps cost 1:4, as a probe would have measured them.
+    costs = {a: {"step": 0.01 if i % 2 else 0.04, "evaluation": 0.5} for i, a in enumerate(archs)}
+    meta, runs = plan(problem.id, tmp_path / "c", preset="long", costs=costs)
+    assert meta["costs"] == costs
+    for run in runs:
+        c = run.config
+        assert (c.time_limit, c.clock, c.schedule, c.precision, c.online) == (SECONDS[pid], "cpu", "cosine-time", "fp32", True)
+        fits = int((SECONDS[pid] - EVALUATIONS * 0.5) / costs[c.arch]["step"])  # steps the budget holds, by hand
+        assert (c.steps, c.warmup, c.eval_every) == (STEP_CAP * fits, fits // 50, fits // EVALUATIONS)
+    assert not (tmp_path / "c").exists()  # planning creates nothing
+
+
+def test_an_explicit_step_budget_is_kept_under_the_cpu_clock(tmp_path):
+    costs = {a: {"step": 0.01, "evaluation": 0.1} for a in ("mixin",)}
+    _, runs = plan("2d-block", tmp_path / "c", preset="long", archs=["mixin"], overrides={"steps": 77}, costs=costs)
+    assert runs[0].config.steps == 77 and runs[0].config.time_limit == 600
+
+
+def _tiny_timed_preset() -> Preset:
+    budget = Budget(
+        steps=1000, batch_size=20, train_size=1000, test_size=150, eval_every=10, eval_subset=60, smooth=3, time_limit=None,
+        cpu_seconds=1.5, beyond=("film",),
+    )  # fmt: skip
+    return replace(PRESETS["long"], name="tiny-long", default=budget, per_problem={})
+
+
+def test_a_timed_comparison_probes_once_and_table2_chooses_among_all(tmp_path, monkeypatch):
+    monkeypatch.setitem(compare_module.PRESETS, "tiny-long", _tiny_timed_preset())
+    probed = []
+    real = compare_module.probe_costs
+
+    def counting(problem_id, arch, *args, **kwargs):
+        probed.append(arch)
+        return real(problem_id, arch, *args, **kwargs)
+
+    monkeypatch.setattr(compare_module, "probe_costs", counting)
+    folder = tmp_path / "c"
+    kwargs = dict(preset="tiny-long", archs=["mixin", "film"], progress=False, isolate=False, device="cpu")
+    results = compare("toy-lookup-v1", folder, **kwargs)
+    assert sorted(probed) == ["film", "mixin"]
+    for summary in results:
+        assert summary["status"] == "time limit"  # the clock, not the cap, ended it
+        assert 1.5 <= summary["cpu_seconds"] < 1.5 + 2.0  # the budget, plus at most an evaluation's overshoot
+        assert summary["machine"]
+    saved = json.loads((folder / "compare.json").read_text())
+    compare("toy-lookup-v1", folder, **kwargs)  # a re-run reuses the runs and plans them from the kept costs
+    assert sorted(probed) == ["film", "mixin"]
+    assert json.loads((folder / "compare.json").read_text())["costs"] == saved["costs"]
+
+    path = write_table2([folder], tmp_path / "table2.md")
+    _, rows, _ = table_rows(folder)
+    best = min(rows, key=lambda r: r["val_error"])
+    line = next(x for x in path.read_text().splitlines() if x.startswith("| Toy"))
+    ours = line.split(" | ")[6]  # problem, five families, then ours
+    assert f"`{best['arch']}`" in ours and "[" in ours
+    assert "1.5 CPU s" in line
