@@ -86,23 +86,23 @@ nav:
       - sidechannel.config: reference/config.md
       - sidechannel.train: reference/train.md
       - sidechannel.normalize: reference/normalize.md
-      - sidechannel.compare: reference/compare.md
-      - sidechannel.report: reference/report.md
-      - sidechannel.recipes: reference/recipes.md
-      - sidechannel.probe: reference/probe.md
-      - sidechannel.tune: reference/tune.md
-      - sidechannel.tune_report: reference/tune_report.md
-      - sidechannel.predict: reference/predict.md
-      - sidechannel.export: reference/export.md
-      - sidechannel.planner: reference/planner.md
-      - sidechannel.datasets: reference/datasets.md
+      - sidechannel.experiments.compare: reference/compare.md
+      - sidechannel.experiments.report: reference/report.md
+      - sidechannel.experiments.recipes: reference/recipes.md
+      - sidechannel.experiments.probe: reference/probe.md
+      - sidechannel.experiments.tune: reference/tune.md
+      - sidechannel.experiments.tune_report: reference/tune_report.md
+      - sidechannel.deploy.predict: reference/predict.md
+      - sidechannel.deploy.export: reference/export.md
+      - sidechannel.deploy.planner: reference/planner.md
+      - sidechannel.data: reference/datasets.md
       - sidechannel.batches: reference/batches.md
       - sidechannel.runs: reference/runs.md
       - sidechannel.stats: reference/stats.md
       - sidechannel.streams: reference/streams.md
       - sidechannel.tasks: reference/tasks.md
       - sidechannel.precision: reference/precision.md
-      - sidechannel.plots: reference/plots.md
+      - sidechannel.experiments.plots: reference/plots.md
       - sidechannel.plugins: reference/plugins.md
       - sidechannel.checkpoints: reference/checkpoints.md
       - sidechannel.fsio: reference/fsio.md

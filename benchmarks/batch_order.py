@@ -20,7 +20,7 @@ import numpy as np
 from tune_vs_compare import cpu_flags
 
 from sidechannel.batches import Examples, batch_indices, epoch_order
-from sidechannel.compare import machine_description
+from sidechannel.experiments.compare import machine_description
 from sidechannel.problems import get_problem
 from sidechannel.streams import STREAM_TRAIN_SET, seeded
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from sidechannel.datasets import write_dataset
+from sidechannel.data import write_dataset
 from sidechannel.problems import get_problem, reference
 
 # problem -> (target examples/s, examples for the fast run, examples for the reference)

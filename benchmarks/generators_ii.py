@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sidechannel.datasets import write_dataset
+from sidechannel.data import write_dataset
 from sidechannel.problems import col_arm
 from sidechannel.problems.col_arm import ColArm
 from sidechannel.problems.simulation import BUDGET, REACHED, Simulation

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 
 from sidechannel.config import TrainConfig
-from sidechannel.export import export_predictor, onnx_session
+from sidechannel.deploy.export import export_predictor, onnx_session
+from sidechannel.deploy.predict import Predictor
 from sidechannel.models import build_model
 from sidechannel.normalize import Normalizer
-from sidechannel.predict import Predictor
 from sidechannel.problems import get_problem
 from sidechannel.problems.geometry import segments_hit
 from sidechannel.problems.simulation import REACHED

@@ -15,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sidechannel.compare import compare
+from sidechannel.experiments.compare import compare
 
 ROOT = Path(__file__).resolve().parent
 CASES = [

@@ -1,7 +1,7 @@
 """Milliseconds per training step of each paper problem's network under a preset (its
 Table I network, or the preset's `spec`, e.g. the `fast` preset's `efficient` networks), per
 architecture of the paper's set, at the preset's batch: the numbers the `cpu` and `fast`
-presets' per-problem budgets are sized from (sidechannel.presets.PRESETS).
+presets' per-problem budgets are sized from (sidechannel.experiments.presets.PRESETS).
 
     OMP_NUM_THREADS=1 nice python benchmarks/preset_steps.py [--preset fast] [--steps 3] [--json F]
 
@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sidechannel.compare import default_archs, machine_description
+from sidechannel.experiments.compare import default_archs, machine_description
+from sidechannel.experiments.presets import PRESETS
 from sidechannel.models import build_model, parse_arch
-from sidechannel.presets import PRESETS
 from sidechannel.problems import get_problem, list_problems, problem_spec
 
 

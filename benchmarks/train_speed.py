@@ -32,12 +32,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sidechannel.compare import default_archs
 from sidechannel.config import TrainConfig
+from sidechannel.experiments.compare import default_archs
+from sidechannel.experiments.presets import PRESETS
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
 from sidechannel.normalize import Normalizer
-from sidechannel.presets import PRESETS
 from sidechannel.problems import get_problem
 from sidechannel.streams import STREAM_TRAIN_SET
 from sidechannel.train import Run

@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 import optuna
 
-from sidechannel.compare import compare, machine_description
-from sidechannel.datasets import import_arrays
+from sidechannel.data import import_arrays
+from sidechannel.experiments.compare import compare, machine_description
+from sidechannel.experiments.tune import counted, default_space_dict, tune
+from sidechannel.experiments.tune_report import steps_spent
 from sidechannel.problems import get_problem
 from sidechannel.runs import read_predictions
 from sidechannel.stats import error_interval, mcnemar_exact
-from sidechannel.tune import counted, default_space_dict, tune
-from sidechannel.tune_report import steps_spent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -135,7 +135,7 @@ def main() -> None:
         c = compare_arm(problem_id, data, folder / "compare", steps)
         problem = get_problem(problem_id) if data is None else None
         if problem is None:
-            from sidechannel.datasets import resolve_problem
+            from sidechannel.data import resolve_problem
 
             problem = resolve_problem(None, None, data)
         per_trial = steps or 1500

@@ -11,7 +11,7 @@ def assert_two_worker_file_equals_one_worker(problem: Problem, tmp_path) -> None
     """After the problem's kernels ran in this process, a file written by 2 forked workers
     equals one written by 1: the kernels survive the fork (a numba OpenMP pool would not)
     and the file does not depend on the worker count."""
-    from sidechannel.datasets import open_dataset, write_dataset
+    from sidechannel.data import open_dataset, write_dataset
 
     problem.generate(8, np.random.default_rng(0))
     one = write_dataset(tmp_path / "one.h5", problem, 48, seed=5, chunk=16, workers=1, progress=False)

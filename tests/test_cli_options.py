@@ -9,12 +9,12 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from typer.testing import CliRunner
 
-from sidechannel import compare as compare_module
-from sidechannel import recipes as recipes_module
-from sidechannel import tune as tune_module
 from sidechannel.cli import app
-from sidechannel.compare import comparison_name
 from sidechannel.config import TrainConfig
+from sidechannel.experiments import compare as compare_module
+from sidechannel.experiments import recipes as recipes_module
+from sidechannel.experiments import tune as tune_module
+from sidechannel.experiments.compare import comparison_name
 
 
 def _help(*command: str) -> str:

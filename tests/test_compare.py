@@ -11,9 +11,9 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from cli_batch import run_many
 
-from sidechannel.compare import compare
 from sidechannel.errors import UserError
-from sidechannel.report import steps_got, write_report, write_table2
+from sidechannel.experiments.compare import compare
+from sidechannel.experiments.report import steps_got, write_report, write_table2
 
 SMALL = {"steps": 150, "train_size": 3000, "test_size": 300, "eval_every": 25, "eval_subset": 200, "time_limit": None}
 
@@ -180,7 +180,7 @@ def test_seeds_give_mean_and_std_of_the_seeds_runs(tmp_path):
 
 
 def test_a_failed_run_is_a_row_and_does_not_stop_the_others(tmp_path, monkeypatch):
-    import sidechannel.compare as cmp
+    import sidechannel.experiments.compare as cmp
     from sidechannel.train import TrainingDiverged
 
     real_train = cmp.train
@@ -269,8 +269,8 @@ def test_missing_ray_is_one_line_naming_the_extra(tmp_path, monkeypatch):
 
 
 def test_cpu_preset_has_a_budget_for_each_paper_problem():
-    from sidechannel.compare import default_archs
-    from sidechannel.presets import PAPER_PROBLEMS, PRESETS
+    from sidechannel.experiments.compare import default_archs
+    from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
     from sidechannel.problems import get_problem, list_problems
 
     cpu = PRESETS["cpu"]

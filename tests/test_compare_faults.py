@@ -19,13 +19,13 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from typer.testing import CliRunner
 
-import sidechannel.compare as cmp
-import sidechannel.probe as probe_module
-import sidechannel.recipes as recipes_module
+import sidechannel.experiments.compare as cmp
+import sidechannel.experiments.probe as probe_module
+import sidechannel.experiments.recipes as recipes_module
 from sidechannel.cli import app, main
-from sidechannel.compare import JOBS_MAX, SEEDS_MAX, THREADS_MAX, check_ray_address, check_run_options, parse_jobs, parse_seeds
 from sidechannel.config import SEED_MAX, TrainConfig
 from sidechannel.errors import UserError
+from sidechannel.experiments.compare import JOBS_MAX, SEEDS_MAX, THREADS_MAX, check_ray_address, check_run_options, parse_jobs, parse_seeds
 from sidechannel.fsio import lock_is_held
 
 TINY = {"steps": 6, "train_size": 200, "val_size": 50, "test_size": 50, "eval_every": 3, "eval_subset": 50, "time_limit": None}

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from sidechannel import __version__
 from sidechannel.cli import app
-from sidechannel.datasets import open_dataset, save_batch, write_dataset
+from sidechannel.data import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
 from sidechannel.problems import Batch, Problem, get_problem, list_problems
 

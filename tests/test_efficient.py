@@ -13,9 +13,10 @@ from toy_problem import ToyLookup
 from typer.testing import CliRunner
 
 from sidechannel.cli import app
-from sidechannel.compare import plan
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
+from sidechannel.experiments.compare import plan
+from sidechannel.experiments.tune import tune
 from sidechannel.models import build_model, list_models, parse_spec, resolve_spec
 from sidechannel.models.kernel import ModulatedConv
 from sidechannel.models.spec import Conv, Pool
@@ -23,7 +24,6 @@ from sidechannel.models.summary import _FLOP_FORMULAS, model_size
 from sidechannel.problems import ProblemCheckError, check_problem, get_problem, list_problems, problem_spec, register_problem
 from sidechannel.runs import load_config
 from sidechannel.train import Run, train
-from sidechannel.tune import tune
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,8 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 
 from sidechannel import Predictor
 from sidechannel.config import TrainConfig
+from sidechannel.deploy.export import export_run, run_onnx, run_torchscript
 from sidechannel.errors import UserError
-from sidechannel.export import export_run, run_onnx, run_torchscript
 from sidechannel.models import list_models
 from sidechannel.train import train
 

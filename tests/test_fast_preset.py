@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 
-import sidechannel.equal_time as equal_time
-from sidechannel.compare import compare, execute, plan
-from sidechannel.presets import PAPER_PROBLEMS, PRESETS
+import sidechannel.experiments.equal_time as equal_time
+from sidechannel.experiments.compare import compare, execute, plan
+from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
+from sidechannel.experiments.report import write_report
 from sidechannel.problems import get_problem
-from sidechannel.report import write_report
 from sidechannel.runs import read_predictions, read_summary
 
 LARGE = ("3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")

@@ -19,7 +19,7 @@ import pytest
 
 from sidechannel import limits, plugins
 from sidechannel.cli import main as cli_main
-from sidechannel.datasets import import_arrays, save_batch
+from sidechannel.data import import_arrays, save_batch
 from sidechannel.errors import UserError
 from sidechannel.models import build_model, list_models
 from sidechannel.models import registry as model_registry
@@ -176,7 +176,7 @@ def test_a_hostile_import_is_one_line_and_writes_nothing(tmp_path, monkeypatch, 
 
 
 def test_an_import_larger_than_memory_is_refused_before_the_work(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("sidechannel.datasets.available_memory", lambda: 10_000)  # 10 kB free
+    monkeypatch.setattr("sidechannel.data.arrays.available_memory", lambda: 10_000)  # 10 kB free
     code, _, err = run(
         monkeypatch, capsys, "import", *npy(tmp_path), "--task", "classification", "--name", "m", "--out", tmp_path / "o" / "x.h5"
     )
@@ -189,12 +189,12 @@ def test_an_import_larger_than_memory_is_refused_before_the_work(tmp_path, monke
 def test_a_numeric_warning_inside_the_checks_is_the_one_line(tmp_path, monkeypatch):
     # The explicit checks above leave no cast that overflows; behind them, import_arrays
     # turns any numeric warning into its error. A check that overflows stands in here.
-    import sidechannel.datasets as datasets
+    import sidechannel.data.arrays as arrays_module
 
     def overflowing(*args, **kw):
         return np.array([1e300]).astype(np.float32)  # RuntimeWarning: overflow encountered in cast
 
-    monkeypatch.setattr(datasets, "from_arrays", overflowing)
+    monkeypatch.setattr(arrays_module, "from_arrays", overflowing)
     main, side, target = arrays()
     with pytest.raises(UserError, match=r"do not convert to the dataset's types \(overflow encountered in cast\)"):
         import_arrays(tmp_path / "x.h5", main, side, target, name="x", task="classification")

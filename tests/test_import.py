@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from sidechannel.cli import main as cli_main
-from sidechannel.datasets import open_dataset, resolve_problem
+from sidechannel.data import open_dataset, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.models import build_model, list_models
 from sidechannel.models.spec import resolve_spec
@@ -241,7 +241,7 @@ def test_a_broken_description_is_one_line(tmp_path):
     main, side, target = toy_arrays(30)
     path = tmp_path / "x.h5"
     np.savez(tmp_path / "x.npz", main=main, side=side, target=target)
-    from sidechannel.datasets import import_arrays, load_arrays
+    from sidechannel.data import import_arrays, load_arrays
 
     import_arrays(path, *load_arrays(npz=tmp_path / "x.npz"), name="x", task="classification")
     with h5py.File(path, "r+") as f:

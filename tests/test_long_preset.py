@@ -10,12 +10,12 @@ from dataclasses import replace
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 
-import sidechannel.compare as compare_module
-from sidechannel.compare import compare, plan
-from sidechannel.presets import PAPER_PROBLEMS, PRESETS, Budget, Preset
-from sidechannel.probe import EVALUATIONS, STEP_CAP
+import sidechannel.experiments.compare as compare_module
+from sidechannel.experiments.compare import compare, plan
+from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS, Budget, Preset
+from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP
+from sidechannel.experiments.report import table_rows, write_table2
 from sidechannel.problems import get_problem
-from sidechannel.report import table_rows, write_table2
 
 SECONDS = {"2d-block": 600, "2d-indep": 600, "3d-block": 1800, "simulation": 1800, "col2d-f": 1800, "col2d-v": 1800, "col-arm": 3600}
 

@@ -26,7 +26,7 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from sidechannel import fsio, runs
 from sidechannel.cli import main
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import save_batch
+from sidechannel.data import save_batch
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import train
@@ -99,8 +99,8 @@ def data(run) -> Path:
 
 def _work_would_start(monkeypatch):
     """Make any work a refused command must not reach fail loudly (not as a UserError)."""
-    from sidechannel import plots
-    from sidechannel.predict import Predictor
+    from sidechannel.deploy.predict import Predictor
+    from sidechannel.experiments import plots
 
     def started(*args, **kwargs):
         raise AssertionError("the command started its work before checking its output")
@@ -108,8 +108,8 @@ def _work_would_start(monkeypatch):
     monkeypatch.setattr(Predictor, "from_run", classmethod(started))
     for name in ("plot_curves", "plot_maps", "plot_regression"):
         monkeypatch.setattr(plots, name, started)
-    monkeypatch.setattr("sidechannel.datasets.load_arrays", started)
-    monkeypatch.setattr("sidechannel.datasets.write_dataset", started)
+    monkeypatch.setattr("sidechannel.data.load_arrays", started)
+    monkeypatch.setattr("sidechannel.data.write_dataset", started)
 
 
 def _writers(run: Path, data: Path, npy: Path) -> dict[str, list]:
@@ -218,7 +218,7 @@ def test_a_link_in_a_comparison_folder_is_refused_before_any_run(tmp_path, monke
     target.write_text("mine")
     (cmp / "report.md").symlink_to(target)
     before = _snapshot(target, cmp / "report.md")
-    monkeypatch.setattr("sidechannel.compare.execute", lambda *a, **k: pytest.fail("the runs started"))
+    monkeypatch.setattr("sidechannel.experiments.compare.execute", lambda *a, **k: pytest.fail("the runs started"))
     message = _refused(monkeypatch, capsys, "compare", "toy-lookup", "--arch", "mixin", "--steps", "2", "--out", cmp, "--no-progress")
     assert "report.md is a symbolic link to" in message
     assert _snapshot(target, cmp / "report.md") == before

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from sidechannel import planner as pl
 from sidechannel.config import TrainConfig
+from sidechannel.deploy import planner as pl
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import train

@@ -17,7 +17,7 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 
 from sidechannel import Predictor
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import save_batch
+from sidechannel.data import save_batch
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.stats import error_interval

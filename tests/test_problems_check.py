@@ -12,7 +12,7 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems: a user's own problem is checked too)
 from toy_problem import ToyLookup
 
-from sidechannel.datasets import open_dataset, write_dataset
+from sidechannel.data import open_dataset, write_dataset
 from sidechannel.problems import Batch, ProblemCheckError, check_problem, get_problem, list_problems, register_variant
 
 

@@ -231,7 +231,7 @@ def test_people_stay_clear_of_the_base(batch):
 
 
 def test_dataset_file_round_trip(tmp_path, geom):
-    from sidechannel.datasets import open_dataset, write_dataset
+    from sidechannel.data import open_dataset, write_dataset
 
     p = ColArm()
     path = write_dataset(tmp_path / "arm.h5", p, 24, seed=1, chunk=16, workers=1, progress=False)

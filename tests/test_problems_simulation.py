@@ -199,7 +199,7 @@ def test_budget_never_runs_out(batch):
 
 
 def test_dataset_file_round_trip(tmp_path):
-    from sidechannel.datasets import open_dataset, write_dataset
+    from sidechannel.data import open_dataset, write_dataset
 
     p = Simulation()
     path = write_dataset(tmp_path / "sim.h5", p, 40, seed=3, chunk=16, workers=1, progress=False)

@@ -9,9 +9,9 @@ import sys
 import pytest
 
 from sidechannel.errors import UserError
-from sidechannel.probe import STEP_CAP
+from sidechannel.experiments.probe import STEP_CAP
+from sidechannel.experiments.recipes import plan_machine, recipe_comparison, recipe_overrides, step_budget
 from sidechannel.problems import get_problem
-from sidechannel.recipes import plan_machine, recipe_comparison, recipe_overrides, step_budget
 
 
 def test_recipes_are_what_they_say():

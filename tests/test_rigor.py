@@ -19,11 +19,11 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from scipy import stats as scipy_stats
 
 from sidechannel import streams
-from sidechannel.compare import compare
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import write_dataset
+from sidechannel.data import write_dataset
+from sidechannel.experiments.compare import compare
+from sidechannel.experiments.recipes import verdict
 from sidechannel.problems import get_problem
-from sidechannel.recipes import verdict
 from sidechannel.stats import mcnemar_exact, paired_squared, wilson
 from sidechannel.streams import seeded
 from sidechannel.train import Run

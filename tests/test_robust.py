@@ -31,7 +31,7 @@ from sidechannel import checkpoints, fsio
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, with_parameters
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import open_dataset, save_batch, write_dataset
+from sidechannel.data import open_dataset, save_batch, write_dataset
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.runs import load_checkpoint

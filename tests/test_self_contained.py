@@ -22,10 +22,10 @@ from typer.testing import CliRunner
 from sidechannel import Predictor, checkpoints
 from sidechannel.cli import app
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import import_arrays, write_dataset
+from sidechannel.data import import_arrays, write_dataset
+from sidechannel.deploy.export import export_run, run_torchscript
 from sidechannel.errors import UserError
-from sidechannel.export import export_run, run_torchscript
-from sidechannel.plots import plot_maps
+from sidechannel.experiments.plots import plot_maps
 from sidechannel.problems import get_problem
 from sidechannel.runs import load_checkpoint
 from sidechannel.train import evaluate_test, train

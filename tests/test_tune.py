@@ -23,9 +23,9 @@ import toy_problem  # noqa: E402,F401  (registers the toy problems)
 from sidechannel.batches import Examples  # noqa: E402
 from sidechannel.config import TrainConfig  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
+from sidechannel.experiments.tune import counted, train_command, tune  # noqa: E402
 from sidechannel.problems import Batch  # noqa: E402
 from sidechannel.train import Run  # noqa: E402
-from sidechannel.tune import counted, train_command, tune  # noqa: E402
 
 SMALL = {"train_size": 3000, "val_size": 300, "test_size": 300, "eval_every": 25, "eval_subset": 200, "smooth": 3}
 TESTS = Path(__file__).parent
@@ -67,7 +67,7 @@ def test_the_test_set_is_never_read_before_the_end(tmp_path, monkeypatch):
         b = ex.get(np.arange(len(ex)))
         return Examples(Batch(b.main, b.side, np.full(len(b.target), np.nan, dtype=np.float32)))
 
-    import sidechannel.tune as tune_module
+    import sidechannel.experiments.tune as tune_module
 
     finish = tune_module.finish
 
@@ -94,7 +94,7 @@ def _script(out: Path, trials: int, steps: int) -> str:
     return textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(TESTS)!r})
         import toy_problem
-        from sidechannel.tune import tune
+        from sidechannel.experiments.tune import tune
         tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False)
     """)
 
@@ -269,7 +269,7 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
 
     import optuna
 
-    import sidechannel.tune as tune_module
+    import sidechannel.experiments.tune as tune_module
 
     url = f"sqlite:///{tmp_path / 'study.db'}"
     study = optuna.create_study(study_name="s", storage=url)
@@ -339,7 +339,7 @@ def test_a_pruned_trial_spends_only_the_steps_it_ran():
     counted), one running (holds its full 100)."""
     import types
 
-    from sidechannel.tune import _over_budget
+    from sidechannel.experiments.tune import _over_budget
 
     def trial(state, steps=None, last=None, **attrs):
         return types.SimpleNamespace(

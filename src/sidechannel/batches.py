@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from sidechannel.datasets import DatasetFile, concat_batches, take_rows
+from sidechannel.data import DatasetFile, concat_batches, take_rows
 from sidechannel.problems import Batch, Problem
 from sidechannel.streams import STREAM_ONLINE, STREAM_ORDER, STREAM_TRAIN_EVAL, seeded
 

@@ -18,7 +18,7 @@ SEED_MAX = 2**63 - 1  # torch.manual_seed and numpy SeedSequence both take it
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # sidechannel.precision says what each means
 MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
-# The precisions a trained model predicts in (sidechannel.predict; export and plan go through it).
+# The precisions a trained model predicts in (sidechannel.deploy.predict; export and plan go through it).
 INFERENCE_PRECISIONS = ("fp32", "bf16")
 SCHEDULES = ("constant", "cosine", "cosine-time")
 CLOCKS = ("wall", "cpu")

@@ -39,7 +39,7 @@ import numpy as np
 
 from sidechannel import __version__
 from sidechannel.config import TrainConfig, config_from_dict
-from sidechannel.datasets import config_problem, fingerprint
+from sidechannel.data import config_problem, fingerprint
 from sidechannel.errors import UserError
 from sidechannel.fsio import LOCK_NAME, append_text, atomic_write, check_file_target, write_text
 from sidechannel.problems import Problem, get_problem

@@ -46,7 +46,7 @@ import torch.distributed as dist
 from sidechannel import __version__, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
 from sidechannel.config import TrainConfig
-from sidechannel.datasets import check_memory, config_problem, open_dataset
+from sidechannel.data import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
 from sidechannel.machine import cpu_features, machine_description

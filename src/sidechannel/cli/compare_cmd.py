@@ -13,8 +13,8 @@ from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
+from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
 from sidechannel.fsio import output_path
-from sidechannel.presets import PAPER_PROBLEMS, PRESETS
 
 plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")
@@ -29,7 +29,7 @@ _EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pi
 def exit_if_failed(folders: list[Path]) -> None:
     """Exit status 1 (after the report is written) when a run of these comparison folders
     failed: a script or CI job sees it; the report and failed.json say why."""
-    from sidechannel.compare import failed_runs
+    from sidechannel.experiments.compare import failed_runs
 
     failed, total = failed_runs(folders)
     if failed:
@@ -95,9 +95,9 @@ def compare(
     **fields,
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
-    from sidechannel.compare import check_run_options, comparison_name, parse_jobs, parse_seeds
-    from sidechannel.compare import compare as run_compare
-    from sidechannel.datasets import resolve_problem
+    from sidechannel.data import resolve_problem
+    from sidechannel.experiments.compare import check_run_options, comparison_name, parse_jobs, parse_seeds
+    from sidechannel.experiments.compare import compare as run_compare
 
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
@@ -143,8 +143,8 @@ def reproduce(
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
-    from sidechannel.compare import budget_label, check_run_options, parse_jobs, parse_problems, parse_seeds
-    from sidechannel.compare import reproduce as run_reproduce
+    from sidechannel.experiments.compare import budget_label, check_run_options, parse_jobs, parse_problems, parse_seeds
+    from sidechannel.experiments.compare import reproduce as run_reproduce
 
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
@@ -179,7 +179,7 @@ def plot_curves(
     out: Annotated[Optional[Path], typer.Option(help="PNG path; default FOLDER/learning_curves.png.", parser=output_path)] = None,
 ) -> None:
     """Fig. 9: learning curves of every run in FOLDER."""
-    from sidechannel import plots
+    from sidechannel.experiments import plots
     from sidechannel.fsio import check_output
     from sidechannel.runs import run_dirs, run_inputs
 
@@ -196,7 +196,7 @@ def plot_maps(
     seed: Annotated[int, typer.Option(help="Seed of the examples drawn.")] = 0,
 ) -> None:
     """Figs. 11-14: the learned activation maps for a few side inputs."""
-    from sidechannel import plots
+    from sidechannel.experiments import plots
     from sidechannel.fsio import check_output
     from sidechannel.runs import run_inputs
 
@@ -210,7 +210,7 @@ def plot_regression(
     out: Annotated[Optional[Path], typer.Option(help="PNG path; default RUN/regression.png.", parser=output_path)] = None,
 ) -> None:
     """Fig. 10: prediction against ground truth, and the CDF of absolute errors."""
-    from sidechannel import plots
+    from sidechannel.experiments import plots
     from sidechannel.fsio import check_output
     from sidechannel.runs import run_inputs
 
@@ -221,7 +221,7 @@ def plot_regression(
 @plot_app.command("report")
 def plot_report(folder: Annotated[Path, typer.Argument(help="A comparison folder.")]) -> None:
     """Rewrite report.md, the tables and all figures of a comparison folder."""
-    from sidechannel.report import write_report
+    from sidechannel.experiments.report import write_report
 
     if not (folder / "compare.json").exists():
         raise UserError(f"{folder} is not a comparison folder (no compare.json)")

@@ -42,7 +42,7 @@ def generate(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Write N labelled examples of PROBLEM to a dataset file."""
-    from sidechannel.datasets import write_dataset
+    from sidechannel.data import write_dataset
     from sidechannel.fsio import check_output
 
     in_range("--n", n, 1, N_MAX)
@@ -80,7 +80,7 @@ def show(
     if out is not None:
         check_output(out, inputs=[data])
     if data is not None:
-        from sidechannel.datasets import open_dataset
+        from sidechannel.data import open_dataset
 
         if param:
             raise UserError("--param does not apply with --data: the file's metadata gives the parameters")
@@ -134,7 +134,7 @@ def import_(
     ] = None,
 ) -> None:
     """Write your own arrays as a self-describing dataset file, to train and compare on."""
-    from sidechannel.datasets import import_arrays, load_arrays
+    from sidechannel.data import import_arrays, load_arrays
     from sidechannel.fsio import check_output
 
     check_output(out, inputs=[main, side, target, npz])

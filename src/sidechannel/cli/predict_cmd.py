@@ -40,9 +40,9 @@ def predict(
 ) -> None:
     """Predict every row of a dataset file; write `prediction` (n,) and, for
     classification, `probabilities` (n, C) to an HDF5 file."""
-    from sidechannel.datasets import open_dataset
+    from sidechannel.data import open_dataset
+    from sidechannel.deploy.predict import Predictor
     from sidechannel.fsio import atomic_h5, check_output
-    from sidechannel.predict import Predictor
     from sidechannel.runs import run_inputs
 
     check_output(out, inputs=[data, *run_inputs(run)])
@@ -88,8 +88,8 @@ def evaluate(
 ) -> None:
     """The run's error on a dataset file, with a 95% interval (error rate with Wilson's
     interval, or RMSE in problem units)."""
-    from sidechannel.datasets import open_dataset
-    from sidechannel.predict import Predictor
+    from sidechannel.data import open_dataset
+    from sidechannel.deploy.predict import Predictor
 
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
@@ -129,7 +129,7 @@ def export(
     """Write the run's model as one ONNX or TorchScript file: inputs main (B, *grid) and
     side (B, d) float32 in problem units, normalization inside; output probabilities
     (B, C) or value (B,). The file is checked against the Predictor before it is kept."""
-    from sidechannel.export import export_run
+    from sidechannel.deploy.export import export_run
 
     export_run(run, fmt, out)
     typer.echo(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, {fmt}; checked against the Predictor to 1e-5)")
@@ -150,9 +150,9 @@ def plan(
 ) -> None:
     """Lazy PRM with the run's model as edge checker, against the same planner with exact
     checks only (and lazy PRM without a model); every returned path is checked exactly."""
-    from sidechannel import planner as pl
+    from sidechannel.deploy import planner as pl
+    from sidechannel.deploy.predict import Predictor
     from sidechannel.fsio import check_output, write_text
-    from sidechannel.predict import Predictor
     from sidechannel.runs import finished_run, finished_summary, run_inputs
 
     finished_run(run)  # before the outputs, which default to files in it
@@ -257,7 +257,7 @@ def _draw_plan(path: Path, queries, results, predictor) -> int:
     """Draw the first query whose direct edge is blocked and that both planners solved."""
     from matplotlib.figure import Figure
 
-    from sidechannel import planner as pl
+    from sidechannel.deploy import planner as pl
     from sidechannel.fsio import save_figure
 
     pick = 0

@@ -66,11 +66,11 @@ def recipes(
     **fields,
 ) -> None:
     """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
-    from sidechannel.compare import check_run_options, parse_seeds
+    from sidechannel.experiments.compare import check_run_options, parse_seeds
+    from sidechannel.experiments.recipes import recipe_comparison, recipe_folders
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem
     from sidechannel.problems.base import parse_params
-    from sidechannel.recipes import recipe_comparison, recipe_folders
 
     p = get_problem(problem)
     overrides = {name: fields[name] for name in given_fields(ctx, fields)}

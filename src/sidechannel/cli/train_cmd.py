@@ -37,7 +37,7 @@ def train_command(
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.config import config_from_dict
-    from sidechannel.datasets import resolve_problem
+    from sidechannel.data import resolve_problem
     from sidechannel.runs import run_name
     from sidechannel.train import train
 

@@ -1,5 +1,5 @@
 """`sidechannel tune`: an Optuna study over architectures and training settings, on the
-validation split (sidechannel.tune). Every option and the space file are checked before
+validation split (sidechannel.experiments.tune). Every option and the space file are checked before
 any folder is created."""
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ def tune(
     **fields,
 ) -> None:
     """Search the fusion families, their options and the training settings for the lowest validation error; report the best."""
-    from sidechannel.datasets import resolve_problem
+    from sidechannel.data import resolve_problem
+    from sidechannel.experiments.tune import tune as run_tune
     from sidechannel.problems.base import parse_params
-    from sidechannel.tune import tune as run_tune
 
     if problem is None and data is None:
         raise UserError("give --problem or --data")

@@ -70,7 +70,7 @@ class Problem:
     # A named variant (see `register_variant`): the id of the problem whose parameter
     # set it changes; None for a problem in its own right.
     variant_of: ClassVar[str | None] = None
-    # Motion planning with a learned edge check (sidechannel.planner): a plannable
+    # Motion planning with a learned edge check (sidechannel.deploy.planner): a plannable
     # problem's example is an edge query, its side channel the edge's start then goal
     # point and its label whether the edge is valid; such a problem implements
     # `edges_valid` (the exact check) and `edge_motion` (what a valid edge does).

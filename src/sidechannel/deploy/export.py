@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sidechannel.deploy.predict import Predictor
 from sidechannel.errors import UserError
 from sidechannel.fsio import check_output, replacing
-from sidechannel.predict import Predictor
 from sidechannel.runs import run_inputs
 
 FORMATS = ("onnx", "torchscript")

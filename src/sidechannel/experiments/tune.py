@@ -37,17 +37,18 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from sidechannel.compare import check_run_options, cpu_cores, machine_description
 from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
-from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
+from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
+from sidechannel.experiments.compare import check_run_options, cpu_cores, machine_description
+from sidechannel.experiments.presets import PRESETS
+from sidechannel.experiments.tune_report import counted, steps_spent, write_tune_report
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock, write_text
 from sidechannel.models import list_models, model_options, parse_arch
-from sidechannel.presets import PRESETS
 from sidechannel.problems import problem_spec
+from sidechannel.processes import die_with_parent
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
-from sidechannel.tune_report import counted, steps_spent, write_tune_report
 
 try:
     import tomllib
@@ -325,7 +326,7 @@ def paper_start(space: Space, problem, base: dict, preset: str) -> list[dict]:
     parameters to queue first. A family the space lacks is left out (the baseline always:
     the default space has no grid-only family); a value the space cannot hold (an option's
     default outside its range, say) is left to the sampler."""
-    from sidechannel.compare import default_archs
+    from sidechannel.experiments.compare import default_archs
 
     settings = asdict(config_from_dict(base))  # the budget's fields over TrainConfig's defaults, as compare's runs
     queued = []
@@ -595,7 +596,7 @@ def _execute_local(setup: Setup, trials: int, deadline, jobs: int, module: str, 
 
 def _execute_ray(setup: Setup, trials: int, deadline, module: str, board) -> None:
     """One Ray task per trial (num_cpus = threads), as many in flight as the cluster has CPUs for."""
-    from sidechannel.compare import _ray_module
+    from sidechannel.experiments.compare import _ray_module
 
     ray = _ray_module()
     own = not ray.is_initialized()

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sidechannel.datasets import open_dataset
+from sidechannel.data import open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import pyplot, save_figure
 from sidechannel.models import is_paper_arch

@@ -5,7 +5,7 @@ motivates in Section I, a learned check called from a planner or a robot stack).
 the one module that maps problem units to problem units: occupancy grids (n, *grid) and
 side vectors (n, d) in, class probabilities (n, C) or values (n,) out, with the
 trainer's normalization inside. The exported ONNX and TorchScript files
-(`sidechannel.export`) are this same module, so they and the Predictor agree by
+(`sidechannel.deploy.export`) are this same module, so they and the Predictor agree by
 construction and the tests check that the runtimes do.
 
 Input checks run on the numpy arrays, before any compute, with messages in the problem's

@@ -31,7 +31,7 @@ class Budget:
     # The budget in CPU seconds of the run's process (`clock` cpu, the cosine over that
     # clock): every architecture of a problem gets the same; `steps` is then only a cap and
     # the warm-up and evaluation interval come from a probe of each architecture's step
-    # (sidechannel.probe.clock_fields). None: the budget is `steps`.
+    # (sidechannel.experiments.probe.clock_fields). None: the budget is `steps`.
     cpu_seconds: float | None = None
     # The project's own architectures (with options sized for the problem) run after the
     # paper's set: Table II's "ours, any architecture" column chooses among all of them.

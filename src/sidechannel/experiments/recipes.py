@@ -49,16 +49,16 @@ from pathlib import Path
 
 import numpy as np
 
-from sidechannel.compare import check_run_options, execute, machine_description, parse_seeds, plan
 from sidechannel.config import CLOCKS
 from sidechannel.errors import UserError
+from sidechannel.experiments.compare import check_run_options, execute, machine_description, parse_seeds, plan
+from sidechannel.experiments.presets import RECIPES, recipe_overrides
+from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
+from sidechannel.experiments.report import fmt_mean_std, mean_std
 from sidechannel.fsio import check_folder_target, pyplot, save_figure, write_text
 from sidechannel.models import parse_arch
 from sidechannel.precision import cpu_native_bf16
-from sidechannel.presets import RECIPES, recipe_overrides
-from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.problems import get_problem
-from sidechannel.report import fmt_mean_std, mean_std
 from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name
 from sidechannel.stats import format_p
 

@@ -22,12 +22,12 @@ import json
 import math
 from pathlib import Path
 
-from sidechannel.datasets import config_problem
+from sidechannel.data import config_problem
+from sidechannel.experiments.plots import plot_curves, plot_maps, plot_regression
+from sidechannel.experiments.probe import EVALUATIONS
 from sidechannel.fsio import write_text
 from sidechannel.models import PAPER_FAMILIES, arch_family
 from sidechannel.models.registry import model_class
-from sidechannel.plots import plot_curves, plot_maps, plot_regression
-from sidechannel.probe import EVALUATIONS
 from sidechannel.runs import (
     REPORT,
     TABLE_CSV,

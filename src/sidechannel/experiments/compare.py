@@ -30,16 +30,17 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
-from sidechannel.datasets import dataset_rows, die_with_parent, resolve_problem
+from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
+from sidechannel.experiments.presets import PRESETS, Preset, recipe_overrides
+from sidechannel.experiments.probe import clock_fields, probe_costs
+from sidechannel.experiments.report import write_report, write_table2
 from sidechannel.fsio import check_file_target, locks_folder, write_text
 from sidechannel.machine import cpu_cores, machine_description
 from sidechannel.models import PAPER_FAMILIES, arch_family, list_models, parse_arch, resolve_spec
 from sidechannel.precision import pick_device
-from sidechannel.presets import PRESETS, Preset, recipe_overrides
-from sidechannel.probe import clock_fields, probe_costs
 from sidechannel.problems import Problem, get_problem, problem_spec
-from sidechannel.report import write_report, write_table2
+from sidechannel.processes import die_with_parent
 from sidechannel.runs import (
     COMPARISON_META,
     check_comparison_files,
@@ -722,8 +723,8 @@ def reproduce(
 
 def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate, device) -> list[str]:
     """Where a comparison ran on an efficient network, its best architecture on the Table I
-    network at equal CPU time (`sidechannel.equal_time`); the lines of Table II's section on it."""
-    from sidechannel.equal_time import equal_time_section, plan_table1
+    network at equal CPU time (`sidechannel.experiments.equal_time`); the lines of Table II's section on it."""
+    from sidechannel.experiments.equal_time import equal_time_section, plan_table1
 
     planned = [(folder, t) for folder in folders if (t := plan_table1(folder, threads=threads or 1, device=device)) is not None]
     if not planned:

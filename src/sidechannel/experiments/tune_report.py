@@ -1,4 +1,4 @@
-"""The report of a tuning study (sidechannel.tune): report.md with the best trial, its
+"""The report of a tuning study (sidechannel.experiments.tune): report.md with the best trial, its
 test error (evaluated once), the command that trains it, the leading trials and the
 failed ones, and four figures drawn by optuna.visualization.matplotlib and matplotlib:
 the optimization history, the parameter importances (PED-ANOVA, no scikit-learn), a
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from sidechannel.config import train_command
-from sidechannel.datasets import resolve_problem
+from sidechannel.data import resolve_problem
 from sidechannel.fsio import pyplot, save_figure, write_text
 from sidechannel.runs import load_config, read_predictions
 

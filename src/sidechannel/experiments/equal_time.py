@@ -9,7 +9,7 @@ efficient runs took, so that the two networks are compared like for like:
 - the efficient runs' mean CPU seconds stop it on the `cpu` clock, and its cosine follows
   that clock (`cosine-time`), so it gets the same CPU time and ends annealed whatever the
   probe's error;
-- the two networks' step costs, measured side by side in one probe (`sidechannel.probe`),
+- the two networks' step costs, measured side by side in one probe (`sidechannel.experiments.probe`),
   give the steps that time should hold (the efficient runs' steps times the cost ratio):
   they set the warm-up (the efficient run's, scaled by the ratio) and the evaluation
   interval, and STEP_CAP times them caps the run.
@@ -34,12 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from sidechannel.compare import PlannedRun, plan
-from sidechannel.datasets import config_problem
+from sidechannel.data import config_problem
+from sidechannel.experiments.compare import PlannedRun, plan
+from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs
+from sidechannel.experiments.report import choose_best, table_rows
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
-from sidechannel.probe import EVALUATIONS, STEP_CAP, probe_costs
-from sidechannel.report import choose_best, table_rows
 from sidechannel.runs import has_predictions, read_config, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
