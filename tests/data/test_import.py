@@ -21,7 +21,7 @@ from sidechannel.models import build_model, list_models
 from sidechannel.models.spec import resolve_spec
 from sidechannel.problems.imported import ImportedProblem, default_spec
 
-SRC = Path(__file__).resolve().parents[1] / "src"
+SRC = Path(__file__).resolve().parents[2] / "src"
 
 
 def run(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:

@@ -209,7 +209,7 @@ def test_kill_9_of_compare_ends_its_training_workers(tmp_path):
     args = ["compare", "2d-block", "--arch", "baseline", "--arch", "mixin", "--jobs", "2", "--threads", "1", "--device", "cpu"]
     args += ["--steps", "1000000", "--time-limit", "600", "--train-size", "200", "--val-size", "50", "--test-size", "50"]
     args += ["--eval-every", "1000000", "--checkpoint-every", "1000000", "--no-progress", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(cmp.__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(cmp.__file__).parents[2]), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen([sys.executable, "-m", "sidechannel", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     runs = [out / "2d-block-v1__baseline__0", out / "2d-block-v1__mixin__0"]
     workers: list[int] = []

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-SRC = Path(__file__).resolve().parents[1] / "src" / "sidechannel"
+SRC = Path(__file__).resolve().parents[2] / "src" / "sidechannel"
 
 
 def _module(path: Path) -> str:

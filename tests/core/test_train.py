@@ -25,7 +25,7 @@ from sidechannel.streams import STREAM_ORDER, seeded
 from sidechannel.tasks import CLASSIFICATION
 from sidechannel.train import train
 
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).parents[1]
 BASE = TrainConfig(
     problem="toy-lookup-v1",
     arch="mixin",

@@ -28,7 +28,7 @@ from sidechannel.problems import Batch  # noqa: E402
 from sidechannel.train import Run  # noqa: E402
 
 SMALL = {"train_size": 3000, "val_size": 300, "test_size": 300, "eval_every": 25, "eval_subset": 200, "smooth": 3}
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).parents[1]
 
 
 def _study(out: Path, name: str = "toy-lookup-v1"):

@@ -138,7 +138,7 @@ def test_grouped_kernel_is_refused_too(tmp_path):
 
 
 def test_cli_unknown_format_is_one_line(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     result = subprocess.run(
         [sys.executable, "-m", "sidechannel", "export", str(tmp_path), "--format", "tflite", "--out", "m.x"],
         cwd=tmp_path,
@@ -156,7 +156,7 @@ def test_cli_unknown_format_is_one_line(tmp_path):
 def test_cli_exports_a_default_kernel_run_to_onnx(tmp_path):
     """The issue's report, end to end: `export --format onnx` of a default `kernel` run in
     its own process (the export is the first forward there), optimized graph."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     run = _run(tmp_path, "kernel", problem="2d-block-v1")  # a registered problem: the command's process has no toy ones
     result = subprocess.run(
         [sys.executable, "-m", "sidechannel", "export", str(run), "--format", "onnx", "--out", "m.onnx"],

@@ -158,7 +158,7 @@ def test_cli_predict_writes_the_predictors_outputs(tmp_path, runs):
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    src = str(Path(__file__).parents[1] / "src")
+    src = str(Path(__file__).parents[2] / "src")
     env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, env=env, timeout=120)
 
