@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: demo test docs bench clean
+.PHONY: demo test docs bench gpu-check clean
 
 $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -41,6 +41,12 @@ bench: $(BIN)/sidechannel
 	$(BIN)/python benchmarks/inference_speed.py
 	$(BIN)/python benchmarks/preset_steps.py
 	$(BIN)/python benchmarks/batch_order.py
+
+# On a machine with one CUDA GPU (and a CUDA build of torch in .venv): the precision and CUDA
+# tests, steps per second of every architecture in bf16 and fp32, and a paper-length 2D Block
+# run, in under 10 minutes; benchmarks/results/gpu_check.json. Without a GPU it says so and stops.
+gpu-check: $(BIN)/sidechannel
+	$(BIN)/python benchmarks/gpu_check.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
