@@ -32,8 +32,9 @@ import optuna
 
 from sidechannel.data import import_arrays
 from sidechannel.experiments.compare import compare, machine_description
-from sidechannel.experiments.tune import counted, default_space_dict, tune
+from sidechannel.experiments.tune import counted, tune
 from sidechannel.experiments.tune_report import steps_spent
+from sidechannel.experiments.tune_space import default_space_dict
 from sidechannel.problems import get_problem
 from sidechannel.runs import read_predictions
 from sidechannel.stats import error_interval, mcnemar_exact

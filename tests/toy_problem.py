@@ -79,6 +79,9 @@ if ToyLookup.id not in list_problems():
 
 def ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> None:
     """Entry point of one rank in the DDP test (spawned, so it must be importable)."""
+    import torch
+
+    torch.set_num_threads(1)  # as the tests' own process: two ranks of two threads would share two cores
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     from sidechannel.config import config_from_dict
     from sidechannel.train import train

@@ -59,7 +59,7 @@ class TrainConfig:
     clock: str = "wall"
     """What `time_limit` counts: `wall` seconds, or `cpu` seconds of this process (all its threads; independent of other load)."""
     eval_every: int = 50
-    """Steps between evaluations on a test subset."""
+    """Steps between evaluations on `eval_subset` random validation examples."""
     eval_subset: int = 500
     """Validation examples drawn at random for each evaluation (Section V-A's test subset)."""
     smooth: int = 10

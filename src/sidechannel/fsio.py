@@ -1,22 +1,19 @@
-"""Safe output files and folders: the one output policy of every writer in the package
-(dataset files, checkpoints, predictions, exports, figures, reports, run and comparison
-folders). Not in the paper; it keeps a long experiment from losing data to a full disk,
-a typo in a path, a link or a second process.
+"""Safe output files and folders: how every writer in the package (dataset files,
+checkpoints, predictions, exports, figures, reports, run and comparison folders) checks a
+target and replaces a file. Not in the paper; it keeps a long experiment from losing data
+to a full disk, a link or a second process.
 
-The policy, applied by `check_output` before a command does any work, and again by the
-writers at write time (`atomic_write` and the helpers on it), where a path may have
-changed since:
+A leaf: it knows no folder layout and imports nothing of sidechannel but its errors. What a
+command may not write over (its inputs, the files a run or comparison folder owns) is the
+output policy's, `sidechannel.outputs.check_output`, checked before any work; here, at
+write time, since a path may have changed since:
 
-- A file output may be missing or a regular file. A folder, a device, a pipe (FIFO) or a
-  socket is refused, never replaced; so is a path given with a trailing separator
-  (`zz/` names a folder), and a path under something that is not a folder.
+- A file target may be missing or a regular file. A folder, a device, a pipe (FIFO) or a
+  socket is refused, never replaced; so is a path under something that is not a folder
+  (`check_file_target`; `check_folder_target` for a folder).
 - A symbolic link is never written through: it is refused, naming where it points.
   Files a writer puts in its own folder (a run's summary.json, a comparison's
   report.md) are refused the same way when a link stands there.
-- An output that is one of the command's inputs (the same file, however named) is
-  refused, and so is a file that a run or comparison folder owns (`RUN/checkpoint.pt`,
-  `CMP/table.json`; `sidechannel.runs.owner_of` knows them) unless the writer is its
-  owner (train, compare and report write those through `atomic_write` directly).
 - A file is replaced atomically: written into a temporary file beside it, flushed to
   disk (fsync) and renamed into place, so the path holds the old content or the whole
   new one. The new file gets the permissions any new file gets under the umask
@@ -43,7 +40,7 @@ import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from sidechannel.errors import UserError
@@ -57,56 +54,6 @@ def os_error(path: str | Path, err: OSError, action: str = "write") -> UserError
     reason = os.strerror(err.errno) if err.errno else (str(err).split("\n")[0] or type(err).__name__)
     code = f" (errno {err.errno})" if err.errno else ""
     return UserError(f"cannot {action} {path}: {reason}{code}")
-
-
-class _TypedPath(type(Path())):
-    """A path as typed on the command line. pathlib drops a trailing separator (`zz/`
-    becomes `zz`), which named a folder; `names_folder` keeps that for `check_output`.
-    Paths derived from one (`.parent`, `/`) say False."""
-
-    names_folder = False
-
-
-def output_path(text: str) -> Path:
-    """The parser of every output option (`typer.Option(parser=output_path)`): the path,
-    remembering a trailing separator."""
-    path = _TypedPath(text)
-    path.names_folder = text.endswith(tuple({os.sep, os.altsep or os.sep}))
-    return path
-
-
-def check_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (), kind: str = "file") -> Path:
-    """The output policy (module docstring), checked before any work: `path` as an output
-    `kind` "file" or "folder" of a command that reads `inputs` (paths; None skipped).
-
-    A file output must be missing or a regular file, not a symbolic link, not given with a
-    trailing separator, not one of `inputs` (os.path.samefile, else the resolved path), and
-    not a file a run or comparison folder owns. A folder output must be missing or a
-    folder (a link to a folder is followed). Anything else is a `UserError`; returns `path`."""
-    if kind == "folder":
-        return check_folder_target(path)
-    if kind != "file":
-        raise ValueError(f"kind must be 'file' or 'folder', not {kind!r}")
-    if getattr(path, "names_folder", False):
-        raise UserError(f"{path}{os.sep} ends in {os.sep}, which names a folder; give a file path")
-    path = check_file_target(path)
-    for item in inputs:
-        if item is not None and _same_file(path, Path(item)):
-            named = "" if str(item) == str(path) else f" (given as {item})"
-            raise UserError(f"{path} is an input of this command{named}; write the output to another file")
-    from sidechannel.runs import owner_of  # runs owns the folders' file names and writes through this module
-
-    owner = owner_of(path)
-    if owner is not None:
-        raise UserError(f"{path} is a file of {owner}; refusing to replace it: write the output to another file")
-    return path
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:  # one of them is missing
-        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def check_file_target(path: str | Path) -> Path:
@@ -354,18 +301,6 @@ def write_text(path: str | Path, text: str) -> Path:
     """Replace the file `path` by `text` (UTF-8) through `atomic_write`."""
     data = text.encode()
     return atomic_write(path, lambda f: f.write(data))
-
-
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (files only; no display is needed or assumed),
-    imported on first use: its second or two of start-up is paid by the commands that draw,
-    not by every command (a refused argument is answered before it)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def save_figure(fig, path: str | Path, **savefig) -> Path:

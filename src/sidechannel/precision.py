@@ -3,15 +3,12 @@
 Weights and optimizer state stay fp32; under autocast the convolutions and matrix
 products run in the low precision and the loss is computed in fp32 by the caller.
 `auto` means bf16 where the device runs it natively (CUDA with bf16 support; a CPU with
-AMX-BF16 or AVX512-BF16, read from the CPU's flags at run time), fp32 elsewhere. On
-this project's reference CPU (2-core Xeon with AMX) bf16 steps are 2-3.5x faster than
-fp32 (benchmarks/train_speed.py).
+AMX-BF16 or AVX512-BF16, read from the CPU's flags at run time), fp32 elsewhere.
 
 Memory format: channels-last (2D) or channels-last-3d through the conv/pool stages.
-Measured on the reference CPU (benchmarks/train_speed.py, one thread, CPU time): it
-speeds every network up, in fp32 and in bf16 (3D Block baseline at batch 20: bf16 80.5
-ms contiguous, 58.1 ms channels-last; fp32 91.6 and 63.9), so `auto` uses it always; the
-choice stays a setting for devices where it is not faster.
+`auto` uses it always, since it sped up every network measured, in fp32 and in bf16; the
+choice stays a setting for devices where it is not faster. What each buys on the
+reference CPU: docs/guides/speed.md (benchmarks/train_speed.py).
 
 The device a run names (`pick_device`) is here too, beside what it computes natively.
 """

@@ -17,13 +17,13 @@ comparison folder holds one run folder per (architecture, seed), named by `run_n
 compare.json (what it plans), table.json, table.csv and report.md (its report).
 
 Those files belong to their folder: only train writes a run's, only compare and report a
-comparison's, and the output policy (sidechannel.fsio) refuses any other command's output
-that names one (`owner_of`). Every file here is written through fsio, so a symbolic link
-standing in a run folder is refused, never written through.
+comparison's, and the output policy (sidechannel.outputs) refuses any other command's
+output that names one (`owner_of`). Every file here is written through sidechannel.fsio,
+so a symbolic link standing in a run folder is refused, never written through.
 
 This module is the one owner of that layout, below everything that trains or reads
-runs: train, compare, report, plots, predict, tune and the command line ask it, and it
-imports none of them.
+runs: train, compare, report, plots, predict, tune, the output policy and the command
+line ask it, and it imports none of them.
 """
 
 from __future__ import annotations
@@ -435,3 +435,15 @@ def run_dirs(folder: Path) -> list[Path]:
     if not runs:
         raise UserError(f"{folder} holds no runs (no */{METRICS})")
     return runs
+
+
+def has_comparison(folder: str | Path) -> bool:
+    """Whether `folder` holds a comparison's plan (compare.json)."""
+    return (Path(folder) / COMPARISON_META).is_file()
+
+
+def read_comparison(folder: str | Path) -> dict:
+    """compare.json of a comparison folder: what it plans (problem, preset and budget, archs,
+    seeds, runs, config, machine; `costs` and `equal_time` where probed). A folder without
+    one raises FileNotFoundError (`has_comparison` asks first where none is fine)."""
+    return json.loads((Path(folder) / COMPARISON_META).read_text())

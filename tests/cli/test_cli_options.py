@@ -13,6 +13,7 @@ from sidechannel.cli import app
 from sidechannel.config import TrainConfig
 from sidechannel.experiments import compare as compare_module
 from sidechannel.experiments import recipes as recipes_module
+from sidechannel.experiments import reproduce as reproduce_module
 from sidechannel.experiments import tune as tune_module
 from sidechannel.experiments.compare import comparison_name
 
@@ -90,7 +91,7 @@ def test_reproduce_tune_and_recipes_pass_the_given_fields_on(tmp_path, monkeypat
 
         return fake
 
-    monkeypatch.setattr(compare_module, "reproduce", record("reproduce"))
+    monkeypatch.setattr(reproduce_module, "reproduce", record("reproduce"))
     monkeypatch.setattr(tune_module, "tune", record("tune"))
     monkeypatch.setattr(recipes_module, "recipe_comparison", record("recipes"))
     monkeypatch.chdir(tmp_path)

@@ -14,7 +14,6 @@ import errno
 import os
 import socket
 import stat
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,9 +21,9 @@ import h5py
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import in_process, one_line_error
 
 from sidechannel import fsio, runs
-from sidechannel.cli import main
 from sidechannel.config import TrainConfig
 from sidechannel.data import save_batch
 from sidechannel.errors import UserError
@@ -48,22 +47,10 @@ TINY = TrainConfig(
 )
 
 
-def _cli(monkeypatch, capsys, *args) -> tuple[int, str]:
-    """Run `sidechannel ARGS` in this process: (exit status, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["sidechannel", *map(str, args)])
-    code = 0
-    try:
-        main()
-    except SystemExit as done:
-        code = done.code if isinstance(done.code, int) else 1
-    return code, capsys.readouterr().err
-
-
 def _refused(monkeypatch, capsys, *args) -> str:
-    code, err = _cli(monkeypatch, capsys, *args)
-    assert code == 2, err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    return err.strip()
+    message = one_line_error(in_process(monkeypatch, capsys, *args))
+    assert "Traceback" not in message, message
+    return message
 
 
 def _snapshot(*paths: Path) -> dict:
@@ -323,9 +310,9 @@ def test_a_file_a_run_or_comparison_folder_owns_is_refused(tmp_path, run, data, 
 def test_other_files_in_a_run_folder_may_be_written(run, data, monkeypatch, capsys):
     """The check refuses the run's own files only: predictions beside them are fine."""
     out = run / "eval_predictions.h5"
-    code, err = _cli(monkeypatch, capsys, "predict", run, "--data", data, "--out", out)
+    result = in_process(monkeypatch, capsys, "predict", run, "--data", data, "--out", out)
     try:
-        assert code == 0, err
+        assert result.returncode == 0, result.stderr
         with h5py.File(out, "r") as f:
             assert f["prediction"].shape == (30,)
     finally:

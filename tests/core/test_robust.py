@@ -13,7 +13,6 @@ import stat
 import subprocess
 import sys
 import textwrap
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -25,6 +24,7 @@ import torch
 import toy_problem  # noqa: F401  (registers the toy problems)
 import typer
 from cli_batch import run_many
+from runners import alive, children, fresh_env, in_process, one_line_error, start_process, wait_until
 from typer.testing import CliRunner
 
 from sidechannel import checkpoints, fsio
@@ -51,21 +51,6 @@ TOY = TrainConfig(
     checkpoint_every=10,
     device="cpu",
 )
-ENV = {
-    **os.environ,
-    "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[2] / "src"), os.environ.get("PYTHONPATH", "")]),
-    "OMP_NUM_THREADS": "1",
-}
-
-
-def cli(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, env=ENV, **kw)
-
-
-def one_line_error(result: subprocess.CompletedProcess) -> str:
-    assert result.returncode == 2, (result.returncode, result.stderr[-2000:])
-    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr[-2000:]
-    return result.stderr.strip()
 
 
 # --- output paths ----------------------------------------------------------------------
@@ -138,7 +123,7 @@ def test_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path, workers):
         ],
         capture_output=True,
         text=True,
-        env=ENV,
+        env=fresh_env(),
     )
     assert one_line_error(result) == f"error: cannot write {out}: File too large (errno 27)"
     assert out.read_bytes() == b"the old file"
@@ -215,9 +200,11 @@ _HOLD = textwrap.dedent(
 )
 
 
-def test_a_second_writer_is_refused_until_the_first_dies(tmp_path):
+def test_a_second_writer_is_refused_until_the_first_dies(tmp_path, monkeypatch, capsys):
+    """The lock holder is another process; the writers run in this one (in_process)."""
     run = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(run)], stdout=subprocess.PIPE, text=True, env=ENV)
+    monkeypatch.chdir(tmp_path)
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(run)], stdout=subprocess.PIPE, text=True, env=fresh_env())
     try:
         assert holder.stdout.readline() == "locked\n"
         args = [
@@ -240,18 +227,18 @@ def test_a_second_writer_is_refused_until_the_first_dies(tmp_path):
             "--out",
             str(run),
         ]
-        message = one_line_error(cli(*args, cwd=tmp_path))
+        message = one_line_error(in_process(monkeypatch, capsys, *args))
         assert message == (
             f"error: {run} is in use by another sidechannel process (it holds the lock {run / '.lock'}); "
             "wait for it to finish or choose another run folder"
         )
         assert not (run / "metrics.jsonl").exists()
-        comparison = one_line_error(cli("compare", "2d-block", "--out", str(run), "--steps", "2", "--no-progress", cwd=tmp_path))
+        comparison = one_line_error(in_process(monkeypatch, capsys, "compare", "2d-block", "--out", run, "--steps", "2", "--no-progress"))
         assert "is in use by another sidechannel process" in comparison and "comparison folder" in comparison
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    result = cli(*args, cwd=tmp_path)  # the kernel dropped the dead holder's lock
+    result = in_process(monkeypatch, capsys, *args)  # the kernel dropped the dead holder's lock
     assert result.returncode == 0, result.stderr[-2000:]
     assert (run / "summary.json").exists()
 
@@ -265,61 +252,22 @@ def test_a_refused_run_leaves_no_folder(tmp_path):
 # --- workers die with their parent ------------------------------------------------------
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(entry.name))
-    return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"  # a zombie has exited
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_generate_workers_die_with_their_parent(tmp_path):
-    parent = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sidechannel",
-            "generate",
-            "2d-block",
-            "--n",
-            "100000000",
-            "--out",
-            str(tmp_path / "d.h5"),
-            "--workers",
-            "2",
-            "--no-progress",
-        ],
-        env=ENV,
-        stderr=subprocess.DEVNULL,
-    )
-    workers = []
-    for _ in range(1200):  # bounded: up to 2 minutes for torch and numba to import on a busy machine
-        workers = _children(parent.pid)
-        if len(workers) >= 2 or parent.poll() is not None:
-            break
-        time.sleep(0.1)
+    args = ["generate", "2d-block", "--n", "100000000", "--out", tmp_path / "d.h5", "--workers", "2", "--no-progress"]
+    parent = start_process(*args, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+
+    def started() -> bool:
+        workers[:] = children(parent.pid)
+        return len(workers) >= 2 or parent.poll() is not None
+
+    wait_until(started, 120)  # bounded: up to 2 minutes for torch and numba to import on a busy machine
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     assert len(workers) == 2, workers
-    for _ in range(300):  # bounded: 30 s; without the fix they ran on for more than 20 minutes
-        if not any(_alive(w) for w in workers):
-            break
-        time.sleep(0.1)
-    left = [w for w in workers if _alive(w)]
+    wait_until(lambda: not any(alive(w) for w in workers), 30)  # without the fix they ran on for more than 20 minutes
+    left = [w for w in workers if alive(w)]
     for w in left:
         os.kill(w, signal.SIGKILL)
     assert not left
@@ -526,7 +474,7 @@ def out_of_range_results(tmp_path_factory):
     cases = [(args, root / f"case{i}") for i, (args, _) in enumerate(OUT_OF_RANGE)]
     for _, folder in cases:
         folder.mkdir()
-    return {tuple(args): (result, folder) for (args, folder), result in zip(cases, run_many(cases, env=ENV))}
+    return {tuple(args): (result, folder) for (args, folder), result in zip(cases, run_many(cases, env=fresh_env()))}
 
 
 @pytest.mark.parametrize("args, message", OUT_OF_RANGE)

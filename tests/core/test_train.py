@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import start_process
 
 from sidechannel.batches import batch_indices
 from sidechannel.config import TrainConfig
@@ -100,8 +101,8 @@ def test_an_epoch_permutation_is_drawn_once_and_is_the_streams(monkeypatch):
 
 
 def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> subprocess.Popen:
-    # Every run of this test is a fresh process, as a user's runs are: the comparison is
-    # then between runs that differ only in being interrupted.
+    # The killed run and its resumption are fresh processes, as a user's runs are: the
+    # resumed run knows only what the checkpoint kept.
     code = (
         f"import sys, json, torch; torch.set_num_threads(1); sys.path.insert(0, {str(TESTS)!r}); import toy_problem; "
         "from sidechannel.config import config_from_dict; from sidechannel.train import train; "
@@ -118,7 +119,6 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
 def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     cfg = replace(BASE, steps=800, checkpoint_every=100, eval_every=200, **variant)
     run = tmp_path / "killed"
-    straight = _train_in_subprocess(cfg, tmp_path / "straight")
     proc = _train_in_subprocess(cfg, run)
     deadline = time.time() + 120
     while not (run / "checkpoint.pt").exists():
@@ -128,8 +128,11 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     proc.wait()
     killed_at = load_checkpoint(run / "checkpoint.pt")["step"]
     assert 0 < killed_at < cfg.steps, "the kill must land mid-training"
-    assert _train_in_subprocess(cfg, run, resume=True).wait() == 0
-    assert straight.wait() == 0
+    resumed = _train_in_subprocess(cfg, run, resume=True)
+    # Meanwhile the uninterrupted run, in this process (on one thread, as the fresh ones:
+    # conftest), so the reference costs no process start.
+    train(cfg, tmp_path / "straight", progress=False)
+    assert resumed.wait() == 0
     assert_same_weights(run, tmp_path / "straight")
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert steps == list(range(200, 801, 200))  # no duplicate or missing log lines
@@ -199,32 +202,9 @@ def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
 
 def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sidechannel",
-            "train",
-            "--problem",
-            "2d-block",
-            "--arch",
-            "mixin",
-            "--steps",
-            "100000",
-            "--train-size",
-            "1000",
-            "--test-size",
-            "100",
-            "--checkpoint-every",
-            "20",
-            "--no-progress",
-            "--device",
-            "cpu",
-            "--out",
-            str(run),
-        ],
-        stderr=subprocess.PIPE,
-        text=True,
+    args = ["train", "--problem", "2d-block", "--arch", "mixin", "--steps", "100000", "--train-size", "1000", "--test-size", "100"]
+    proc = start_process(
+        *args, "--checkpoint-every", "20", "--no-progress", "--device", "cpu", "--out", run, stderr=subprocess.PIPE, text=True
     )
     deadline = time.time() + 120
     while not (run / "checkpoint.pt").exists():

@@ -16,9 +16,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from runners import in_process
 
 from sidechannel import limits, plugins
-from sidechannel.cli import main as cli_main
 from sidechannel.data import import_arrays, save_batch
 from sidechannel.errors import UserError
 from sidechannel.models import build_model, list_models
@@ -26,18 +26,6 @@ from sidechannel.models import registry as model_registry
 from sidechannel.models.spec import parse_spec
 from sidechannel.problems import Batch, get_problem, list_problems
 from sidechannel.problems import base as problem_base
-
-
-def run(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    """The command line in this process: (exit status, stdout, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["sidechannel", *map(str, args)])
-    try:
-        cli_main()
-        code = 0
-    except SystemExit as done:
-        code = done.code or 0
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def one_line(err: str, *fragments: str) -> None:
@@ -168,7 +156,7 @@ IMPORT_CASES = [
 def test_a_hostile_import_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, kind):
     args, fragments = _import_case(kind, tmp_path)
     out = tmp_path / "sub" / "out.h5"
-    code, _, err = run(monkeypatch, capsys, "import", *args, "--out", out)
+    code, _, err = in_process(monkeypatch, capsys, "import", *args, "--out", out)
     assert code == 2
     one_line(err, *fragments)  # one line: no RuntimeWarning printed beside it
     assert "Warning" not in err
@@ -177,7 +165,7 @@ def test_a_hostile_import_is_one_line_and_writes_nothing(tmp_path, monkeypatch, 
 
 def test_an_import_larger_than_memory_is_refused_before_the_work(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr("sidechannel.data.arrays.available_memory", lambda: 10_000)  # 10 kB free
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch, capsys, "import", *npy(tmp_path), "--task", "classification", "--name", "m", "--out", tmp_path / "o" / "x.h5"
     )
     assert code == 2
@@ -206,7 +194,9 @@ def test_tiny_values_are_no_overflow(tmp_path, monkeypatch, capsys):
     main, side, target = arrays()
     side[:, 0] = 1e-300
     out = tmp_path / "x.h5"
-    code, _, err = run(monkeypatch, capsys, "import", *npy(tmp_path, side=side), "--task", "classification", "--name", "m", "--out", out)
+    code, _, err = in_process(
+        monkeypatch, capsys, "import", *npy(tmp_path, side=side), "--task", "classification", "--name", "m", "--out", out
+    )
     assert code == 0 and err == "", err
     with h5py.File(out, "r") as f:
         assert (f["side"][:, 0] == 0).all() and np.allclose(f["side"][:, 1], side[:, 1].astype(np.float32))
@@ -368,7 +358,7 @@ def test_a_forged_dataset_file_is_one_line_before_any_run_folder(tmp_path, monke
     with h5py.File(path, "r+") as f:
         fragments = _edit(kind, f, tmp_path, _description(good_file))
     out = tmp_path / "runs" / "run"
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch, capsys, "train", "--data", path, "--steps", "1", "--val-size", "5", "--test-size", "5", "--no-progress", "--out", out
     )
     assert code == 2
@@ -391,7 +381,7 @@ def test_generator_parameters_of_a_file_have_their_defaults_types(tmp_path, monk
     path = save_batch(tmp_path / "d.h5", p, Batch(np.zeros((32, 20, 20), np.uint8), np.zeros((32, 4), np.float32), np.zeros(32, np.int64)))
     with h5py.File(path, "r+") as f:
         f.attrs["params"] = json.dumps(params)
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch,
         capsys,
         "train",
@@ -437,7 +427,7 @@ def test_a_model_past_the_size_limit_is_refused_before_allocation(arch, spec, ou
 
 def test_train_with_a_huge_spec_is_one_line_and_leaves_no_folder(tmp_path, monkeypatch, capsys, good_file):
     out = tmp_path / "runs" / "run"
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch, capsys, "train", "--data", good_file, "--spec", "F1-F1000000-F1000000", "--arch", "baseline", "--steps", "1",
         "--val-size", "5", "--test-size", "5", "--no-progress", "--out", out,
     )  # fmt: skip
@@ -586,7 +576,7 @@ def test_a_failing_plugin_is_one_line_and_the_rest_goes_on(plugin_env, monkeypat
     assert err.count("\n") == 1 and err.startswith(f"sidechannel: plugin {name!r} ("), err
     assert f"group {group}) failed to load, skipped: " in err and fragment in err, err
     assert (list_problems(), list_models()) == before  # nothing of it is left registered
-    code, out, err = run(monkeypatch, capsys, "architectures")  # and the command line still works
+    code, out, err = in_process(monkeypatch, capsys, "architectures")  # and the command line still works
     assert code == 0 and "baseline" in out, err
 
 

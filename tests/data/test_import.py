@@ -13,8 +13,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from runners import in_process
 
-from sidechannel.cli import main as cli_main
+import sidechannel.experiments.compare as compare_module
 from sidechannel.data import open_dataset, resolve_problem
 from sidechannel.errors import UserError
 from sidechannel.models import build_model, list_models
@@ -22,18 +23,6 @@ from sidechannel.models.spec import resolve_spec
 from sidechannel.problems.imported import ImportedProblem, default_spec
 
 SRC = Path(__file__).resolve().parents[2] / "src"
-
-
-def run(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
-    """The command line in this process: (exit status, stdout, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["sidechannel", *args])
-    try:
-        cli_main()
-        code = 0
-    except SystemExit as done:
-        code = done.code or 0
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def toy_arrays(n: int, seed: int = 0, shape=(8, 8)):
@@ -58,7 +47,7 @@ def save(folder: Path, main, side, target) -> list[str]:
 def test_import_writes_the_arrays_and_measures_what_is_not_declared(tmp_path, monkeypatch, capsys):
     main, side, target = toy_arrays(300)
     out = tmp_path / "toy.h5"
-    code, stdout, err = run(
+    code, stdout, err = in_process(
         monkeypatch, capsys, "import", *save(tmp_path, main, side, target), "--task", "classification", "--name", "toy", "--out", str(out)
     )
     assert code == 0, err
@@ -85,7 +74,7 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     npz = tmp_path / "all.npz"
     np.savez(npz, main=main, side=side, target=target)
     out = tmp_path / "r.h5"
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch,
         capsys,
         "import",
@@ -115,7 +104,7 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     assert described["kind"] == "imported" and described["grid_shape"] == [6, 7, 5] and described["measured"] == []
     # One --side-range per entry, in order, and a measured regression range.
     out2 = tmp_path / "r2.h5"
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch,
         capsys,
         "import",
@@ -231,7 +220,7 @@ def _bad(kind: str, folder: Path) -> tuple[list[str], str]:
 def test_bad_input_is_one_line_exit_2_and_no_file(tmp_path, monkeypatch, capsys, kind):
     args, message = _bad(kind, tmp_path)
     out = tmp_path / "sub" / "out.h5"
-    code, _, err = run(monkeypatch, capsys, "import", *args, "--out", str(out))
+    code, _, err = in_process(monkeypatch, capsys, "import", *args, "--out", str(out))
     assert code == 2
     assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
     assert not out.parent.exists()  # nothing written, not even the folder
@@ -288,7 +277,7 @@ def imported(tmp_path, monkeypatch, capsys):
         folder = tmp_path / name.removesuffix(".h5")
         folder.mkdir()
         main, side, target = toy_arrays(n, seed)
-        code, _, err = run(
+        code, _, err = in_process(
             monkeypatch,
             capsys,
             "import",
@@ -312,7 +301,7 @@ def imported(tmp_path, monkeypatch, capsys):
 def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsys, imported):
     (data, target), (test, test_target) = imported
     common = ["--arch", "mixin", "--steps", "4", "--eval-every", "2", "--no-progress"]
-    code, stdout, err = run(
+    code, stdout, err = in_process(
         monkeypatch, capsys, "train", "--data", str(data), "--test-size", "50", "--val-size", "50", *common, "--out", str(tmp_path / "a")
     )
     assert code == 0, err
@@ -323,7 +312,7 @@ def test_train_on_an_imported_file_needs_no_problem(tmp_path, monkeypatch, capsy
     # The held-out pool is the file's last test_size rows.
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "predictions.npz")["target"], target[-50:])
     # --test-data: the whole test file is the pool.
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch,
         capsys,
         "train",
@@ -348,12 +337,12 @@ def test_train_mistakes_on_an_imported_file(tmp_path, monkeypatch, capsys, impor
         (["--problem", "2d-block"], f"{data} holds problem toy (imported data), not 2d-block"),
         (["--param", "density=0.1"], "problem toy is imported data and takes no --param"),
     ]:
-        code, _, err = run(monkeypatch, capsys, *base, *extra)
+        code, _, err = in_process(monkeypatch, capsys, *base, *extra)
         assert code == 2 and message in err and err.count("\n") == 1, err
     other = tmp_path / "other"
     other.mkdir()
     main, side, target = toy_arrays(30, shape=(5, 5))
-    code, _, err = run(
+    code, _, err = in_process(
         monkeypatch,
         capsys,
         "import",
@@ -374,7 +363,9 @@ def test_train_mistakes_on_an_imported_file(tmp_path, monkeypatch, capsys, impor
 def test_compare_on_an_imported_file_says_there_is_no_paper_cell(tmp_path, monkeypatch, capsys, imported):
     (data, _), _ = imported
     out = tmp_path / "cmp"
-    code, stdout, err = run(
+    real = compare_module.compare  # each run in this process, not in a fresh one (a torch import each)
+    monkeypatch.setattr(compare_module, "compare", lambda *a, **kw: real(*a, **{**kw, "isolate": False}))
+    code, stdout, err = in_process(
         monkeypatch,
         capsys,
         "compare",
@@ -547,7 +538,7 @@ def test_the_readme_example_imports_as_described(tmp_path, monkeypatch, capsys):
     import shlex
 
     args = shlex.split(next(c for c in commands if c.startswith("sidechannel import")))[1:]
-    code, stdout, err = run(monkeypatch, capsys, *args)
+    code, stdout, err = in_process(monkeypatch, capsys, *args)
     assert code == 0, err
     with open_dataset(tmp_path / "fuller.h5") as ds:
         p, target = ds.problem, ds.load().target
@@ -558,6 +549,6 @@ def test_the_readme_example_imports_as_described(tmp_path, monkeypatch, capsys):
 def test_show_draws_an_imported_file(tmp_path, monkeypatch, capsys, imported):
     (data, _), _ = imported
     png = tmp_path / "toy.png"
-    code, _, err = run(monkeypatch, capsys, "show", "toy", "--data", str(data), "--n", "2", "--out", str(png))
+    code, _, err = in_process(monkeypatch, capsys, "show", "toy", "--data", str(data), "--n", "2", "--out", str(png))
     assert code == 0, err
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

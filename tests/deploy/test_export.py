@@ -8,8 +8,6 @@ two (FAST_ONNX), `-m slow` all of them."""
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -17,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import fresh_process, in_process
 
 from sidechannel import Predictor
 from sidechannel.config import TrainConfig
@@ -137,16 +136,9 @@ def test_grouped_kernel_is_refused_too(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
-def test_cli_unknown_format_is_one_line(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    result = subprocess.run(
-        [sys.executable, "-m", "sidechannel", "export", str(tmp_path), "--format", "tflite", "--out", "m.x"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
+def test_cli_unknown_format_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    result = in_process(monkeypatch, capsys, "export", tmp_path, "--format", "tflite", "--out", "m.x")
     assert result.returncode == 2
     assert result.stderr == "error: unknown export format 'tflite'; choose one of onnx, torchscript\n"
     assert not (tmp_path / "m.x").exists()
@@ -156,16 +148,8 @@ def test_cli_unknown_format_is_one_line(tmp_path):
 def test_cli_exports_a_default_kernel_run_to_onnx(tmp_path):
     """The issue's report, end to end: `export --format onnx` of a default `kernel` run in
     its own process (the export is the first forward there), optimized graph."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2] / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
     run = _run(tmp_path, "kernel", problem="2d-block-v1")  # a registered problem: the command's process has no toy ones
-    result = subprocess.run(
-        [sys.executable, "-m", "sidechannel", "export", str(run), "--format", "onnx", "--out", "m.onnx"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
+    result = fresh_process("export", run, "--format", "onnx", "--out", "m.onnx", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.startswith("wrote m.onnx (") and "checked against the Predictor to 1e-5" in result.stdout
     predictor = Predictor.from_run(run, device="cpu")

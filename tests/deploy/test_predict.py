@@ -4,9 +4,6 @@ own, input checks in problem terms, intervals against hand counts, bad input."""
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import fresh_process
 
 from sidechannel import Predictor
 from sidechannel.config import TrainConfig
@@ -157,12 +155,6 @@ def test_cli_predict_writes_the_predictors_outputs(tmp_path, runs):
     assert f"{100 * errors / 500:.2f}%" in result.output and "true class 1" in result.output
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    src = str(Path(__file__).parents[2] / "src")
-    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, env=env, timeout=120)
-
-
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, runs):
     from typer.testing import CliRunner
 
@@ -172,7 +164,7 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, runs):
     own = save_batch(tmp_path / "2d.h5", get_problem("2d-block"), get_problem("2d-block").generate(5, np.random.default_rng(0)))
     out = tmp_path / "out.h5"
     # The command line's contract, once in a real process: one line on stderr, status 2.
-    result = _cli("predict", str(runs["block"]), "--data", str(other), "--out", str(out), cwd=tmp_path)
+    result = fresh_process("predict", runs["block"], "--data", other, "--out", out, cwd=tmp_path, timeout=120)
     assert result.returncode == 2, result.stderr
     assert result.stderr == f"error: {other} holds problem 3d-block-v1, not 2d-block-v1\n"
     # The other cases in-process: the same UserError, raised before any file is made.

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from cli_batch import run_many
+from runners import in_process
 
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import compare
@@ -58,10 +58,6 @@ def test_compare_checks_every_architecture_before_training(tmp_path):
         compare("toy-lookup-v1", tmp_path, preset="huge")
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sidechannel", *args], capture_output=True, text=True, timeout=300)
-
-
 CLI_ERRORS = [
     (["compare", "no-such-problem"], "unknown problem 'no-such-problem'"),
     (["train", "--problem", "2d-block", "--arch", "bogus"], "unknown architecture 'bogus'"),
@@ -90,65 +86,32 @@ def test_cli_errors_are_one_line_without_traceback(cli_error_results, args, mess
     assert result.stderr.strip().count("\n") == 0
 
 
-def test_cli_train_resume_of_another_config_and_wrong_dataset(tmp_path):
+def test_cli_train_resume_of_another_config_and_wrong_dataset(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
-    ok = run_cli(
-        "train",
-        "--problem",
-        "2d-block",
-        "--arch",
-        "mixin",
-        "--steps",
-        "5",
-        "--train-size",
-        "500",
-        "--test-size",
-        "100",
-        "--eval-every",
-        "5",
-        "--no-progress",
-        "--out",
-        str(run),
-    )
+    args = ["train", "--problem", "2d-block", "--arch", "mixin", "--steps", "5", "--train-size", "500", "--test-size", "100"]
+    args += ["--eval-every", "5", "--no-progress", "--out", str(run)]
+    ok = in_process(monkeypatch, capsys, *args)
     assert ok.returncode == 0, ok.stderr
-    bad = run_cli(
-        "train",
-        "--problem",
-        "2d-block",
-        "--arch",
-        "mixin",
-        "--steps",
-        "5",
-        "--train-size",
-        "500",
-        "--test-size",
-        "100",
-        "--eval-every",
-        "5",
-        "--lr",
-        "0.1",
-        "--no-progress",
-        "--out",
-        str(run),
-        "--resume",
-    )
+    bad = in_process(monkeypatch, capsys, *args, "--lr", "0.1", "--resume")
     assert bad.returncode == 2 and "its checkpoint is of another config (differs in lr)" in bad.stderr
     data = tmp_path / "indep.h5"
-    gen = run_cli("generate", "2d-indep", "--n", "300", "--seed", "0", "--out", str(data))
+    gen = in_process(monkeypatch, capsys, "generate", "2d-indep", "--n", "300", "--seed", "0", "--out", str(data))
     assert gen.returncode == 0, gen.stderr
-    wrong = run_cli(
+    wrong = in_process(
+        monkeypatch,
+        capsys,
         "train",
         "--problem",
         "2d-block",
         "--data",
-        str(data),
+        data,
         "--test-size",
         "100",
         "--steps",
         "1",
         "--no-progress",
         "--out",
-        str(tmp_path / "r2"),
+        tmp_path / "r2",
     )
     assert wrong.returncode == 2 and "Traceback" not in wrong.stderr
     assert "2d-indep-v1" in wrong.stderr and "2d-block-v1" in wrong.stderr
@@ -180,17 +143,17 @@ def test_seeds_give_mean_and_std_of_the_seeds_runs(tmp_path):
 
 
 def test_a_failed_run_is_a_row_and_does_not_stop_the_others(tmp_path, monkeypatch):
-    import sidechannel.experiments.compare as cmp
+    import sidechannel.experiments.launch as launch
     from sidechannel.train import TrainingDiverged
 
-    real_train = cmp.train
+    real_train = launch.train
 
     def train_or_diverge(cfg, out, **kw):
         if cfg.arch == "mixin":
             raise TrainingDiverged("loss became nan at step 3 of mixin on toy-lookup-v1")
         return real_train(cfg, out, **kw)
 
-    monkeypatch.setattr(cmp, "train", train_or_diverge)
+    monkeypatch.setattr(launch, "train", train_or_diverge)
     archs = ["baseline", "mixin", "stack"]
     summaries = compare("toy-lookup-v1", tmp_path, archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu")
     assert [s["status"] for s in summaries] == ["done", "failed", "done"]
@@ -199,7 +162,7 @@ def test_a_failed_run_is_a_row_and_does_not_stop_the_others(tmp_path, monkeypatc
     assert rows["mixin"]["test_error"] is None and rows["stack"]["test_error"] is not None
     assert "| mixin | - | - | - | - |" in (tmp_path / "report.md").read_text()
     # Run again without the fault: the failed run is retried, the others are reused.
-    monkeypatch.setattr(cmp, "train", real_train)
+    monkeypatch.setattr(launch, "train", real_train)
     summaries = compare("toy-lookup-v1", tmp_path, archs=archs, overrides=TINY, progress=False, isolate=False, device="cpu")
     assert [s["status"] for s in summaries] == ["done"] * 3
     assert not (tmp_path / "toy-lookup-v1__mixin__0" / "failed.json").exists()

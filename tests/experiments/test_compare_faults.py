@@ -11,33 +11,27 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import alive, children, in_process, one_line_error, start_process, wait_until
 from typer.testing import CliRunner
 
 import sidechannel.experiments.compare as cmp
+import sidechannel.experiments.launch as launch
 import sidechannel.experiments.probe as probe_module
 import sidechannel.experiments.recipes as recipes_module
-from sidechannel.cli import app, main
+import sidechannel.experiments.reproduce as reproduce_module
+from sidechannel.cli import app
 from sidechannel.config import SEED_MAX, TrainConfig
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import JOBS_MAX, SEEDS_MAX, THREADS_MAX, check_ray_address, check_run_options, parse_jobs, parse_seeds
+from sidechannel.experiments.launch import JOBS_MAX, SEEDS_MAX, THREADS_MAX, check_ray_address, check_run_options, parse_jobs, parse_seeds
 from sidechannel.fsio import lock_is_held
 
 TINY = {"steps": 6, "train_size": 200, "val_size": 50, "test_size": 50, "eval_every": 3, "eval_subset": 50, "time_limit": None}
 TINY_FLAGS = ["--steps", "6", "--train-size", "200", "--val-size", "50", "--test-size", "50", "--eval-every", "3", "--eval-subset", "50"]
-
-
-def run_main(monkeypatch, capsys, *args: str) -> tuple[int, str]:
-    """The installed command line's entry point in this process: its exit status and stderr."""
-    monkeypatch.setattr(sys, "argv", ["sidechannel", *args])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    return exit_info.value.code, capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- bounds, one line
@@ -76,10 +70,8 @@ _HAS_OPTUNA = importlib.util.find_spec("optuna") is not None
 def test_a_bad_option_is_one_line_and_exit_2_before_any_folder(tmp_path, monkeypatch, capsys, args, message):
     monkeypatch.chdir(tmp_path)  # the default folders (runs/...) would appear here
     out = tmp_path / "out"
-    status, err = run_main(monkeypatch, capsys, *args, *(["--out", str(out)] if args[0] not in ("models",) else []))
-    assert status == 2, err
-    assert err.startswith("error: ") and err.count("\n") == 1, err  # one line, no usage box
-    assert message in err, err
+    err = one_line_error(in_process(monkeypatch, capsys, *args, *(["--out", str(out)] if args[0] not in ("models",) else [])))
+    assert message in err, err  # one line, no usage box
     assert "Usage:" not in err and "╭" not in err and "Traceback" not in err
     assert not out.exists() and not (tmp_path / "runs").exists()
 
@@ -113,15 +105,15 @@ def _fail_mixin(monkeypatch, archs=("mixin",)):
     trains in this process so that the fault reaches it."""
     from sidechannel.train import TrainingDiverged
 
-    real_train = cmp.train
+    real_train = launch.train
 
     def train_or_diverge(cfg, out, **kw):
         if archs is None or cfg.arch in archs:
             raise TrainingDiverged(f"loss became nan at step 3 of {cfg.arch}")
         return real_train(cfg, out, **kw)
 
-    monkeypatch.setattr(cmp, "train", train_or_diverge)
-    for module, name in ((cmp, "compare"), (cmp, "reproduce"), (recipes_module, "recipe_comparison")):
+    monkeypatch.setattr(launch, "train", train_or_diverge)
+    for module, name in ((cmp, "compare"), (reproduce_module, "reproduce"), (recipes_module, "recipe_comparison")):
         real = getattr(module, name)
         monkeypatch.setattr(module, name, lambda *a, _real=real, **kw: _real(*a, **{**kw, "isolate": False}))
     return real_train
@@ -131,19 +123,19 @@ def test_compare_exits_1_when_a_run_failed_with_the_report_written(tmp_path, mon
     real_train = _fail_mixin(monkeypatch)
     out = tmp_path / "c"
     args = ["compare", "toy-lookup", "--arch", "baseline", "--arch", "mixin", "--device", "cpu", "--no-progress", "--out", str(out)]
-    status, err = run_main(monkeypatch, capsys, *args, *TINY_FLAGS)
-    assert status == 1, err
+    result = in_process(monkeypatch, capsys, *args, *TINY_FLAGS)
+    assert result.returncode == 1, result.stderr
     assert (
-        err
+        result.stderr
         == "error: 1 of 2 runs failed, toy-lookup-v1__mixin__0: loss became nan at step 3 of mixin; the report lists every one; run the same command again to retry them\n"
     )
     rows = {r["arch"]: r["status"] for r in json.loads((out / "table.json").read_text())["rows"]}
     assert rows == {"baseline": "done", "mixin": "failed: loss became nan at step 3 of mixin"}
     assert "| mixin |" in (out / "report.md").read_text()
     # Without the fault the rerun retries the failed run and exits 0.
-    monkeypatch.setattr(cmp, "train", real_train)
-    status, err = run_main(monkeypatch, capsys, *args, *TINY_FLAGS)
-    assert status == 0, err
+    monkeypatch.setattr(launch, "train", real_train)
+    result = in_process(monkeypatch, capsys, *args, *TINY_FLAGS)
+    assert result.returncode == 0, result.stderr
     assert {r["status"] for r in json.loads((out / "table.json").read_text())["rows"]} == {"done"}
 
 
@@ -171,36 +163,6 @@ def test_reproduce_and_recipes_exit_1_when_runs_failed_with_the_report_written(t
 # --------------------------------------------------------------------------- kill -9 of compare --jobs 2
 
 
-def _children() -> dict[int, int]:
-    """pid -> parent pid of every process, from /proc."""
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                # The command name, in parentheses, may hold spaces: the fields after it are fixed.
-                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                pass
-    return parents
-
-
-def _alive(pid: int) -> bool:
-    """Running, not a zombie (an orphan's zombie waits for a reaper that may be slow)."""
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
-
-
-def _wait(condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return condition()
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
 def test_kill_9_of_compare_ends_its_training_workers(tmp_path):
     """`compare --jobs 2` killed with SIGKILL: both training processes end within seconds,
@@ -209,26 +171,25 @@ def test_kill_9_of_compare_ends_its_training_workers(tmp_path):
     args = ["compare", "2d-block", "--arch", "baseline", "--arch", "mixin", "--jobs", "2", "--threads", "1", "--device", "cpu"]
     args += ["--steps", "1000000", "--time-limit", "600", "--train-size", "200", "--val-size", "50", "--test-size", "50"]
     args += ["--eval-every", "1000000", "--checkpoint-every", "1000000", "--no-progress", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(cmp.__file__).parents[2]), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-m", "sidechannel", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = start_process(*args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     runs = [out / "2d-block-v1__baseline__0", out / "2d-block-v1__mixin__0"]
     workers: list[int] = []
     try:
         # Both runs training: each worker holds its run folder's lock (generous: two fresh torch processes).
-        started = _wait(lambda: all(lock_is_held(r) for r in runs) or proc.poll() is not None, 120)
+        started = wait_until(lambda: all(lock_is_held(r) for r in runs) or proc.poll() is not None, 120)
         assert started and proc.poll() is None, proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "not started"
-        workers = [pid for pid, ppid in _children().items() if ppid == proc.pid]
+        workers = children(proc.pid)
         assert len(workers) >= 2, workers  # the two training processes (and multiprocessing's resource tracker)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        assert _wait(lambda: not any(_alive(pid) for pid in workers), 15), [pid for pid in workers if _alive(pid)]
+        assert wait_until(lambda: not any(alive(pid) for pid in workers), 15), [pid for pid in workers if alive(pid)]
         assert not any(lock_is_held(r) for r in runs)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         for pid in workers:  # if the test failed: no orphan of it trains on
-            if _alive(pid):
+            if alive(pid):
                 os.kill(pid, signal.SIGKILL)
         proc.stderr.close()
 
@@ -265,7 +226,7 @@ def test_an_unreachable_ray_address_is_one_line_fast_and_leaves_no_folder(tmp_pa
     with pytest.raises(UserError, match=r"RAY_ADDRESS=127.0.0.1:1: no Ray cluster reachable there"):
         cmp.compare("toy-lookup-v1", tmp_path / "c", archs=["mixin"], overrides=TINY, executor="ray", progress=False)
     with pytest.raises(UserError, match="no Ray cluster reachable"):
-        cmp.reproduce(["toy-lookup-v1"], tmp_path / "r", overrides=TINY, executor="ray", progress=False)
+        reproduce_module.reproduce(["toy-lookup-v1"], tmp_path / "r", overrides=TINY, executor="ray", progress=False)
     assert time.monotonic() - t0 < 30
     assert not (tmp_path / "c").exists() and not (tmp_path / "r").exists()
 

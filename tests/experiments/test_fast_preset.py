@@ -8,9 +8,11 @@ import json
 import numpy as np
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from timed import table2_variant
 
 import sidechannel.experiments.equal_time as equal_time
-from sidechannel.experiments.compare import compare, execute, plan
+from sidechannel.experiments.compare import compare, plan
+from sidechannel.experiments.launch import execute
 from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
 from sidechannel.experiments.report import write_report
 from sidechannel.problems import get_problem
@@ -19,17 +21,9 @@ from sidechannel.runs import read_predictions, read_summary
 LARGE = ("3d-block", "simulation", "col2d-f", "col2d-v", "col-arm")
 
 
-def _variant(pid: str) -> str:
-    """Table II's problem as the fast campaign runs it: its calibrated variant where there is one."""
-    try:
-        return get_problem(f"{pid}-paperbase").id
-    except Exception:
-        return get_problem(pid).id
-
-
 @pytest.mark.parametrize("pid", PAPER_PROBLEMS)
 def test_the_fast_plan_of_each_problem(tmp_path, pid):
-    problem = get_problem(_variant(pid))
+    problem = get_problem(table2_variant(pid))
     fast = PRESETS["fast"]
     budget = fast.budget(problem.id)
     assert budget != fast.default, f"{problem.id} falls back to the default budget"
@@ -49,7 +43,7 @@ def test_the_fast_plan_of_each_problem(tmp_path, pid):
 
 
 def test_col2d_f_has_no_group_so_the_fast_preset_does_not_augment_it(tmp_path):
-    problem = get_problem(_variant("col2d-f"))
+    problem = get_problem(table2_variant("col2d-f"))
     assert not problem.symmetries
     _, runs = plan(problem.id, tmp_path / "c", preset="fast")
     assert not any(r.config.augment for r in runs)

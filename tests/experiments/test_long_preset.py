@@ -5,14 +5,13 @@ own architectures run beside the paper's, and Table II chooses among all of them
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from timed import table2_variant, use_tiny_timed_preset
 
-import sidechannel.experiments.compare as compare_module
 from sidechannel.experiments.compare import compare, plan
-from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS, Budget, Preset
+from sidechannel.experiments.presets import PAPER_PROBLEMS
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP
 from sidechannel.experiments.report import table_rows, write_table2
 from sidechannel.problems import get_problem
@@ -20,16 +19,9 @@ from sidechannel.problems import get_problem
 SECONDS = {"2d-block": 600, "2d-indep": 600, "3d-block": 1800, "simulation": 1800, "col2d-f": 1800, "col2d-v": 1800, "col-arm": 3600}
 
 
-def _variant(pid: str) -> str:
-    try:
-        return get_problem(f"{pid}-paperbase").id
-    except Exception:
-        return get_problem(pid).id
-
-
 @pytest.mark.parametrize("pid", PAPER_PROBLEMS)
 def test_the_long_plan_gives_every_architecture_the_same_cpu_seconds(tmp_path, pid):
-    problem = get_problem(_variant(pid))
+    problem = get_problem(table2_variant(pid))
     _, nominal = plan(problem.id, tmp_path / "c", preset="long")
     archs = [r.config.arch for r in nominal]
     assert {"activation:hidden=1000", "baseline", "mixin", "kernel", "activation-deconv", "film"} <= set(archs)
@@ -52,24 +44,8 @@ def test_an_explicit_step_budget_is_kept_under_the_cpu_clock(tmp_path):
     assert runs[0].config.steps == 77 and runs[0].config.time_limit == 600
 
 
-def _tiny_timed_preset() -> Preset:
-    budget = Budget(
-        steps=1000, batch_size=20, train_size=1000, test_size=150, eval_every=10, eval_subset=60, smooth=3, time_limit=None,
-        cpu_seconds=1.5, beyond=("film",),
-    )  # fmt: skip
-    return replace(PRESETS["long"], name="tiny-long", default=budget, per_problem={})
-
-
 def test_a_timed_comparison_probes_once_and_table2_chooses_among_all(tmp_path, monkeypatch):
-    monkeypatch.setitem(compare_module.PRESETS, "tiny-long", _tiny_timed_preset())
-    probed = []
-    real = compare_module.probe_costs
-
-    def counting(problem_id, arch, *args, **kwargs):
-        probed.append(arch)
-        return real(problem_id, arch, *args, **kwargs)
-
-    monkeypatch.setattr(compare_module, "probe_costs", counting)
+    probed = use_tiny_timed_preset(monkeypatch)
     folder = tmp_path / "c"
     kwargs = dict(preset="tiny-long", archs=["mixin", "film"], progress=False, isolate=False, device="cpu")
     results = compare("toy-lookup-v1", folder, **kwargs)

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
+from runners import in_process
 
 from sidechannel.errors import UserError
 from sidechannel.experiments.probe import STEP_CAP
@@ -70,6 +69,7 @@ def test_a_plan_from_another_machine_is_refused_before_any_work(tmp_path):
     assert plan_machine().endswith(("bf16 native", "bf16 emulated"))
 
 
-def test_bad_recipe_arguments_are_one_line():
-    proc = subprocess.run([sys.executable, "-m", "sidechannel", "recipes", "2d-block", "--arch", "nope"], capture_output=True, text=True)
+def test_bad_recipe_arguments_are_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    proc = in_process(monkeypatch, capsys, "recipes", "2d-block", "--arch", "nope")
     assert proc.returncode == 2 and "unknown architecture" in proc.stderr and "Traceback" not in proc.stderr

@@ -19,6 +19,7 @@ import pytest
 optuna = pytest.importorskip("optuna")
 
 import toy_problem  # noqa: E402,F401  (registers the toy problems)
+from runners import in_process  # noqa: E402
 
 from sidechannel.batches import Examples  # noqa: E402
 from sidechannel.config import TrainConfig  # noqa: E402
@@ -95,7 +96,7 @@ def _script(out: Path, trials: int, steps: int) -> str:
         import sys; sys.path.insert(0, {str(TESTS)!r})
         import toy_problem
         from sidechannel.experiments.tune import tune
-        tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False)
+        tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False, threads=1)
     """)
 
 
@@ -189,10 +190,6 @@ def test_every_trial_failing_is_recorded_and_reported(tmp_path):
     assert "No trial completed" in text and "Failed trials" in text
 
 
-def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sidechannel", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
-
-
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -211,23 +208,17 @@ def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
 def test_bad_space_files_are_one_line(tmp_path, monkeypatch, capsys, text, message):
     """In this process (a subprocess per case cost 4 s of start-up each); the message path is
     the CLI's own: main() turns the UserError into one line and exit status 2."""
-    from sidechannel.cli import main as cli_main
-
     (tmp_path / "space.toml").write_text(text)
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(
-        sys, "argv", ["sidechannel", "tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s"]
-    )
-    with pytest.raises(SystemExit) as done:
-        cli_main()
-    err = capsys.readouterr().err
-    assert done.value.code == 2, err
+    code, _, err = in_process(monkeypatch, capsys, "tune", "--problem", "2d-block", "--trials", "2", "--space", "space.toml", "--out", "s")
+    assert code == 2, err
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "s").exists()
 
 
-def test_bad_storage_and_another_problems_study_are_one_line(tmp_path):
-    res = run_cli("tune", "--problem", "2d-block", "--trials", "2", "--storage", "nosuchdb://x", "--out", "s", cwd=tmp_path)
+def test_bad_storage_and_another_problems_study_are_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    res = in_process(monkeypatch, capsys, "tune", "--problem", "2d-block", "--trials", "2", "--storage", "nosuchdb://x", "--out", "s")
     assert res.returncode == 2 and "cannot be opened" in res.stderr and not (tmp_path / "s").exists()
     url = f"sqlite:///{tmp_path / 'shared.db'}"
     tune("toy-lookup", tmp_path / "a", trials=1, steps=20, storage=url, study="mine", overrides=SMALL, progress=False, isolate=False)
@@ -235,7 +226,7 @@ def test_bad_storage_and_another_problems_study_are_one_line(tmp_path):
         tune("toy-distance", tmp_path / "a", trials=1, steps=20, storage=url, study="mine", overrides=SMALL, progress=False, isolate=False)
 
 
-def test_train_command_and_best_json_round_trip(tmp_path):
+def test_train_command_and_best_json_round_trip(tmp_path, monkeypatch, capsys):
     cfg = TrainConfig(
         problem="2d-block-v1",
         arch="activation:hidden=57,depth=1",
@@ -253,11 +244,12 @@ def test_train_command_and_best_json_round_trip(tmp_path):
     assert line.startswith("sidechannel train --problem 2d-block-v1 --arch activation:hidden=57,depth=1")
     assert "--online" in line and "--lr 0.0004" in line
     (tmp_path / "best.json").write_text(json.dumps(dataclasses.asdict(cfg)))
-    res = run_cli("train", "--config", "best.json", "--steps", "10", "--no-progress", "--out", "run", cwd=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    res = in_process(monkeypatch, capsys, "train", "--config", "best.json", "--steps", "10", "--no-progress", "--out", "run")
     assert res.returncode == 0, res.stderr
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved == json.loads(json.dumps({**dataclasses.asdict(cfg), "steps": 10}))  # the flag given beside the file wins
-    bad = run_cli("train", "--config", "nope.json", cwd=tmp_path)
+    bad = in_process(monkeypatch, capsys, "train", "--config", "nope.json")
     assert bad.returncode == 2 and "no such file" in bad.stderr
 
 

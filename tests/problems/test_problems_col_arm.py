@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -14,24 +13,12 @@ from sidechannel.problems import geometry3d as g3
 from sidechannel.problems.col_arm import GRID, ORIGIN, STEPS, VOXEL, ColArm
 from sidechannel.robots import tx90l
 
-
-@pytest.fixture(scope="module", autouse=True)
-def private_cache(tmp_path_factory):
-    """Build the path cache in a fresh folder, as a first-time user would."""
-    folder = tmp_path_factory.mktemp("cache")
-    old = os.environ.get("SIDECHANNEL_CACHE_DIR")
-    os.environ["SIDECHANNEL_CACHE_DIR"] = str(folder)
-    col_arm._MEMO.clear()
-    yield folder
-    col_arm._MEMO.clear()
-    if old is None:
-        del os.environ["SIDECHANNEL_CACHE_DIR"]
-    else:
-        os.environ["SIDECHANNEL_CACHE_DIR"] = old
+# The path cache in a test folder (conftest), not in the user's cache folder.
+pytestmark = pytest.mark.usefixtures("private_col_arm_cache")
 
 
 @pytest.fixture(scope="module")
-def geom(private_cache):
+def geom(private_col_arm_cache):
     return col_arm.path_geometry()
 
 
@@ -117,26 +104,73 @@ def test_consecutive_grids_differ_but_little(geom):
 # --- the cache -------------------------------------------------------------------------------
 
 
-def test_cache_file_is_built_once_and_reused(geom, private_cache):
-    path = col_arm.cache_file()
-    assert path.parent == private_cache and path.exists()
-    assert not list(private_cache.glob("*.tmp*"))
-    col_arm._MEMO.clear()
-    again = col_arm.path_geometry()
+def _count_builds(monkeypatch) -> list[int]:
+    """The steps of every path geometry built from scratch from now on in this test."""
+    builds, build = [], col_arm.build_path_geometry
+
+    def counted(steps: int = STEPS):
+        builds.append(steps)
+        return build(steps)
+
+    monkeypatch.setattr(col_arm, "build_path_geometry", counted)
+    return builds
+
+
+def _assert_same_geometry(a, b) -> None:
     for name in col_arm._FIELDS:
-        np.testing.assert_array_equal(getattr(again, name), getattr(geom, name))
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_cache_file_is_built_once_and_reused(tmp_path, monkeypatch):
+    monkeypatch.setenv("SIDECHANNEL_CACHE_DIR", str(tmp_path))  # an empty cache folder, as a first-time user's
+    builds = _count_builds(monkeypatch)
+    path = col_arm.cache_file()
+    first = col_arm.path_geometry()
+    assert builds == [STEPS] and path.parent == tmp_path
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left
+    col_arm._MEMO.pop(path)  # nothing in memory, as in a new process
+    again = col_arm.path_geometry()
+    assert builds == [STEPS]  # read from the file, not built again
+    _assert_same_geometry(again, first)
+    col_arm._MEMO.pop(path)
     assert col_arm.cache_file(100) != path  # the key covers the path parameters
 
 
-def test_corrupt_cache_is_rebuilt(geom, private_cache):
+def test_corrupt_cache_is_rebuilt(tmp_path, monkeypatch, geom):
+    good = col_arm.cache_file().read_bytes()  # the test session's cache, built for `geom`
+    monkeypatch.setenv("SIDECHANNEL_CACHE_DIR", str(tmp_path))
     path = col_arm.cache_file()
-    good = path.read_bytes()
     path.write_bytes(good[: len(good) // 3])
-    col_arm._MEMO.clear()
+    builds = _count_builds(monkeypatch)
     rebuilt = col_arm.path_geometry()
-    np.testing.assert_array_equal(rebuilt.vox_index, geom.vox_index)
-    col_arm._MEMO.clear()
-    np.testing.assert_array_equal(col_arm.path_geometry().vox_index, geom.vox_index)  # the file is whole again
+    assert builds == [STEPS]  # the unreadable file was not taken as a cache
+    _assert_same_geometry(rebuilt, geom)
+    col_arm._MEMO.pop(path)
+    with np.load(path) as f:  # the file now holds the fresh build
+        for name in col_arm._FIELDS:
+            np.testing.assert_array_equal(f[name], getattr(rebuilt, name), err_msg=name)
+    _assert_same_geometry(col_arm.path_geometry(), geom)
+    assert builds == [STEPS]  # the file is whole again: read, not rebuilt
+    col_arm._MEMO.pop(path)
+
+
+def test_a_cache_write_cut_short_leaves_no_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SIDECHANNEL_CACHE_DIR", str(tmp_path))
+
+    def cut_short(f, **arrays):  # half a zip file, then Ctrl-C
+        f.write(b"PK\x03\x04" + bytes(1000))
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(col_arm.np, "savez", cut_short)
+        with pytest.raises(KeyboardInterrupt):
+            col_arm.path_geometry(64)
+    assert list(tmp_path.iterdir()) == []  # neither a partial cache nor its temporary file
+    whole = col_arm.path_geometry(64)
+    col_arm._MEMO.pop(col_arm.cache_file(64))
+    with np.load(col_arm.cache_file(64)) as f:
+        np.testing.assert_array_equal(f["vox_index"], whole.vox_index)
+    assert [p.name for p in tmp_path.iterdir()] == [col_arm.cache_file(64).name]
 
 
 def test_cache_matches_a_fresh_build_of_a_short_path():

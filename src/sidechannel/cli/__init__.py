@@ -9,10 +9,10 @@ The import rule of this package: a command module imports at its top only what i
 options are built from (typer, the TrainConfig dataclass, the presets, numpy); the
 library's heavy modules (torch, matplotlib, h5py, the trainer, compare, plots) are
 imported inside the command function that uses them. `sidechannel --help` then loads
-none of them (tests/test_structure.py keeps them out). The problems (numpy and numba)
-are imported here, so that plugins load, and a broken one is reported, as the command
-line starts. Measured on the 2-core reference machine under load: `sidechannel --help`
-0.6-0.8 s, against 3.4-4.1 s when every command module imported its library at the top.
+none of them (tests/core/test_structure.py keeps them out; the start-up time it saves is
+in docs/guides/speed.md). The problems (numpy and numba) are imported here, so that
+plugins load, and a broken one is reported, as the command line starts. Nothing below
+the command line imports it, so these imports inside functions close no import circle.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ from sidechannel.cli import models_cmd, train_cmd  # noqa: E402,F401
 from sidechannel.cli import compare_cmd  # noqa: E402,F401  (compare, reproduce, plot)
 from sidechannel.cli import data_cmd  # noqa: E402,F401  (generate, show)
 from sidechannel.cli import recipes_cmd  # noqa: E402,F401
+from sidechannel.cli import scaling_cmd  # noqa: E402,F401
 from sidechannel.cli import tune_cmd  # noqa: E402,F401
 from sidechannel.cli import predict_cmd  # noqa: E402,F401  (predict, evaluate, export, plan)
 # isort: on

@@ -11,10 +11,10 @@ import typer
 
 from sidechannel.cli import app
 from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
+from sidechannel.cli.paths import output_path
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
-from sidechannel.fsio import output_path
 
 plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")
@@ -96,8 +96,9 @@ def compare(
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
     from sidechannel.data import resolve_problem
-    from sidechannel.experiments.compare import check_run_options, comparison_name, parse_jobs, parse_seeds
     from sidechannel.experiments.compare import compare as run_compare
+    from sidechannel.experiments.compare import comparison_name
+    from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_seeds
 
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
@@ -143,8 +144,9 @@ def reproduce(
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
-    from sidechannel.experiments.compare import budget_label, check_run_options, parse_jobs, parse_problems, parse_seeds
-    from sidechannel.experiments.compare import reproduce as run_reproduce
+    from sidechannel.experiments.compare import budget_label
+    from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_problems, parse_seeds
+    from sidechannel.experiments.reproduce import reproduce as run_reproduce
 
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
@@ -180,7 +182,7 @@ def plot_curves(
 ) -> None:
     """Fig. 9: learning curves of every run in FOLDER."""
     from sidechannel.experiments import plots
-    from sidechannel.fsio import check_output
+    from sidechannel.outputs import check_output
     from sidechannel.runs import run_dirs, run_inputs
 
     out = check_output(out or folder / "learning_curves.png", inputs=[p for run in run_dirs(folder) for p in run_inputs(run)])
@@ -197,7 +199,7 @@ def plot_maps(
 ) -> None:
     """Figs. 11-14: the learned activation maps for a few side inputs."""
     from sidechannel.experiments import plots
-    from sidechannel.fsio import check_output
+    from sidechannel.outputs import check_output
     from sidechannel.runs import run_inputs
 
     path = plots.plot_maps(run, check_output(out or run / "maps.png", inputs=run_inputs(run)), n=n, seed=seed)
@@ -211,7 +213,7 @@ def plot_regression(
 ) -> None:
     """Fig. 10: prediction against ground truth, and the CDF of absolute errors."""
     from sidechannel.experiments import plots
-    from sidechannel.fsio import check_output
+    from sidechannel.outputs import check_output
     from sidechannel.runs import run_inputs
 
     path = plots.plot_regression(run, check_output(out or run / "regression.png", inputs=run_inputs(run)))
@@ -222,7 +224,8 @@ def plot_regression(
 def plot_report(folder: Annotated[Path, typer.Argument(help="A comparison folder.")]) -> None:
     """Rewrite report.md, the tables and all figures of a comparison folder."""
     from sidechannel.experiments.report import write_report
+    from sidechannel.runs import COMPARISON_META, has_comparison
 
-    if not (folder / "compare.json").exists():
-        raise UserError(f"{folder} is not a comparison folder (no compare.json)")
+    if not has_comparison(folder):
+        raise UserError(f"{folder} is not a comparison folder (no {COMPARISON_META})")
     typer.echo(f"wrote {write_report(folder)}")

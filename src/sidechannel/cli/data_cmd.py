@@ -12,8 +12,8 @@ import typer
 
 from sidechannel.cli import app
 from sidechannel.cli.checks import SEED_MAX, in_range
+from sidechannel.cli.paths import output_path
 from sidechannel.errors import UserError
-from sidechannel.fsio import output_path
 
 N_MAX = 10**12  # examples in one file (the free disk space is checked too)
 CHUNK_MAX = 2**20  # examples per chunk; 2 x workers chunks are in memory at once
@@ -43,7 +43,7 @@ def generate(
 ) -> None:
     """Write N labelled examples of PROBLEM to a dataset file."""
     from sidechannel.data import write_dataset
-    from sidechannel.fsio import check_output
+    from sidechannel.outputs import check_output
 
     in_range("--n", n, 1, N_MAX)
     in_range("--seed", seed, 0, SEED_MAX)
@@ -73,7 +73,8 @@ def show(
     """Save a PNG of a few samples: grid, segment or path, and label (paper Figs. 6, 8)."""
     from matplotlib.figure import Figure
 
-    from sidechannel.fsio import check_output, save_figure
+    from sidechannel.fsio import save_figure
+    from sidechannel.outputs import check_output
 
     in_range("--n", n, 1, 64)
     in_range("--seed", seed, 0, SEED_MAX)
@@ -135,7 +136,7 @@ def import_(
 ) -> None:
     """Write your own arrays as a self-describing dataset file, to train and compare on."""
     from sidechannel.data import import_arrays, load_arrays
-    from sidechannel.fsio import check_output
+    from sidechannel.outputs import check_output
 
     check_output(out, inputs=[main, side, target, npz])
     arrays = load_arrays(main, side, target, npz)

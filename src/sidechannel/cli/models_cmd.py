@@ -12,8 +12,8 @@ from rich.table import Table
 
 from sidechannel.cli import app, console
 from sidechannel.cli.checks import in_range
+from sidechannel.cli.paths import output_path
 from sidechannel.errors import UserError
-from sidechannel.fsio import output_path
 
 
 def parse_shape(text: str) -> tuple[int, ...]:
@@ -55,9 +55,10 @@ def models(
     """Print parameters, forward+backward FLOPs and activation memory per example."""
     import torch
 
-    from sidechannel.fsio import check_output, write_text
+    from sidechannel.fsio import write_text
     from sidechannel.models import build_model, list_models
     from sidechannel.models.summary import model_size
+    from sidechannel.outputs import check_output
 
     in_range("--side", side, 1, 10**6)
     in_range("--out-dim", out_dim, 1, 10**6)

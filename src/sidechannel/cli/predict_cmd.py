@@ -12,8 +12,8 @@ import typer
 from rich.table import Table
 
 from sidechannel.cli import app, console
+from sidechannel.cli.paths import output_path
 from sidechannel.errors import UserError
-from sidechannel.fsio import output_path
 
 _RUN = typer.Argument(help="A finished run folder of `sidechannel train`.")
 _DEVICE = typer.Option(help="auto (CUDA, then MPS, then CPU), cpu, cuda:0, ...")
@@ -42,7 +42,8 @@ def predict(
     classification, `probabilities` (n, C) to an HDF5 file."""
     from sidechannel.data import open_dataset
     from sidechannel.deploy.predict import Predictor
-    from sidechannel.fsio import atomic_h5, check_output
+    from sidechannel.fsio import atomic_h5
+    from sidechannel.outputs import check_output
     from sidechannel.runs import run_inputs
 
     check_output(out, inputs=[data, *run_inputs(run)])
@@ -152,7 +153,8 @@ def plan(
     checks only (and lazy PRM without a model); every returned path is checked exactly."""
     from sidechannel.deploy import planner as pl
     from sidechannel.deploy.predict import Predictor
-    from sidechannel.fsio import check_output, write_text
+    from sidechannel.fsio import write_text
+    from sidechannel.outputs import check_output
     from sidechannel.runs import finished_run, finished_summary, run_inputs
 
     finished_run(run)  # before the outputs, which default to files in it

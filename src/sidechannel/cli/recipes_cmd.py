@@ -66,7 +66,7 @@ def recipes(
     **fields,
 ) -> None:
     """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
-    from sidechannel.experiments.compare import check_run_options, parse_seeds
+    from sidechannel.experiments.launch import check_run_options, parse_seeds
     from sidechannel.experiments.recipes import recipe_comparison, recipe_folders
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem

@@ -32,7 +32,8 @@ import torch
 
 from sidechannel.deploy.predict import Predictor
 from sidechannel.errors import UserError
-from sidechannel.fsio import check_output, replacing
+from sidechannel.fsio import replacing
+from sidechannel.outputs import check_output
 from sidechannel.runs import run_inputs
 
 FORMATS = ("onnx", "torchscript")

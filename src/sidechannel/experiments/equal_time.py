@@ -14,12 +14,11 @@ efficient runs took, so that the two networks are compared like for like:
   they set the warm-up (the efficient run's, scaled by the ratio) and the evaluation
   interval, and STEP_CAP times them caps the run.
 
-Plans made before that rule (`"rule"` absent from compare.json's `equal_time`: the
-`steps` rule, results/table2-fast) ran the probed steps with a cosine over them and a cap
-of CAP times the efficient CPU seconds; under load the probe overestimated the Table I
-step and those runs got 73-87% of the efficient runs' CPU time. Their folders keep that
-rule, so they resume and are reused as planned. The table states the CPU seconds each run
-really took.
+A folder planned under the earlier `steps` rule (`"rule"` absent from compare.json's
+`equal_time`, as in results/table2-fast) keeps it, so that it resumes and is reused as
+planned: the probed steps, a cosine over them, and a cap of CAP times the efficient CPU
+seconds; a probe that overestimates the Table I step then gives its runs less CPU time
+than the efficient runs had. The table states the CPU seconds each run really took.
 
 The runs go to `<problem>-table1` beside the comparison, an ordinary comparison folder
 (compare.json with the probe under `equal_time`, report.md), so that an interrupted
@@ -29,18 +28,18 @@ intervals and a paired test on the same test examples.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from sidechannel.data import config_problem
-from sidechannel.experiments.compare import PlannedRun, plan
+from sidechannel.experiments.compare import plan
+from sidechannel.experiments.launch import PlannedRun
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs
 from sidechannel.experiments.report import choose_best, table_rows
 from sidechannel.models import build_model
 from sidechannel.models.summary import model_size
-from sidechannel.runs import has_predictions, read_config, read_predictions, read_summary, run_name
+from sidechannel.runs import has_comparison, has_predictions, read_comparison, read_config, read_predictions, read_summary, run_name
 from sidechannel.stats import error_interval, format_p, paired_test
 
 CAP = 1.25  # the `steps` rule's CPU-time cap, as a multiple of the efficient runs' mean
@@ -67,7 +66,7 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     if not done:
         return None
     out = table1_folder(folder)
-    saved = json.loads((out / "compare.json").read_text()).get("equal_time") if (out / "compare.json").exists() else None
+    saved = read_comparison(out).get("equal_time") if has_comparison(out) else None
     if saved is None or saved["arch"] != best["arch"]:
         kept = ("batch_size", "eval_subset", "online", "augment", "schedule", "warmup", "precision", "problem_params", "spec", "steps")
         fields = {k: c[k] for k in kept}  # the probe sizes its own data sets
@@ -134,7 +133,7 @@ def equal_time_section(pairs: list[tuple[Path, Path]]) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for folder, t_folder in pairs:
-        meta = json.loads((t_folder / "compare.json").read_text())
+        meta = read_comparison(t_folder)
         info = meta["equal_time"]
         problem = config_problem(meta["config"])
         fmt, classification = problem.task.format, problem.task.classification

@@ -7,7 +7,6 @@ prediction vs truth and error CDF  Fig. 10  plot_regression
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +14,21 @@ import torch
 
 from sidechannel.data import open_dataset
 from sidechannel.errors import UserError
-from sidechannel.fsio import pyplot, save_figure
+from sidechannel.figures import pyplot
+from sidechannel.fsio import save_figure
 from sidechannel.models import is_paper_arch
-from sidechannel.runs import data_fingerprints, load_run, read_config, read_metrics, read_predictions, read_source, run_dirs, run_problem
+from sidechannel.runs import (
+    data_fingerprints,
+    has_comparison,
+    load_run,
+    read_comparison,
+    read_config,
+    read_metrics,
+    read_predictions,
+    read_source,
+    run_dirs,
+    run_problem,
+)
 from sidechannel.streams import STREAM_FIGURES, seeded
 
 
@@ -37,8 +48,7 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     pool; ours reads the validation set), against steps and against time.
     The seeds of one architecture share its colour and its legend entry."""
     runs = run_dirs(folder)
-    meta = Path(folder) / "compare.json"
-    order = json.loads(meta.read_text()).get("archs", []) if meta.exists() else []
+    order = read_comparison(folder).get("archs", []) if has_comparison(folder) else []
     runs.sort(key=lambda r: order.index(_arch(r)) if _arch(r) in order else len(order))
     ylabel, percent = _error_label(runs[0])
     plt = pyplot()

@@ -22,9 +22,8 @@ PROBE_STEPS = 8  # steps in one round of a probe
 PROBE_ROUNDS = 5  # rounds a probe measures, at most; the step cost is their median
 EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps
 # A run whose cosine follows the clock (`cosine-time`) is capped at this many times the steps
-# its probed budget holds: the clock, not the cap, ends it, whichever way the probe erred.
-# (It was 2 until a probe taken while the machine was still busy measured 2.1-2.5 times
-# the real step: results/recipes-10min/2d-indep-paperbase's first fast runs hit the cap.)
+# its probed budget holds: the clock, not the cap, ends it, whichever way the probe erred
+# (a probe taken while the machine is busy can measure more than twice the real step).
 STEP_CAP = 4
 
 

@@ -26,11 +26,8 @@ than planned. Its step count, STEP_CAP times the budget divided by the cost of a
 measured in a probe of the fast arm's own kind (online generation and augmentation
 included, with its prefetch thread) plus its share of an evaluation, only caps it and sets
 the warm-up and the evaluation interval; the probe is the median of several rounds, so a
-burst of other load in one of them is not the plan. (Until commit 0bf4e08 the fast arm
-decayed over the probed step count alone, and in results/recipes-10min/2d-block's first runs,
-now in git history, it ended 20-27% early or was cut at 85-90% of its cosine when the probe
-was off.) The probes are measured once and kept in
-plan.json, with the machine they were measured on, so a re-run resumes; a re-run on another
+burst of other load in one of them is not the plan. The probes are measured once and kept
+in plan.json, with the machine they were measured on, so a re-run resumes; a re-run on another
 machine (another CPU model, core count or bf16 support) is refused, since its runs would not
 compare like for like with those already done.
 A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
@@ -51,15 +48,18 @@ import numpy as np
 
 from sidechannel.config import CLOCKS
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import check_run_options, execute, machine_description, parse_seeds, plan
+from sidechannel.experiments.compare import plan, write_meta
+from sidechannel.experiments.launch import check_run_options, execute, parse_seeds
 from sidechannel.experiments.presets import RECIPES, recipe_overrides
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.experiments.report import fmt_mean_std, mean_std
-from sidechannel.fsio import check_folder_target, pyplot, save_figure, write_text
+from sidechannel.figures import pyplot
+from sidechannel.fsio import check_folder_target, save_figure, write_text
+from sidechannel.machine import machine_description
 from sidechannel.models import parse_arch
 from sidechannel.precision import cpu_native_bf16
 from sidechannel.problems import get_problem
-from sidechannel.runs import COMPARISON_META, read_metrics, read_predictions, read_summary, run_name
+from sidechannel.runs import read_comparison, read_metrics, read_predictions, read_summary, run_name
 from sidechannel.stats import format_p
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
@@ -159,9 +159,7 @@ def recipe_comparison(
         json.dumps({"seconds": seconds, "clock": clock, "machine": machine, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n",
     )
     for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
-        folder = _folder(out, recipe, arch)
-        folder.mkdir(parents=True, exist_ok=True)
-        write_text(folder / COMPARISON_META, json.dumps(meta, indent=2) + "\n")
+        write_meta(_folder(out, recipe, arch), meta)
     execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
     return write_recipe_report(out, problem, archs, seeds)
 
@@ -192,8 +190,8 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     scale = 100 if task.classification else 1
     budget = json.loads((out / "plan.json").read_text())
     clock = budget["clock"]
-    meta = json.loads((_folder(out, RECIPES[0], archs[0]) / "compare.json").read_text())
-    fast_meta = json.loads((_folder(out, "fast", archs[0]) / "compare.json").read_text())
+    meta = read_comparison(_folder(out, RECIPES[0], archs[0]))
+    fast_meta = read_comparison(_folder(out, "fast", archs[0]))
     decay = (
         "cosine over the time budget (it reaches 0 when the budget is spent)"
         if fast_meta["config"]["schedule"] == "cosine-time"

@@ -35,6 +35,7 @@ from sidechannel.runs import (
     check_comparison_files,
     has_checkpoint,
     has_predictions,
+    read_comparison,
     read_config,
     read_failure,
     read_predictions,
@@ -87,7 +88,7 @@ def run_records(folder: Path) -> list[dict]:
     """One record per planned run of a comparison: its summary (state done), its failure
     (state failed, with error), or state unfinished."""
     folder = Path(folder)
-    meta = json.loads((folder / "compare.json").read_text())
+    meta = read_comparison(folder)
     planned = meta.get("runs")
     if planned is None:  # a comparison folder written before compare.json listed its runs
         planned = []
@@ -159,7 +160,7 @@ def choose_best(rows: list[dict]) -> tuple[dict | None, str]:
 def table_rows(folder: Path) -> tuple[dict, list[dict], list[dict]]:
     """(meta, rows per architecture in the comparison's order, records per run)."""
     folder = Path(folder)
-    meta = json.loads((folder / "compare.json").read_text())
+    meta = read_comparison(folder)
     problem = config_problem(meta["config"])
     records = run_records(folder)
     archs = list(dict.fromkeys(meta.get("archs", []) + [r["arch"] for r in records]))
@@ -436,7 +437,7 @@ def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()
     For each family the architecture with the lowest mean validation error counts, as the
     paper's "Act" column does for widths; its cell is its test error."""
     header = ["problem"] + list(PAPER_FAMILIES.values()) + ["ours, any architecture", "range", "budget"]
-    metas = [json.loads((Path(f) / "compare.json").read_text()) for f in folders]
+    metas = [read_comparison(f) for f in folders]
     seeds = sorted({tuple(m.get("seeds", [m["config"]["seed"]])) for m in metas})
     lines = [
         "# Table II, reproduced",

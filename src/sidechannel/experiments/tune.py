@@ -27,36 +27,32 @@ exact.
 from __future__ import annotations
 
 import functools
+import importlib
+import itertools
 import json
 import math
-import multiprocessing
-import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
-from sidechannel.config import TrainConfig, config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
+import torch
+
+from sidechannel.config import config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
 from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import check_run_options, cpu_cores, machine_description
+from sidechannel.experiments.compare import default_archs
+from sidechannel.experiments.launch import Board, Call, check_run_options, ray_session, run_local, run_ray, short, threads_per_run
 from sidechannel.experiments.presets import PRESETS
 from sidechannel.experiments.tune_report import counted, steps_spent, write_tune_report
+from sidechannel.experiments.tune_space import Space, parse_space, read_space
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock, write_text
-from sidechannel.models import list_models, model_options, parse_arch
+from sidechannel.machine import machine_description
+from sidechannel.models import model_options, parse_arch
 from sidechannel.problems import problem_spec
-from sidechannel.processes import die_with_parent
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
 
-try:
-    import tomllib
-except ImportError:  # Python 3.10
-    import tomli as tomllib
-
 PRUNERS = ("median", "halving", "none")
-TRAIN_FIELDS = ("lr", "batch_size", "weight_decay", "online", "augment", "schedule", "warmup", "precision", "epochs")
 
 
 def _optuna():
@@ -66,158 +62,6 @@ def _optuna():
         raise UserError("tune needs Optuna, the optional extra: pip install 'sidechannel[tune]'") from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     return optuna
-
-
-# ----------------------------------------------------------------------------- the space
-
-
-@dataclass(frozen=True)
-class Param:
-    """One dimension: a fixed value, a list of choices, or a range (int or float, log or not)."""
-
-    name: str
-    choices: tuple | None = None
-    low: float | None = None
-    high: float | None = None
-    log: bool = False
-    integer: bool = False
-
-    def suggest(self, trial) -> Any:
-        if self.choices is not None:
-            return self.choices[0] if len(self.choices) == 1 else trial.suggest_categorical(self.name, list(self.choices))
-        if self.integer:
-            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)
-        return trial.suggest_float(self.name, self.low, self.high, log=self.log)
-
-    def extremes(self) -> list:
-        return list(self.choices) if self.choices is not None else [self.low, self.high]
-
-
-@dataclass(frozen=True)
-class Space:
-    """The families with their option dimensions, and the training dimensions."""
-
-    families: dict[str, tuple[Param, ...]]
-    train: tuple[Param, ...]
-
-    def sample(self, trial) -> tuple[str, dict]:
-        """(architecture string, TrainConfig fields) of a trial."""
-        family = trial.suggest_categorical("arch", list(self.families)) if len(self.families) > 1 else next(iter(self.families))
-        options = {p.name.split(".", 1)[1]: p.suggest(trial) for p in self.families[family]}
-        arch = family + (":" + ",".join(f"{k}={v}" for k, v in options.items()) if options else "")
-        return arch, {p.name: p.suggest(trial) for p in self.train}
-
-
-def _param(name: str, value: Any, where: str) -> Param:
-    """A Param from its TOML form: a scalar (fixed), a list (choices), {low, high, log}."""
-    if isinstance(value, list):
-        if not value:
-            raise UserError(f"{where}: {name} is an empty list; give at least one value")
-        return Param(name, choices=tuple(value))
-    if isinstance(value, dict):
-        unknown = sorted(set(value) - {"low", "high", "log"})
-        if unknown or "low" not in value or "high" not in value:
-            raise UserError(f"{where}: {name} must be a list of values or {{low = ..., high = ..., log = true|false}}, got {value}")
-        low, high, log = value["low"], value["high"], value.get("log", False)
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (low, high)):
-            raise UserError(f"{where}: {name} low and high must be finite numbers, got {low!r} and {high!r}")
-        if not isinstance(log, bool):
-            raise UserError(f"{where}: {name} log must be true or false, got {log!r}")
-        if low >= high:
-            raise UserError(f"{where}: {name} needs low < high, got {low} and {high}")
-        if log and low <= 0:
-            raise UserError(f"{where}: {name} on a log scale needs low > 0, got {low}")
-        return Param(name, low=low, high=high, log=log, integer=isinstance(low, int) and isinstance(high, int))
-    return Param(name, choices=(value,))
-
-
-# The default ranges of the registered families' options; an option not named here (a
-# plugin's, say) stays at its declared default unless a space file gives it a range.
-_DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
-    "activation": {"hidden": {"low": 10, "high": 2000, "log": True}, "depth": [1, 2, 3]},
-    "activation-deconv": {"hidden": {"low": 16, "high": 256, "log": True}, "depth": [1, 2], "width": [8, 16, 32, 64]},
-    "hybrid": {"hidden": {"low": 10, "high": 2000, "log": True}, "depth": [1, 2]},
-    "stack": {"at": [0, 1]},
-    "kernel": {"hidden": [8, 16, 32, 64]},
-    "compact-stack": {"channels": [1, 2, 4, 8], "hidden": [16, 32, 64]},
-    "film": {"hidden": [0, 16, 64, 128]},
-}
-_NOT_BY_DEFAULT = ("baseline",)  # sees the grid only: the reference of compare, never the answer of a search
-
-
-def default_space_dict(problem, data: str | None) -> dict:
-    """The default space for a problem, in the space file's form."""
-    families = {f: _DEFAULT_OPTIONS.get(f, {}) for f in list_models() if f not in _NOT_BY_DEFAULT}
-    train = {
-        "lr": {"low": 1e-4, "high": 3e-3, "log": True},
-        "batch_size": [50, 100, 200],
-        "weight_decay": [0.0, 1e-5, 1e-4, 1e-3],
-        "schedule": ["constant", "cosine"],
-    }
-    if data is None:
-        train["online"] = [False, True]  # fresh examples need the problem's generator
-    if problem.symmetries:
-        train["augment"] = [False, True]
-    return {"arch": families, "train": train}
-
-
-def read_space(path: str | Path | dict | None, problem, data: str | None) -> dict:
-    """The raw space of a TOML file (or a dict of its form), or the default one (checked
-    by `parse_space`)."""
-    if path is None:
-        return default_space_dict(problem, data)
-    if isinstance(path, dict):
-        return path
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"--space {path}: no such file")
-    try:
-        return tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise UserError(f"--space {path}: not a TOML file ({' '.join(str(err).split())})") from None
-
-
-def parse_space(raw: dict, problem, data: str | None, where: str = "the space") -> Space:
-    """The Space of a raw space (a TOML file's tables): every family, option and training
-    field is checked here, before any trial."""
-    unknown = sorted(set(raw) - {"arch", "train"})
-    if unknown:
-        raise UserError(f"{where}: unknown section {', '.join(unknown)}; a space has [arch.FAMILY] tables and a [train] table")
-    arch, train_raw = raw.get("arch", {}), raw.get("train", {})
-    if not isinstance(arch, dict) or not arch:
-        raise UserError(f"{where}: no architecture; give at least one [arch.FAMILY] table (families: {', '.join(list_models())})")
-    families = {}
-    for family, options in arch.items():
-        if family not in list_models():
-            raise UserError(f"{where}: unknown architecture {family!r}; known: {', '.join(list_models())}")
-        if not isinstance(options, dict):
-            raise UserError(f"{where}: [arch.{family}] must be a table of options")
-        declared = model_options(family)
-        bad = sorted(set(options) - set(declared))
-        if bad:
-            raise UserError(f"{where}: {family} has no option {', '.join(bad)}; its options: {', '.join(declared) or '(none)'}")
-        params = tuple(_param(f"{family}.{k}", v, where) for k, v in options.items())
-        for p in params:
-            for value in p.extremes():
-                parse_arch(f"{family}:{p.name.split('.', 1)[1]}={value}")  # each value parses as the option's type
-        families[family] = params
-    if not isinstance(train_raw, dict):
-        raise UserError(f"{where}: [train] must be a table of TrainConfig fields")
-    bad = sorted(set(train_raw) - set(TRAIN_FIELDS))
-    if bad:
-        raise UserError(f"{where}: [train] cannot search {', '.join(bad)}; it searches {', '.join(TRAIN_FIELDS)}")
-    train_params = tuple(_param(k, v, where) for k, v in train_raw.items())
-    for p in train_params:
-        for value in p.extremes():
-            try:
-                TrainConfig(**{p.name: value}).validate()
-            except (UserError, TypeError) as err:
-                raise UserError(f"{where}: [train] {p.name} = {value!r}: {err}") from None
-        if p.name == "online" and data is not None and True in p.extremes():
-            raise UserError(f"{where}: [train] online draws from a problem's generator; a --data file has none")
-        if p.name == "augment" and True in p.extremes() and not problem.symmetries:
-            raise UserError(f"{where}: [train] augment needs a problem with symmetries; {problem.id} has none")
-    return Space(families, train_params)
 
 
 # ----------------------------------------------------------------------------- the study
@@ -310,24 +154,12 @@ def _recover(study, setup: Setup) -> None:
 START_FROM = ("none", "paper")
 
 
-def _accepts(param: Param, value: Any) -> bool:
-    """Whether a dimension can hold `value` (Optuna refuses a fixed value outside a
-    categorical's choices)."""
-    if param.choices is not None:
-        return value in param.choices
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    return param.low <= value <= param.high and (not param.integer or float(value).is_integer())
-
-
 def paper_start(space: Space, problem, base: dict, preset: str) -> list[dict]:
     """The trials that `compare` would run at this budget (the paper's set of the preset,
     at its widths, default options and the budget's training settings), as fixed
     parameters to queue first. A family the space lacks is left out (the baseline always:
     the default space has no grid-only family); a value the space cannot hold (an option's
     default outside its range, say) is left to the sampler."""
-    from sidechannel.experiments.compare import default_archs
-
     settings = asdict(config_from_dict(base))  # the budget's fields over TrainConfig's defaults, as compare's runs
     queued = []
     for arch in default_archs(problem, PRESETS[preset]):
@@ -338,10 +170,10 @@ def paper_start(space: Space, problem, base: dict, preset: str) -> list[dict]:
         params = {"arch": family} if len(space.families) > 1 else {}
         for p in space.families[family]:
             value = values.get(p.name.split(".", 1)[1])
-            if _accepts(p, value):
+            if p.accepts(value):
                 params[p.name] = value
         for p in space.train:
-            if _accepts(p, settings[p.name]):
+            if p.accepts(settings[p.name]):
                 params[p.name] = settings[p.name]
         if params not in queued:
             queued.append(params)
@@ -411,10 +243,6 @@ def run_trials(
 ) -> int:
     """Claim and run trials until the study has `trials` (or `max_trials` ran here, or the
     deadline passed); returns how many ran here. Used by every executor."""
-    import importlib
-
-    import torch
-
     importlib.import_module(module)
     optuna = _optuna()
     if threads:
@@ -519,7 +347,7 @@ def tune(
     queue = paper_start(space_obj, problem, base, preset) if start_from == "paper" else []
     study_name = study or f"{problem.id}"
     url = storage or f"sqlite:///{(out / 'study.db').resolve()}"
-    threads = threads or max(1, cpu_cores() // jobs)
+    threads = threads_per_run(threads, jobs)
     data = None if data is None else str(Path(data).resolve())
     base["data"] = data
     setup = Setup(problem.id, data, base, raw_space, seed, pruner, str(out.resolve()), url, study_name, threads, total_steps, start_from)
@@ -541,7 +369,7 @@ def tune(
     write_text(out / "tune.json", json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
     deadline = None if timeout is None else time.time() + timeout
     module = type(problem).__module__
-    board = _Board(setup, trials, progress)
+    board = _StudyBoard(setup, trials, progress)
     try:
         if executor == "ray":
             _execute_ray(setup, trials, deadline, module, board)
@@ -570,85 +398,40 @@ def _check_same(saved: dict, wanted: dict, name: str) -> None:
         was, now = saved.get(key, default), wanted.get(key, default)
         if was != now:
             raise UserError(
-                f"study {name!r} was started with another {label} ({_short(was)}, not {_short(now)}); use another --study or --out"
+                f"study {name!r} was started with another {label} ({short(json.dumps(was), 80)}, not {short(json.dumps(now), 80)}); "
+                "use another --study or --out"
             )
 
 
-def _short(value) -> str:
-    text = json.dumps(value)
-    return text if len(text) <= 80 else text[:77] + "..."
+def _execute_local(setup: Setup, trials: int, deadline, jobs: int, module: str, board: Board) -> None:
+    """`jobs` fresh processes, each claiming and running trials until the study is full; the
+    first error of one (not of a trial: a trial's is recorded in the study) is raised after."""
+    errors = []
+    calls = [Call(n, _process_main, (asdict(setup), trials, deadline, setup.threads, module)) for n in range(jobs)]
+    run_local(calls, jobs=jobs, on_end=lambda _, ran, error: errors.append(error), tick=board.refresh)
+    for error in errors:
+        if error is not None:
+            raise error
 
 
-def _execute_local(setup: Setup, trials: int, deadline, jobs: int, module: str, board) -> None:
-    """`jobs` spawned processes, each claiming and running trials until the study is full."""
-    import concurrent.futures as cf
-
-    ctx = multiprocessing.get_context("spawn")
-    # The trial processes end with this one, kill -9 included (their claims are then free).
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(_process_main, asdict(setup), trials, deadline, setup.threads, module) for _ in range(jobs)]
-        while not all(f.done() for f in futures):
-            cf.wait(futures, timeout=1.0)
-            board.refresh()
-        for f in futures:
-            f.result()
-
-
-def _execute_ray(setup: Setup, trials: int, deadline, module: str, board) -> None:
-    """One Ray task per trial (num_cpus = threads), as many in flight as the cluster has CPUs for."""
-    from sidechannel.experiments.compare import _ray_module
-
-    ray = _ray_module()
-    own = not ray.is_initialized()
-    if own:
-        ray.init(include_dashboard=False, log_to_driver=False)
-    try:
-        task = ray.remote(num_cpus=setup.threads, max_calls=1)(_ray_trial)
+def _execute_ray(setup: Setup, trials: int, deadline, module: str, board: Board) -> None:
+    """One Ray task per trial (num_cpus = threads), as many in flight as the cluster has CPUs
+    for, until a task finds nothing left to claim. A task whose worker died ran one trial,
+    which the next claim finds unheld and queues again."""
+    with ray_session() as ray:
         width = max(1, int(ray.cluster_resources().get("CPU", 1) // setup.threads))
-        pending: list = []
-        while True:
-            while len(pending) < width:
-                pending.append(task.remote(asdict(setup), trials, deadline, setup.threads, module))
-            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
-            board.refresh()
-            if any(_ran(ray, ref) == 0 for ref in done):  # a task found nothing left to claim
-                for ref in pending:
-                    _ran(ray, ref)
-                break
-    finally:
-        if own:
-            ray.shutdown()
+        calls = itertools.repeat(Call(None, _ray_trial, (asdict(setup), trials, deadline, setup.threads, module)))
+        run_ray(calls, num_cpus=setup.threads, width=width, on_end=lambda _, ran, error: error is None and ran == 0, tick=board.refresh)
 
 
-def _ran(ray, ref) -> int:
-    """Trials a Ray task ran; a task whose worker died ran one, which the next claim finds
-    unheld and queues again."""
-    try:
-        return ray.get(ref)
-    except Exception:  # a lost worker, an out-of-memory kill: Ray's errors for a dead task
-        return 1
-
-
-class _Board:
-    """A rich line per state: trials complete, pruned, failed, running, and the best so far."""
+class _StudyBoard(Board):
+    """A row for the study: the trials counted toward --trials, by state, and the best so far."""
 
     def __init__(self, setup: Setup, trials: int, enabled: bool):
-        self.setup, self.trials, self.enabled = setup, trials, enabled and sys.stderr is not None
-        if not self.enabled:
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.progress = Progress(
-            TextColumn("study {task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[note]}"),
-            TimeElapsedColumn(),
-            console=Console(stderr=True),
-        )
-        self.task = self.progress.add_task(setup.study, total=trials, note="")
-        self.progress.start()
+        super().__init__(enabled)
+        self.setup, self.trials = setup, trials
+        if self.enabled:
+            self.row = self.add(setup.study, trials, state="study")
 
     def refresh(self) -> None:
         if not self.enabled:
@@ -663,12 +446,7 @@ class _Board:
             f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
             f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else "")
         )
-        self.progress.update(self.task, completed=sum(counted(t) for t in ts), note=note)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.refresh()
-            self.progress.stop()
+        self.progress.update(self.row, completed=sum(counted(t) for t in ts), note=note)
 
 
 # ----------------------------------------------------------------------------- the end

@@ -15,7 +15,8 @@ import numpy as np
 
 from sidechannel.config import train_command
 from sidechannel.data import resolve_problem
-from sidechannel.fsio import pyplot, save_figure, write_text
+from sidechannel.figures import pyplot
+from sidechannel.fsio import save_figure, write_text
 from sidechannel.runs import load_config, read_predictions
 
 

@@ -154,23 +154,19 @@ class Col2DF(_Col2D):
     |              | inside a disk, k the current position. Always defined (kept sets |
     |              | collide somewhere on the loop), 0 only when starting in a disk;  |
     |              | range [0, 331] as in the paper                                   |
-    | Distribution | mean 128, std 87 (defaults); the best grid-only predictor has    |
-    |              | RMSE 79, the best side-only one 87 (benchmarks/problem_stats.py) |
+    | Distribution | measured (mean, std, the best grid-only and side-only RMSE):     |
+    |              | docs/guides/problems.md                                          |
     | Symmetries   | none: the path's 332 stops are not mapped onto stops by its      |
     |              | 3-fold rotation (332 / 3 is no integer; nor are cells onto       |
     |              | cells), and its mirror reverses the direction of travel          |
     | Variants     | `col2d-f-paperbase-v1`: `num_disks` = (1, 10), calibrated to the |
-    |              | paper's Base cell (72.2): mean 110, std 83; grid-only RMSE 71.6  |
-    |              | +- 0.4 (95%; v1 78.8 +- 0.3), side-only 83 (10,000 scenes, seed  |
-    |              | 0, benchmarks/problem_stats.py)                                  |
+    |              | paper's Base cell (72.2; docs/results/paperbase.md)              |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                  |
     | Efficient    | `efficient` (beyond the paper):                                  |
     |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F200-F100, batch norm after   |
     |              | the stem only (after every convolution it swamps mix-in's side   |
-    |              | inputs: see docs/guides/architectures.md); training FLOPs per    |
-    |              | example 1/25 of Table I's (baseline, mixin), 1/31 (stack), 1/26  |
-    |              | (activation:hidden=10), 1/11 (activation:hidden=1000), 1/21      |
-    |              | (kernel)                                                         |
+    |              | inputs); why, and its training FLOPs against the Table I         |
+    |              | network: docs/guides/architectures.md                            |
 
     The path is closed so that "the first collision ahead" always exists; that is why
     the paper keeps only obstacle sets touching the path, and why its range ends at
@@ -342,23 +338,19 @@ class Col2DV(_Col2D):
     |              | or reaches the edge, capped at 100. With walls and speeds >= 1     |
     |              | per axis the edge is always reached by t = 100, which is the       |
     |              | paper's range [0, 100]; without walls, 100 means "no collision"    |
-    | Distribution | mean 8.4, std 7.7 (defaults); the best grid-only predictor has     |
-    |              | RMSE 7.6, the best side-only one 4.8 (benchmarks/problem_stats.py) |
+    | Distribution | measured (mean, std, the best grid-only and side-only RMSE):       |
+    |              | docs/guides/problems.md                                            |
     | Symmetries   | the 8 of the square (`symmetries`): cells, position and            |
     |              | velocity move together (100 - x rounds to float32); target         |
     |              | unchanged                                                          |
     | Variants     | `col2d-v-paperbase-v1`: `num_disks` = (15, 25), calibrated to the  |
-    |              | paper's Base cell (5.72): mean 5.7, std 5.7; grid-only RMSE 5.67   |
-    |              | +- 0.04 (95%; v1 7.55 +- 0.04), side-only 4.5 (3,000 scenes x 200  |
-    |              | queries, seed 0, benchmarks/problem_stats.py)                      |
+    |              | paper's Base cell (5.72; docs/results/paperbase.md)                |
     | Network      | C7/50-M2-C6/50-M2-C4/50-M2-F1000-F100 (Table I)                    |
     | Efficient    | `efficient` (beyond the paper):                                    |
     |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F200-F100, batch norm after the |
-    |              | stem only (after every convolution it swamps mix-in's side inputs: |
-    |              | see docs/guides/architectures.md); training FLOPs per example 1/25 |
-    |              | of Table I's (baseline, mixin), 1/26 (stack:at=1,                  |
-    |              | activation:hidden=10), 1/35 (stack), 1/11                          |
-    |              | (activation:hidden=1000), 1/21 (kernel)                            |
+    |              | stem only (after every convolution it swamps mix-in's side         |
+    |              | inputs); why, and its training FLOPs against the Table I network:  |
+    |              | docs/guides/architectures.md                                       |
 
     Version history: v1, first version.
     """

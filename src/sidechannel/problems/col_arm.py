@@ -21,7 +21,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.fsio import new_file_mode
+from sidechannel.fsio import atomic_write
 from sidechannel.problems.base import Batch, Problem, register_problem
 from sidechannel.problems.geometry3d import capsule_hits_cylinder, point_segment_dist2
 from sidechannel.robots import tx90l
@@ -212,16 +211,7 @@ def build_path_geometry(steps: int = STEPS) -> PathGeometry:
 
 
 def _save(path: Path, geom: PathGeometry) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-    try:
-        os.chmod(tmp, new_file_mode())  # a new file's permissions, not mkstemp's 0600
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **{k: getattr(geom, k) for k in _FIELDS})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda f: np.savez(f, **{k: getattr(geom, k) for k in _FIELDS}))
 
 
 _MEMO: dict[Path, PathGeometry] = {}
@@ -236,8 +226,9 @@ def cache_file(steps: int = STEPS) -> Path:
 def path_geometry(steps: int = STEPS) -> PathGeometry:
     """The path geometry: from memory, else from the disk cache, else built and cached.
 
-    The file is written to a temporary name in the same folder and renamed into place,
-    so a reader never sees half a file, and concurrent builders just race to the same
+    The file is written through `sidechannel.fsio.atomic_write` (a temporary file in the
+    same folder, flushed and renamed into place), so a reader never sees half a file, a
+    write cut short leaves no cache behind, and concurrent builders just race to the same
     content."""
     path = cache_file(steps)
     if path in _MEMO:
@@ -253,7 +244,7 @@ def path_geometry(steps: int = STEPS) -> PathGeometry:
         geom = build_path_geometry(steps)
         try:
             _save(path, geom)
-        except OSError as err:  # e.g. a read-only home: work from memory, rebuild next time
+        except (OSError, UserError) as err:  # e.g. a read-only home: work from memory, rebuild next time
             warnings.warn(f"cannot cache the Col Arm path geometry in {path.parent} ({err})", stacklevel=2)
     _MEMO[path] = geom
     return geom
@@ -409,34 +400,30 @@ class ColArm(Problem):
     | Collision    | exact capsule-cylinder distance <= the capsule radius (touching        |
     |              | counts)                                                                |
     | Kept sets    | only people sets that the robot hits somewhere on the path             |
-    |              | (`require_collision`, as the paper does for Col 2D F); about 7.5% of   |
-    |              | sets are redrawn                                                       |
+    |              | (`require_collision`, as the paper does for Col 2D F); the others are  |
+    |              | redrawn                                                                |
     | Target       | float32: the least j >= 0 such that the robot at step (k + j) mod 4726 |
     |              | collides; the path repeats, so j <= 4725. With `require_collision`     |
     |              | off, a set never hit gets 4725 (the cap: at least a whole cycle minus  |
     |              | one)                                                                   |
-    | Distribution | 17% zero (colliding now), median 272, mean 558, std 791, 90% below     |
-    |              | 1510 (defaults; benchmarks/generators_ii.py)                           |
+    | Distribution | measured (the share of zeros, median, mean, std, the best grid-only    |
+    |              | RMSE): docs/guides/problems.md                                         |
     | Symmetries   | none declared: the fixed joint path (a mirror would need q1 -> -q1     |
     |              | with the other joints' phases kept) breaks the workspace's symmetries  |
     | Variants     | none calibrated to the paper's Base cell (104): the grid shows the     |
     |              | robot, so it decodes the step, and its best RMSE is that of both       |
     |              | channels, which the paper's Activation cell (84) bounds from above (a  |
-    |              | grid-only RMSE within 15% of 104 would make that cell impossible);     |
-    |              | here at least 57 (bootstrap 95% 44-69; 2,000 scenes, seed 0; 83% of    |
-    |              | it from the 1% of scenes with a grazing contact, hit on this pass or   |
-    |              | a later one; benchmarks/problem_stats.py, docs/results/paperbase.md)   |
+    |              | grid-only RMSE within 15% of 104 would make that cell impossible;      |
+    |              | docs/results/paperbase.md)                                             |
     | Network      | C3/50-M2-C(2,2,3)/50-M2-C(3,3,2)/50-C3/50-F1000-F500 (Table I)         |
     | Efficient    | `efficient` (beyond the paper): C4/16s4n-C3/32s2p-C3/64s2p-F200-F100,  |
     |              | batch norm after the stem only (after every convolution it swamps      |
-    |              | mix-in's side inputs: see docs/guides/architectures.md); training      |
-    |              | FLOPs per example 1/64 of Table I's (baseline, mixin), 1/67 (stack),   |
-    |              | 1/57 (activation:hidden=10), 1/5.0 (activation:hidden=1000, whose map  |
-    |              | net alone costs 0.56 GFLOPs), 1/47 (kernel)                            |
+    |              | mix-in's side inputs); why, and its training FLOPs against the Table I |
+    |              | network: docs/guides/architectures.md                                  |
 
     The path geometry is cached in the user's cache folder (`cache_file()`; override
-    with $SIDECHANNEL_CACHE_DIR), built on first use in about a second (plus numba's
-    one-time compilation) and about 11 MB.
+    with $SIDECHANNEL_CACHE_DIR), built on first use (its size and build time:
+    docs/guides/problems.md).
 
     Version history: v1, first version.
     """

@@ -195,14 +195,14 @@ class Block2D(_LineCollision2D):
     | Target       | int64: 1 iff the closed segment meets the interior of an         |
     |              | occupied cell (exact traversal); touching only a corner or a     |
     |              | face is free, and so is running exactly along a grid line        |
-    | Balance      | 51% collide (defaults); the best grid-only predictor errs 42%,   |
-    |              | the best side-only one 26% (benchmarks/problem_stats.py)         |
+    | Balance      | about half collide (defaults, so that neither channel alone      |
+    |              | predicts the label); measured, with the best grid-only and       |
+    |              | side-only errors: docs/guides/problems.md                        |
     | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
     |              | both end points move together (20 - x keeps the lattice);        |
     |              | label unchanged                                                  |
     | Variants     | `2d-block-paperbase-v1`: `num_boxes` = 16, calibrated to the     |
-    |              | paper's Base cell (27.2%): 73% collide, grid-only 27.2%,         |
-    |              | side-only 14% (benchmarks/problem_stats.py)                      |
+    |              | paper's Base cell (27.2%; docs/results/paperbase.md)             |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -266,14 +266,14 @@ class Indep2D(_LineCollision2D):
     | Target       | int64: 1 iff the closed segment meets the interior of an         |
     |              | occupied cell (exact traversal); touching only a corner or a     |
     |              | face is free, and so is running exactly along a grid line        |
-    | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
-    |              | the best side-only one 33% (benchmarks/problem_stats.py)         |
+    | Balance      | about half collide (defaults, so that neither channel alone      |
+    |              | predicts the label); measured, with the best grid-only and       |
+    |              | side-only errors: docs/guides/problems.md                        |
     | Symmetries   | the 8 of the square (`symmetries`, symmetry.py): cells and       |
     |              | both end points move together (20 - x keeps the lattice);        |
     |              | label unchanged                                                  |
     | Variants     | `2d-indep-paperbase-v1`: `density` = 0.1, calibrated to the      |
-    |              | paper's Base cell (33.8%): 66% collide, grid-only 34.0-34.3%,    |
-    |              | side-only 26% (benchmarks/problem_stats.py)                      |
+    |              | paper's Base cell (33.8%; docs/results/paperbase.md)             |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I)                            |
 
     Version history: v1, first version.
@@ -341,21 +341,19 @@ class Block3D(_LineCollision):
     | Target       | int64: 1 iff the closed segment meets the interior of an         |
     |              | occupied cell (exact traversal); touching only an edge, corner   |
     |              | or face is free                                                  |
-    | Balance      | 50% collide (defaults); the best grid-only predictor errs 43%,   |
-    |              | the best side-only one 41% (benchmarks/problem_stats.py)         |
+    | Balance      | about half collide (defaults, so that neither channel alone      |
+    |              | predicts the label); measured, with the best grid-only and       |
+    |              | side-only errors: docs/guides/problems.md                        |
     | Symmetries   | the 8 of the (x, y) square, z kept (top stays top): cells        |
     |              | and both end points move together; label unchanged               |
     | Variants     | `3d-block-paperbase-v1`: `num_boxes` = 25, calibrated to the     |
-    |              | paper's Base cell (25.2%): 75% collide, grid-only 24.7%,         |
-    |              | side-only 24% (benchmarks/problem_stats.py)                      |
+    |              | paper's Base cell (25.2%; docs/results/paperbase.md)             |
     | Network      | C3/50-M2-C4/30-M2-F100-F100 (Table I, 3D kernels)                |
     | Efficient    | `efficient` (beyond the paper):                                  |
     |              | C2/16s2n-C3/16-M2-C3/32-F100-F100, batch norm after the stem     |
-    |              | only (after every convolution it swamps mix-in's side inputs:    |
-    |              | see docs/guides/architectures.md); training FLOPs per example    |
-    |              | 1/6.9 of Table I's (baseline, mixin), 1/7.5 (stack:at=1), 1/7.4  |
-    |              | (activation:hidden=10), 1/2.9 (activation:hidden=1000, whose map |
-    |              | net alone costs 54 MFLOPs), 1/6.6 (kernel)                       |
+    |              | only (after every convolution it swamps mix-in's side inputs);   |
+    |              | why, and its training FLOPs against the Table I network:         |
+    |              | docs/guides/architectures.md                                     |
 
     Version history: v1, first version.
     """

@@ -326,24 +326,21 @@ class Simulation(Problem):
     | Settled      | no admissible direction has a positive pull: on an edge at the point   |
     |              | nearest the goal, or in a concave corner (overlapping triangles, a     |
     |              | triangle and a wall, two walls)                                        |
-    | Step budget  | `max_events` (1000) events, exhausting it counts as not reached; never |
-    |              | exhausted in 10^5 default examples (at most 14 events seen)            |
+    | Step budget  | `max_events` (1000) events; exhausting it counts as not reached        |
     | Target       | int64: 1 iff the point reaches the goal, 0 iff it settles              |
     | Guarantee    | a start-goal segment that meets no triangle is always 1                |
-    | Balance      | 51% reached (defaults); the best grid-only predictor errs 42.5-44.0%   |
-    |              | (benchmarks/problem_stats.py; the paper's baseline CNN 47%)            |
+    | Balance      | about half reached (defaults); measured, with the best grid-only       |
+    |              | error: docs/guides/problems.md                                         |
     | Symmetries   | the 8 of the square (`symmetries`): cells, start, goal and walls       |
     |              | move together (100 - x rounds to float32); label unchanged             |
     | Variants     | `simulation-paperbase-v1`: `num_triangles` = 110, `radius` = (2, 5),   |
-    |              | calibrated to the paper's Base cell (47.0%): 48% reached, grid-only    |
-    |              | 45.4-47.6% (benchmarks/problem_stats.py)                               |
+    |              | calibrated to the paper's Base cell (47.0%; docs/results/paperbase.md) |
     | Network      | C15/50-M2-C14/30-M3-C5/20-M2-F100-F100 (Table I)                       |
     | Efficient    | `efficient` (beyond the paper):                                        |
     |              | C4/16s4n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100, batch norm after the     |
-    |              | stem only (after every convolution it swamps mix-in's side inputs: see |
-    |              | docs/guides/architectures.md); training FLOPs per example 1/44 of      |
-    |              | Table I's (baseline, mixin), 1/86 (stack), 1/47                        |
-    |              | (activation:hidden=10), 1/20 (activation:hidden=1000), 1/36 (kernel)   |
+    |              | stem only (after every convolution it swamps mix-in's side inputs);    |
+    |              | why, and its training FLOPs against the Table I network:               |
+    |              | docs/guides/architectures.md                                           |
 
     Version history: v1, first version.
     """

@@ -1,0 +1,85 @@
+"""Table II reproduced (Section V): `compare` on each of the paper's problems, one
+comparison folder per problem, all their runs sharing one pool of jobs; then Table II
+over them in table2.md.
+
+Where a comparison ran on a problem's compute-efficient network (`--preset fast`), its
+best architecture is trained again on the Table I network at equal CPU time
+(`sidechannel.experiments.equal_time`), and table2.md gets a section that sets the two
+side by side.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sidechannel.errors import UserError
+from sidechannel.experiments.compare import plan_on_clock, write_meta
+from sidechannel.experiments.equal_time import equal_time_section, plan_table1
+from sidechannel.experiments.launch import check_run_options, execute, parse_problems, threads_per_run
+from sidechannel.experiments.report import write_report, write_table2
+from sidechannel.fsio import check_file_target
+from sidechannel.runs import check_comparison_files
+
+
+def reproduce(
+    problem_ids: list[str],
+    out: str | Path,
+    *,
+    preset: str = "quick",
+    seeds: list[int] = (0,),
+    overrides: dict | None = None,
+    device: str = "auto",
+    progress: bool = True,
+    threads: int | None = None,
+    jobs: int = 1,
+    executor: str = "local",
+    isolate: bool = True,
+) -> Path:
+    """`compare` on each problem (one comparison folder per problem in `out`), all runs
+    sharing one pool of `jobs`; then Table II over them in out/table2.md, which it returns."""
+    check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
+    problem_ids = parse_problems(",".join(problem_ids))  # registered ids with their version: the folders' names
+    plans = [
+        plan_on_clock(
+            pid,
+            out / pid,
+            threads=threads_per_run(threads, jobs),
+            progress=progress,
+            preset=preset,
+            seeds=list(seeds),
+            overrides=overrides,
+            device=device,
+        )
+        for pid in problem_ids
+    ]
+    check_file_target(out / "table2.md")
+    for meta, _ in plans:
+        check_comparison_files(out / meta["problem"])
+    for meta, _ in plans:
+        write_meta(out / meta["problem"], meta)
+    every = [run for _, runs in plans for run in runs]
+    execute(every, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+    folders = [out / meta["problem"] for meta, _ in plans]
+    for folder in folders:
+        write_report(folder)
+    return write_table2(folders, out / "table2.md", sections=[_equal_time(folders, jobs, threads, executor, progress, isolate, device)])
+
+
+def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate, device) -> list[str]:
+    """Where a comparison ran on an efficient network, its best architecture on the Table I
+    network at equal CPU time; the lines of Table II's section on it."""
+    planned = [(folder, t) for folder in folders if (t := plan_table1(folder, threads=threads or 1, device=device)) is not None]
+    if not planned:
+        return []
+    for _, (meta, runs) in planned:
+        write_meta(runs[0].path.parent, meta)
+    execute(
+        [r for _, (_, runs) in planned for r in runs], jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate
+    )
+    pairs = [(folder, runs[0].path.parent) for folder, (_, runs) in planned]
+    for _, t_folder in pairs:
+        write_report(t_folder)
+    return equal_time_section(pairs)
