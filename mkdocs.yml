@@ -87,10 +87,15 @@ nav:
       - sidechannel.train: reference/train.md
       - sidechannel.normalize: reference/normalize.md
       - sidechannel.experiments.compare: reference/compare.md
+      - sidechannel.experiments.reproduce: reference/reproduce.md
+      - sidechannel.experiments.equal_time: reference/equal_time.md
+      - sidechannel.experiments.launch: reference/launch.md
       - sidechannel.experiments.report: reference/report.md
       - sidechannel.experiments.recipes: reference/recipes.md
+      - sidechannel.experiments.scaling: reference/scaling.md
       - sidechannel.experiments.probe: reference/probe.md
       - sidechannel.experiments.tune: reference/tune.md
+      - sidechannel.experiments.tune_space: reference/tune_space.md
       - sidechannel.experiments.tune_report: reference/tune_report.md
       - sidechannel.deploy.predict: reference/predict.md
       - sidechannel.deploy.export: reference/export.md
@@ -105,6 +110,10 @@ nav:
       - sidechannel.experiments.plots: reference/plots.md
       - sidechannel.plugins: reference/plugins.md
       - sidechannel.checkpoints: reference/checkpoints.md
+      - sidechannel.outputs: reference/outputs.md
       - sidechannel.fsio: reference/fsio.md
+      - sidechannel.machine: reference/machine.md
+      - sidechannel.processes: reference/processes.md
+      - sidechannel.figures: reference/figures.md
       - sidechannel.errors: reference/errors.md
       - sidechannel.limits: reference/limits.md
