@@ -7,10 +7,11 @@ only where the tests import this module.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from sidechannel.config import TrainConfig
 from sidechannel.problems import Batch, Problem, list_problems, register_problem
 
 
@@ -75,6 +76,28 @@ class ToyDistance(ToyLookup):
 if ToyLookup.id not in list_problems():
     register_problem(ToyLookup)
     register_problem(ToyDistance)
+
+
+_TINY = TrainConfig(
+    problem="toy-lookup-v1",
+    arch="mixin",
+    train_size=200,
+    val_size=50,
+    test_size=50,
+    batch_size=16,
+    steps=4,
+    eval_every=4,
+    eval_subset=50,
+    smooth=1,
+    device="cpu",
+)
+
+
+def tiny_config(**changes) -> TrainConfig:
+    """A run of seconds on the CPU: Toy lookup, mixin, 200 training examples, 50 for
+    validation and for test, 4 steps of 16 examples, evaluated at the end; `changes` set
+    any other field (a test that trains longer names every size it uses)."""
+    return replace(_TINY, **changes)
 
 
 def ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> None:

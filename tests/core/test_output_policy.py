@@ -20,31 +20,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import toy_problem  # noqa: F401  (registers the toy problems)
 from runners import in_process, one_line_error
+from toy_problem import tiny_config  # also registers the toy problems
 
 from sidechannel import fsio, runs
-from sidechannel.config import TrainConfig
 from sidechannel.data import save_batch
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import train
 
 TOY = get_problem("toy-lookup-v1")
-TINY = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=300,
-    val_size=50,
-    test_size=50,
-    batch_size=16,
-    steps=4,
-    eval_every=2,
-    eval_subset=20,
-    smooth=1,
-    checkpoint_every=2,
-    device="cpu",
-)
+TINY = tiny_config(train_size=300, eval_every=2, eval_subset=20, checkpoint_every=2)
 
 
 def _refused(monkeypatch, capsys, *args) -> str:
@@ -67,6 +53,16 @@ def _snapshot(*paths: Path) -> dict:
 
 def _tree(folder: Path) -> set[str]:
     return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+def _link_to_precious(link: Path, text: str) -> tuple[Path, Path]:
+    """Make `link`'s folder and in it `link`, a symbolic link to a new file `precious<suffix>`
+    (holding `text`) beside that folder: (file, link), what a refused write must leave as it was."""
+    link.parent.mkdir()
+    target = link.parent.parent / f"precious{link.suffix}"
+    target.write_text(text)
+    link.symlink_to(target)
+    return target, link
 
 
 @pytest.fixture(scope="module")
@@ -186,34 +182,28 @@ def test_a_symbolic_link_is_never_written_through(tmp_path, run, data, npy, monk
 
 def test_a_link_in_place_of_a_run_file_is_refused_before_training(tmp_path, monkeypatch):
     out = tmp_path / "run"
-    out.mkdir()
-    target = tmp_path / "precious.json"
-    target.write_text("{}")
-    (out / "summary.json").symlink_to(target)
-    before = _snapshot(target, out / "summary.json")
+    watched = _link_to_precious(out / "summary.json", "{}")
+    before = _snapshot(*watched)
     monkeypatch.setattr("sidechannel.train.Run", lambda *a, **k: pytest.fail("training started"))
     with pytest.raises(UserError, match=r"summary\.json is a symbolic link to .*precious\.json; refusing to write through it"):
         train(TINY, out, progress=False)
-    assert _snapshot(target, out / "summary.json") == before
+    assert _snapshot(*watched) == before
     assert _tree(out) <= {"summary.json", ".lock"}  # no config.json, metrics or checkpoint
 
 
 def test_a_link_in_a_comparison_folder_is_refused_before_any_run(tmp_path, monkeypatch, capsys):
     cmp = tmp_path / "cmp"
-    cmp.mkdir()
-    target = tmp_path / "precious.md"
-    target.write_text("mine")
-    (cmp / "report.md").symlink_to(target)
-    before = _snapshot(target, cmp / "report.md")
+    watched = _link_to_precious(cmp / "report.md", "mine")
+    before = _snapshot(*watched)
     monkeypatch.setattr("sidechannel.experiments.compare.execute", lambda *a, **k: pytest.fail("the runs started"))
     message = _refused(monkeypatch, capsys, "compare", "toy-lookup", "--arch", "mixin", "--steps", "2", "--out", cmp, "--no-progress")
     assert "report.md is a symbolic link to" in message
-    assert _snapshot(target, cmp / "report.md") == before
+    assert _snapshot(*watched) == before
     assert not (cmp / "compare.json").exists()
     # `plot report` rewrites the report of a comparison: the same link is refused there.
     (cmp / "compare.json").write_text("{}")
     assert "report.md is a symbolic link to" in _refused(monkeypatch, capsys, "plot", "report", cmp)
-    assert _snapshot(target, cmp / "report.md") == before
+    assert _snapshot(*watched) == before
 
 
 def test_appending_to_a_run_log_never_follows_a_link(tmp_path, monkeypatch):

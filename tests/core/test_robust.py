@@ -21,10 +21,10 @@ import h5py
 import numpy as np
 import pytest
 import torch
-import toy_problem  # noqa: F401  (registers the toy problems)
 import typer
 from cli_batch import run_many
 from runners import alive, children, fresh_env, in_process, one_line_error, start_process, wait_until
+from toy_problem import tiny_config  # also registers the toy problems
 from typer.testing import CliRunner
 
 from sidechannel import checkpoints, fsio
@@ -38,19 +38,7 @@ from sidechannel.runs import load_checkpoint
 from sidechannel.train import train
 
 BLOCK = get_problem("2d-block-v1")
-TOY = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=600,
-    test_size=100,
-    batch_size=32,
-    steps=20,
-    eval_every=10,
-    eval_subset=50,
-    smooth=2,
-    checkpoint_every=10,
-    device="cpu",
-)
+TOY = tiny_config(train_size=600, val_size=2_000, test_size=100, batch_size=32, steps=20, eval_every=10, smooth=2, checkpoint_every=10)
 
 
 # --- output paths ----------------------------------------------------------------------

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import toy_problem  # noqa: F401  (registers the toy problems)
 from runners import start_process
+from toy_problem import ddp_worker, tiny_config  # also registers the toy problems
 
 from sidechannel.batches import batch_indices
 from sidechannel.config import TrainConfig
@@ -27,20 +27,10 @@ from sidechannel.tasks import CLASSIFICATION
 from sidechannel.train import train
 
 TESTS = Path(__file__).parents[1]
-BASE = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=5000,
-    test_size=400,
-    batch_size=32,
-    steps=300,
-    eval_every=25,
-    eval_subset=200,
-    smooth=4,
-    checkpoint_every=100,
-    device="cpu",
-    precision="fp32",
-)
+BASE = tiny_config(
+    train_size=5000, val_size=2_000, test_size=400, batch_size=32, steps=300, eval_every=25, eval_subset=200, smooth=4,
+    checkpoint_every=100, precision="fp32",
+)  # fmt: skip
 
 
 def weights(run: Path) -> dict[str, torch.Tensor]:
@@ -177,7 +167,7 @@ def _free_port() -> int:
 
 def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     cfg = replace(BASE, steps=20, batch_size=16, eval_every=10, checkpoint_every=10)
-    torch.multiprocessing.spawn(toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
+    torch.multiprocessing.spawn(ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
     train(cfg, tmp_path / "single", progress=False)
     wa, wb = weights(tmp_path / "ddp"), weights(tmp_path / "single")
     for k in wa:
@@ -192,7 +182,7 @@ def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
     # Each rank's own clock would stop them at different steps and hang the gradient
     # all-reduce; rank 0's reading is broadcast, so both stop together, annealed.
     cfg = replace(BASE, steps=10**6, batch_size=16, eval_every=10**5, schedule="cosine-time", time_limit=1.0, clock="cpu")
-    torch.multiprocessing.spawn(toy_problem.ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
+    torch.multiprocessing.spawn(ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
     summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
     assert summary["status"] == "time limit" and 0 < summary["steps"] < 10**6
     from sidechannel.runs import load_checkpoint

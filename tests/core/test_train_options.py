@@ -9,28 +9,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import toy_problem  # noqa: F401  (registers the toy problems)
+from toy_problem import tiny_config  # also registers the toy problems
 
 from sidechannel.batches import OnlineBatches
-from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import lr_at, train
 
-BASE = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=2000,
-    test_size=300,
-    batch_size=32,
-    steps=60,
-    eval_every=20,
-    eval_subset=100,
-    smooth=2,
-    checkpoint_every=30,
-    device="cpu",
-    precision="fp32",
-)
+BASE = tiny_config(
+    train_size=2000, val_size=2_000, test_size=300, batch_size=32, steps=60, eval_every=20, eval_subset=100, smooth=2,
+    checkpoint_every=30, precision="fp32",
+)  # fmt: skip
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

@@ -41,6 +41,12 @@ def save(folder: Path, main, side, target) -> list[str]:
     return ["--main", str(folder / "main.npy"), "--side", str(folder / "side.npy"), "--target", str(folder / "target.npy")]
 
 
+def import_ok(monkeypatch, capsys, *args) -> None:
+    """`sidechannel import ARGS`, which must succeed."""
+    code, _, err = in_process(monkeypatch, capsys, "import", *args)
+    assert code == 0, err
+
+
 # --- import ----------------------------------------------------------------------------
 
 
@@ -74,26 +80,8 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     npz = tmp_path / "all.npz"
     np.savez(npz, main=main, side=side, target=target)
     out = tmp_path / "r.h5"
-    code, _, err = in_process(
-        monkeypatch,
-        capsys,
-        "import",
-        "--npz",
-        str(npz),
-        "--task",
-        "regression",
-        "--name",
-        "arm.v2",
-        "--target-range",
-        "-2,5",
-        "--side-range",
-        "0,10",
-        "--spec",
-        "C2/4-F8",
-        "--out",
-        str(out),
-    )
-    assert code == 0, err
+    declared = "--task regression --name arm.v2 --target-range -2,5 --side-range 0,10 --spec C2/4-F8".split()
+    import_ok(monkeypatch, capsys, "--npz", npz, *declared, "--out", out)
     with open_dataset(out) as ds:
         p, batch = ds.problem, ds.load()
         described = json.loads(ds.attrs["problem"])
@@ -104,26 +92,8 @@ def test_declared_ranges_3d_int_grids_and_npz(tmp_path, monkeypatch, capsys):
     assert described["kind"] == "imported" and described["grid_shape"] == [6, 7, 5] and described["measured"] == []
     # One --side-range per entry, in order, and a measured regression range.
     out2 = tmp_path / "r2.h5"
-    code, _, err = in_process(
-        monkeypatch,
-        capsys,
-        "import",
-        "--npz",
-        str(npz),
-        "--task",
-        "regression",
-        "--name",
-        "arm2",
-        "--side-range",
-        "0,10",
-        "--side-range",
-        "-1,11",
-        "--side-range",
-        "0,20",
-        "--out",
-        str(out2),
-    )
-    assert code == 0, err
+    ranges = "--task regression --name arm2 --side-range 0,10 --side-range -1,11 --side-range 0,20".split()
+    import_ok(monkeypatch, capsys, "--npz", npz, *ranges, "--out", out2)
     with open_dataset(out2) as ds:
         assert ds.problem.side_low == (0.0, -1.0, 0.0) and ds.problem.side_high == (10.0, 11.0, 20.0)
         lo, hi = ds.problem.target_range
@@ -277,23 +247,8 @@ def imported(tmp_path, monkeypatch, capsys):
         folder = tmp_path / name.removesuffix(".h5")
         folder.mkdir()
         main, side, target = toy_arrays(n, seed)
-        code, _, err = in_process(
-            monkeypatch,
-            capsys,
-            "import",
-            *save(folder, main, side, target),
-            "--task",
-            "classification",
-            "--name",
-            "toy",
-            "--side-range",
-            "0,1",
-            "--side-range",
-            "-3,5",
-            "--out",
-            str(tmp_path / name),
-        )
-        assert code == 0, err
+        options = "--task classification --name toy --side-range 0,1 --side-range -3,5".split()
+        import_ok(monkeypatch, capsys, *save(folder, main, side, target), *options, "--out", tmp_path / name)
         paths.append((tmp_path / name, target))
     return paths
 
@@ -342,19 +297,9 @@ def test_train_mistakes_on_an_imported_file(tmp_path, monkeypatch, capsys, impor
     other = tmp_path / "other"
     other.mkdir()
     main, side, target = toy_arrays(30, shape=(5, 5))
-    code, _, err = in_process(
-        monkeypatch,
-        capsys,
-        "import",
-        *save(other, main, side, target),
-        "--task",
-        "classification",
-        "--name",
-        "toy",
-        "--out",
-        str(tmp_path / "small.h5"),
+    import_ok(
+        monkeypatch, capsys, *save(other, main, side, target), "--task", "classification", "--name", "toy", "--out", tmp_path / "small.h5"
     )
-    assert code == 0, err
     with pytest.raises(UserError, match=r"small.h5 holds toy \(5x5 grid, side 2, classification, 2 classes\), which does not fit"):
         resolve_problem(None, None, data, tmp_path / "small.h5")
     assert not (tmp_path / "r").exists()

@@ -14,29 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import toy_problem  # noqa: F401  (registers the toy problems)
 from runners import fresh_process, in_process
+from toy_problem import tiny_config  # also registers the toy problems
 
 from sidechannel import Predictor
-from sidechannel.config import TrainConfig
 from sidechannel.deploy.export import export_run, run_onnx, run_torchscript
 from sidechannel.errors import UserError
 from sidechannel.models import list_models
 from sidechannel.train import train
 
-TINY = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=200,
-    val_size=50,
-    test_size=50,
-    batch_size=16,
-    steps=4,
-    eval_every=4,
-    eval_subset=50,
-    smooth=1,
-    device="cpu",
-)
+TINY = tiny_config()
 SMALL = {"activation": ":hidden=16", "hybrid": ":hidden=16", "kernel": ":hidden=8"}
 FAST_ONNX = ("kernel", "activation")  # the per-example convolutions, and the paper's lead architecture
 

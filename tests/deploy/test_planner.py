@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 import pytest
+from toy_problem import tiny_config
 
-from sidechannel.config import TrainConfig
 from sidechannel.deploy import planner as pl
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
@@ -116,20 +116,7 @@ def test_cli_plan_prints_the_comparison_and_draws(tmp_path):
 
     from sidechannel.cli import app
 
-    cfg = TrainConfig(
-        problem="2d-block-v1",
-        arch="mixin",
-        spec="C3/4-M2-F8",
-        train_size=200,
-        test_size=50,
-        batch_size=16,
-        steps=4,
-        eval_every=4,
-        eval_subset=50,
-        smooth=1,
-        device="cpu",
-    )
-    train(cfg, tmp_path / "run", progress=False)
+    train(tiny_config(problem="2d-block-v1", spec="C3/4-M2-F8", val_size=2_000), tmp_path / "run", progress=False)
     png, out = tmp_path / "plan.png", tmp_path / "plan.json"
     result = CliRunner().invoke(
         app, ["plan", str(tmp_path / "run"), "--scenes", "3", "--nodes", "20", "--rounds", "2", "--picture", str(png), "--json", str(out)]

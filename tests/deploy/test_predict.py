@@ -10,11 +10,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import toy_problem  # noqa: F401  (registers the toy problems)
 from runners import fresh_process
+from toy_problem import tiny_config  # also registers the toy problems
 
 from sidechannel import Predictor
-from sidechannel.config import TrainConfig
 from sidechannel.data import save_batch
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
@@ -22,19 +21,9 @@ from sidechannel.stats import error_interval
 from sidechannel.streams import STREAM_TEST_SET, seeded
 from sidechannel.train import train
 
-TINY = TrainConfig(
-    problem="toy-lookup-v1",
-    arch="mixin",
-    train_size=600,
-    test_size=300,
-    batch_size=32,
-    steps=40,
-    eval_every=20,
-    eval_subset=100,
-    smooth=2,
-    device="cpu",
-    precision="fp32",
-)
+TINY = tiny_config(
+    train_size=600, val_size=2_000, test_size=300, batch_size=32, steps=40, eval_every=20, eval_subset=100, smooth=2, precision="fp32",
+)  # fmt: skip
 
 
 @pytest.fixture(scope="module")

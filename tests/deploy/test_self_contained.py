@@ -16,12 +16,11 @@ import h5py
 import numpy as np
 import pytest
 import torch
-import toy_problem  # noqa: F401  (registers the toy problems)
+from toy_problem import tiny_config  # also registers the toy problems
 from typer.testing import CliRunner
 
 from sidechannel import Predictor, checkpoints
 from sidechannel.cli import app
-from sidechannel.config import TrainConfig
 from sidechannel.data import import_arrays, write_dataset
 from sidechannel.deploy.export import export_run, run_torchscript
 from sidechannel.errors import UserError
@@ -30,20 +29,7 @@ from sidechannel.problems import get_problem
 from sidechannel.runs import load_checkpoint
 from sidechannel.train import evaluate_test, train
 
-CFG = TrainConfig(
-    problem="toy",
-    arch="mixin",
-    val_size=50,
-    test_size=50,
-    batch_size=16,
-    steps=4,
-    eval_every=4,
-    eval_subset=50,
-    smooth=1,
-    checkpoint_every=2,
-    device="cpu",
-    precision="fp32",
-)
+CFG = tiny_config(problem="toy", checkpoint_every=2, precision="fp32")  # trains on a file: train_size is not read
 SIDE_RANGE = ["0,1", "-3,5"]
 
 

@@ -9,11 +9,10 @@ from dataclasses import dataclass, replace
 import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
-from toy_problem import ToyLookup
+from toy_problem import ToyLookup, tiny_config
 from typer.testing import CliRunner
 
 from sidechannel.cli import app
-from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import plan
 from sidechannel.experiments.tune import tune
@@ -232,20 +231,9 @@ def test_models_command_takes_the_name():
     assert "C3/4s2pn-C2/4n-F16" in result.output
 
 
-TINY = TrainConfig(
-    problem="toy-named-v1",
-    arch="mixin",
-    train_size=64,
-    val_size=32,
-    test_size=32,
-    batch_size=16,
-    steps=2,
-    eval_every=2,
-    eval_subset=32,
-    smooth=1,
-    checkpoint_every=2,
-    device="cpu",
-)
+TINY = tiny_config(
+    problem="toy-named-v1", train_size=64, val_size=32, test_size=32, steps=2, eval_every=2, eval_subset=32, checkpoint_every=2,
+)  # fmt: skip
 
 
 def test_a_run_saves_the_layer_string_and_resumes_by_name(tmp_path):

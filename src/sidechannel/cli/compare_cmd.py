@@ -10,9 +10,8 @@ from typing import Annotated, Optional
 import typer
 
 from sidechannel.cli import app
-from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
+from sidechannel.cli.config_options import given_overrides, override_parameters, with_parameters
 from sidechannel.cli.paths import output_path
-from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
 from sidechannel.experiments.presets import PAPER_PROBLEMS, PRESETS
 
@@ -24,6 +23,13 @@ _JOBS_HELP = "Runs at once; each gets max(1, cores // jobs) torch threads unless
 _SEEDS_HELP = "Comma-separated seeds (of data, order and initialization); several give mean ± std per cell."
 # "\[ray]": rich markup would take [ray] for a style tag and drop it from the help.
 _EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pip install 'sidechannel\\[ray]')."
+
+# The run options compare and reproduce share, each declared once.
+_Seeds = Annotated[str, typer.Option(help=_SEEDS_HELP)]
+_Executor = Annotated[str, typer.Option(help=_EXECUTOR_HELP)]
+_Device = Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")]
+_Threads = Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")]
+_Progress = Annotated[bool, typer.Option(help="Show the progress of the runs.")]
 
 
 def exit_if_failed(folders: list[Path]) -> None:
@@ -42,23 +48,15 @@ def exit_if_failed(folders: list[Path]) -> None:
         raise typer.Exit(1)
 
 
-def _run_parameters(skip: tuple[str, ...]) -> list:
-    """TrainConfig's fields as options that override the preset's budget: none has a
-    default, so only the ones given on the command line count (`given_fields`)."""
-    params = config_parameters(TrainConfig, skip=skip, rename={"problem_params": "param"})
-    return [p.replace(default=None) for p in params]
+def _check_runs(*, preset: str, jobs: str, seeds: str, threads: int | None, executor: str, device: str) -> tuple[int, list[int]]:
+    """Check the options that every run of a comparison shares, before any starts; the
+    number of jobs and the seeds."""
+    from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_seeds
 
-
-def _overrides(ctx: typer.Context, fields: dict, problem_id: str | None = None) -> dict:
-    """The TrainConfig fields given on the command line, as TrainConfig values."""
-    from sidechannel.problems.base import parse_params
-
-    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
-    if "problem_params" in overrides:
-        overrides["problem_params"] = parse_params(problem_id, overrides["problem_params"])
-    if "error_levels" in overrides:
-        overrides["error_levels"] = tuple(overrides["error_levels"])
-    return overrides
+    n_jobs = parse_jobs(jobs)
+    seed_list = parse_seeds(seeds)
+    check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
+    return n_jobs, seed_list
 
 
 # Compare's own --arch, --seeds, --data and --device stand for those fields.
@@ -83,28 +81,25 @@ def compare(
         Optional[Path],
         typer.Option(help="Comparison folder; default runs/compare__{problem}__{preset and overrides}__{seeds}. Running again resumes it."),
     ] = None,
-    seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
+    seeds: _Seeds = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP)] = "1",
-    executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
+    executor: _Executor = "local",
     data: Annotated[
         Optional[str], typer.Option(help="Dataset file to train on instead of generating (e.g. from `sidechannel import`).")
     ] = None,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
+    device: _Device = "auto",
+    threads: _Threads = None,
+    progress: _Progress = True,
     **fields,
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
     from sidechannel.data import resolve_problem
     from sidechannel.experiments.compare import compare as run_compare
     from sidechannel.experiments.compare import comparison_name
-    from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_seeds
 
-    n_jobs = parse_jobs(jobs)
-    seed_list = parse_seeds(seeds)
-    check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
+    n_jobs, seed_list = _check_runs(preset=preset, jobs=jobs, seeds=seeds, threads=threads, executor=executor, device=device)
     pid = resolve_problem(problem, None, data, fields["test_data"]).id
-    overrides = _overrides(ctx, fields, pid)
+    overrides = given_overrides(ctx, fields, pid)
     out = out or Path("runs") / comparison_name(pid, preset, seed_list, overrides)
     run_compare(
         pid,
@@ -135,24 +130,22 @@ def reproduce(
     out: Annotated[
         Optional[Path], typer.Option(help="Folder; default runs/reproduce__{preset and overrides}__{seeds}. Running again resumes it.")
     ] = None,
-    seeds: Annotated[str, typer.Option(help=_SEEDS_HELP)] = "0",
+    seeds: _Seeds = "0",
     jobs: Annotated[str, typer.Option(help=_JOBS_HELP + " The runs of all problems share the jobs.")] = "1",
-    executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
+    executor: _Executor = "local",
+    device: _Device = "auto",
+    threads: _Threads = None,
+    progress: _Progress = True,
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
     from sidechannel.experiments.compare import budget_label
-    from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_problems, parse_seeds
+    from sidechannel.experiments.launch import parse_problems
     from sidechannel.experiments.reproduce import reproduce as run_reproduce
 
-    n_jobs = parse_jobs(jobs)
-    seed_list = parse_seeds(seeds)
-    check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor=executor, device=device)
+    n_jobs, seed_list = _check_runs(preset=preset, jobs=jobs, seeds=seeds, threads=threads, executor=executor, device=device)
     ids = parse_problems(problems if problems is not None else ",".join(PAPER_PROBLEMS))
-    overrides = _overrides(ctx, fields)
+    overrides = given_overrides(ctx, fields)
     out = out or Path("runs") / f"reproduce__{budget_label(preset, overrides)}__{'-'.join(map(str, seed_list))}"
     path = run_reproduce(
         ids,
@@ -171,8 +164,8 @@ def reproduce(
     exit_if_failed([out / pid for pid in ids])
 
 
-app.command("compare")(with_parameters(compare, _run_parameters(_COMPARE_SKIP)))
-app.command("reproduce")(with_parameters(reproduce, _run_parameters(_REPRODUCE_SKIP)))
+app.command("compare")(with_parameters(compare, override_parameters(_COMPARE_SKIP)))
+app.command("reproduce")(with_parameters(reproduce, override_parameters(_REPRODUCE_SKIP)))
 
 
 @plot_app.command("curves")

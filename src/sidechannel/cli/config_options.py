@@ -16,6 +16,9 @@ from typing import Annotated, Any, Literal, Optional
 import docstring_parser
 import typer
 
+from sidechannel.config import TrainConfig
+from sidechannel.problems.base import parse_params
+
 
 def field_docs(cls: type) -> dict[str, str]:
     """The attribute docstring of each field of a dataclass, whitespace collapsed."""
@@ -69,3 +72,21 @@ def with_parameters(func: Callable, params: list[inspect.Parameter]) -> Callable
 def given_fields(ctx: typer.Context, fields: dict) -> list[str]:
     """The names in `fields` whose values the user gave (not typer's defaults)."""
     return [name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"]
+
+
+def override_parameters(skip: tuple[str, ...]) -> list[inspect.Parameter]:
+    """TrainConfig's fields, less `skip`, as options that override an experiment's settings
+    (a preset's budget, a study's defaults): none has a default, so only the ones given on
+    the command line count (`given_overrides`)."""
+    params = config_parameters(TrainConfig, skip=skip, rename={"problem_params": "param"})
+    return [p.replace(default=None) for p in params]
+
+
+def given_overrides(ctx: typer.Context, fields: dict, problem_id: str | None = None) -> dict:
+    """The TrainConfig fields given on the command line, as TrainConfig values."""
+    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
+    if "problem_params" in overrides:
+        overrides["problem_params"] = parse_params(problem_id, overrides["problem_params"])
+    if "error_levels" in overrides:
+        overrides["error_levels"] = tuple(overrides["error_levels"])
+    return overrides

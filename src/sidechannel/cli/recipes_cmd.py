@@ -9,8 +9,7 @@ import typer
 
 from sidechannel.cli import app
 from sidechannel.cli.compare_cmd import exit_if_failed
-from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
-from sidechannel.config import TrainConfig
+from sidechannel.cli.config_options import given_overrides, override_parameters, with_parameters
 from sidechannel.errors import UserError
 
 # What the recipes are (precision, online, augment, schedule, warmup), what the time budget
@@ -70,14 +69,9 @@ def recipes(
     from sidechannel.experiments.recipes import recipe_comparison, recipe_folders
     from sidechannel.models import parse_arch
     from sidechannel.problems import get_problem
-    from sidechannel.problems.base import parse_params
 
     p = get_problem(problem)
-    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
-    if "problem_params" in overrides:
-        overrides["problem_params"] = parse_params(p.id, overrides["problem_params"])
-    if "error_levels" in overrides:
-        overrides["error_levels"] = tuple(overrides["error_levels"])
+    overrides = given_overrides(ctx, fields, p.id)
     for a in arch:
         parse_arch(a)
     for name, value in (
@@ -112,9 +106,5 @@ def recipes(
     exit_if_failed(recipe_folders(out, arch))
 
 
-def _parameters() -> list:
-    """The TrainConfig fields a recipe comparison leaves open, as options for every run."""
-    return [p.replace(default=None) for p in config_parameters(TrainConfig, skip=_SKIP, rename={"problem_params": "param"})]
-
-
-app.command("recipes")(with_parameters(recipes, _parameters()))
+# The TrainConfig fields a recipe comparison leaves open, as options for every run.
+app.command("recipes")(with_parameters(recipes, override_parameters(_SKIP)))

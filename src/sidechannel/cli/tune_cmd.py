@@ -10,8 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from sidechannel.cli import app
-from sidechannel.cli.config_options import config_parameters, given_fields, with_parameters
-from sidechannel.config import TrainConfig
+from sidechannel.cli.config_options import given_overrides, override_parameters, with_parameters
 from sidechannel.errors import UserError
 
 # The help is rich markup: "\\[" keeps a bracket that would be read as a style tag.
@@ -61,18 +60,13 @@ def tune(
     """Search the fusion families, their options and the training settings for the lowest validation error; report the best."""
     from sidechannel.data import resolve_problem
     from sidechannel.experiments.tune import tune as run_tune
-    from sidechannel.problems.base import parse_params
 
     if problem is None and data is None:
         raise UserError("give --problem or --data")
     if seed < 0:
         raise UserError(f"--seed {seed}: must be >= 0")
     p = resolve_problem(problem, None, data)
-    overrides = {name: fields[name] for name in given_fields(ctx, fields)}
-    if "problem_params" in overrides:
-        overrides["problem_params"] = parse_params(p.id, overrides["problem_params"])
-    if "error_levels" in overrides:
-        overrides["error_levels"] = tuple(overrides["error_levels"])
+    overrides = given_overrides(ctx, fields, p.id)
     path = run_tune(
         p.id if data is None else problem,
         out or Path("runs") / f"tune__{p.id}",
@@ -100,11 +94,6 @@ def tune(
         raise typer.Exit(1)  # every trial failed: the report lists why
 
 
-def _parameters() -> list:
-    """TrainConfig's fields as options every trial takes instead of the preset's (the
-    searched ones are the space's to choose; a given value is their default)."""
-    params = config_parameters(TrainConfig, skip=_SKIP, rename={"problem_params": "param"})
-    return [p.replace(default=None) for p in params]
-
-
-app.command("tune")(with_parameters(tune, _parameters()))
+# TrainConfig's fields as options every trial takes instead of the preset's (the searched
+# ones are the space's to choose; a given value is their default).
+app.command("tune")(with_parameters(tune, override_parameters(_SKIP)))

@@ -42,7 +42,7 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.problems import Batch, Problem, list_problems
-from sidechannel.problems.base import problem_class
+from sidechannel.problems.base import draw_grid, problem_class
 from sidechannel.problems.geometry import LATTICE
 from sidechannel.streams import STREAM_PLANNER, STREAM_PLANNER_SCENES, seeded
 
@@ -320,8 +320,7 @@ def draw(ax, scene: Scene, result: Plan, title: str = "") -> None:
     checked_blocked = [e for e, v in result.known.items() if not v]
     unchecked = [] if result.predicted is None else [e for e in np.flatnonzero(result.predicted) if e not in result.known]
     if dims == 2:
-        w, h = scene.grid.shape
-        ax.imshow(scene.grid.T, origin="lower", cmap="gray_r", vmin=0, vmax=1.6, extent=(0, w, 0, h), interpolation="nearest")
+        draw_grid(ax, scene.grid, vmax=1.6)
         if scene.triangles is not None:
             for tri in scene.triangles:
                 ax.fill(tri[:, 0], tri[:, 1], facecolor="none", edgecolor="black", lw=0.6)
@@ -336,9 +335,6 @@ def draw(ax, scene: Scene, result: Plan, title: str = "") -> None:
             ax.plot(motion[:, 0], motion[:, 1], color="tab:green", lw=2.2)
         ax.plot(*scene.start, "o", color="tab:green", ms=8, mec="black", ls="none", label="start")
         ax.plot(*scene.goal, "s", color="tab:green", ms=8, mec="black", ls="none", label="goal")
-        ax.set_xlim(0, w)
-        ax.set_ylim(0, h)
-        ax.set_aspect("equal")
     else:
         ax.voxels(scene.grid.astype(bool), facecolors=(0.3, 0.3, 0.3, 0.12), edgecolor=(0, 0, 0, 0.05), linewidth=0.2)
         for ids, color, lw in ((checked_blocked, "tab:red", 0.5), (checked_free, "0.45", 0.5)):
@@ -353,7 +349,7 @@ def draw(ax, scene: Scene, result: Plan, title: str = "") -> None:
         for axis, size in zip("xyz", scene.grid.shape):
             getattr(ax, f"set_{axis}lim")(0, size)
         ax.set_box_aspect((1, 1, 1))
-    ax.set_xticks([])
-    ax.set_yticks([])
+        ax.set_xticks([])
+        ax.set_yticks([])
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     ax.set_title(title, fontsize=9)

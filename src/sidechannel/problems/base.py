@@ -158,6 +158,18 @@ class Problem:
         raise NotImplementedError(f"problem {self.id} has no picture")
 
 
+def draw_grid(ax, grid: np.ndarray, *, vmax: float = 1.0) -> None:
+    """A 2D grid (w, h) on `ax` in cell coordinates, cell (i, j) covering [i, i+1) x
+    [j, j+1), occupied cells dark (value / vmax); the workspace square, no ticks."""
+    w, h = grid.shape
+    ax.imshow(grid.T, origin="lower", cmap="gray_r", vmin=0, vmax=vmax, extent=(0, w, 0, h), interpolation="nearest")
+    ax.set_xlim(0, w)
+    ax.set_ylim(0, h)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
 SPEC_NAME = re.compile(r"[a-z][a-z0-9_]*")  # layer tokens start upper case: C, M, F
 
 

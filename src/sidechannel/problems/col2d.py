@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
+from sidechannel.problems.base import Batch, Problem, draw_grid, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells, rasterize_disks
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 from sidechannel.tasks import REGRESSION, Task
@@ -104,15 +104,6 @@ def closed_path(steps: int, radius: float, wobble: float, lobes: int) -> np.ndar
     path = np.column_stack([np.interp(at, arc, xy[:, 0]), np.interp(at, arc, xy[:, 1])])
     path.setflags(write=False)
     return path
-
-
-def _draw_grid(ax, grid: np.ndarray) -> None:
-    ax.imshow(grid.T, origin="lower", cmap="gray_r", vmin=0, vmax=1, extent=(0, _SIZE, 0, _SIZE), interpolation="nearest")
-    ax.set_xlim(0, _SIZE)
-    ax.set_ylim(0, _SIZE)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
 
 
 class _Col2D(Problem):
@@ -245,7 +236,7 @@ class Col2DF(_Col2D):
         return d.argmin(axis=1)
 
     def draw(self, ax, batch: Batch, i: int) -> None:
-        _draw_grid(ax, batch.main[i])
+        draw_grid(ax, batch.main[i])
         path = self.path
         loop = np.vstack([path, path[:1]])
         ax.plot(loop[:, 0], loop[:, 1], color="tab:red", lw=1, alpha=0.6)
@@ -428,7 +419,7 @@ class Col2DV(_Col2D):
         return np.concatenate([pos, vel], axis=1), t.astype(np.float32)
 
     def draw(self, ax, batch: Batch, i: int) -> None:
-        _draw_grid(ax, batch.main[i])
+        draw_grid(ax, batch.main[i])
         x, y, vx, vy = batch.side[i].astype(np.float64)
         t = float(batch.target[i])
         ax.plot([x, x + t * vx], [y, y + t * vy], color="tab:red", lw=2)

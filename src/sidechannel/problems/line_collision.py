@@ -16,7 +16,7 @@ from typing import ClassVar
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
+from sidechannel.problems.base import Batch, Problem, draw_grid, register_problem, register_variant
 from sidechannel.problems.geometry import LATTICE, paint_boxes, pick_free_cells, segments_hit, segments_hit_grid
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 from sidechannel.tasks import CLASSIFICATION, Task
@@ -124,14 +124,10 @@ class _LineCollision(Problem):
         hit = bool(batch.target[i])
         color = "tab:red" if hit else "tab:green"
         if dims == 2:
-            w, h = self.grid_shape
-            ax.imshow(batch.main[i].T, origin="lower", cmap="gray_r", vmin=0, vmax=1, extent=(0, w, 0, h), interpolation="nearest")
+            draw_grid(ax, batch.main[i])
             ax.plot(*zip(start, goal), color=color, lw=2)
             ax.plot(*start, "o", color=color, ms=7)
             ax.plot(*goal, "s", color=color, ms=7)
-            ax.set_xlim(0, w)
-            ax.set_ylim(0, h)
-            ax.set_aspect("equal")
             ax.set_xlabel("\u25cf start   \u25a0 goal", fontsize=8, color="0.4")
         else:
             ax.voxels(batch.main[i].astype(bool), facecolors=(0.3, 0.3, 0.3, 0.25), edgecolor=(0, 0, 0, 0.15), linewidth=0.3)
@@ -141,10 +137,10 @@ class _LineCollision(Problem):
             for axis, size in zip("xyz", self.grid_shape):
                 getattr(ax, f"set_{axis}lim")(0, size)
             ax.set_box_aspect((1, 1, 1))
+            ax.set_xticks([])
+            ax.set_yticks([])
             ax.set_zticks([])
             ax.text2D(0.5, 0.0, "\u25cf start (top)   \u25a0 goal (bottom)", transform=ax.transAxes, ha="center", fontsize=8, color="0.4")
-        ax.set_xticks([])
-        ax.set_yticks([])
         ax.set_title("collides" if hit else "free", color=color)
 
 

@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.problems.base import Batch, Problem, register_problem, register_variant
+from sidechannel.problems.base import Batch, Problem, draw_grid, register_problem, register_variant
 from sidechannel.problems.geometry import pick_free_cells
 from sidechannel.problems.symmetry import SQUARE, square_transform_grid, square_transform_side
 from sidechannel.tasks import CLASSIFICATION, Task
@@ -452,8 +452,8 @@ class Simulation(Problem):
     def draw(self, ax, batch: Batch, i: int) -> None:
         """Fig. 7: the grid, the triangles and the simulated trajectory when the batch
         has them (a fresh `generate`), start (circle) and goal (square), the label."""
-        w, h = self.grid_shape
-        ax.imshow(batch.main[i].T, origin="lower", cmap="gray_r", vmin=0, vmax=1.6, extent=(0, w, 0, h), interpolation="nearest")
+        w = self.grid_shape[0]
+        draw_grid(ax, batch.main[i], vmax=1.6)
         start, goal = batch.side[i, :2].astype(np.float64), batch.side[i, 2:].astype(np.float64)
         reached = bool(batch.target[i])
         color = "tab:green" if reached else "tab:red"
@@ -467,11 +467,6 @@ class Simulation(Problem):
             ax.plot([start[0], goal[0]], [start[1], goal[1]], ":", color=color, lw=1)
         ax.plot(*start, "o", color=color, ms=8, mec="black")
         ax.plot(*goal, "s", color=color, ms=8, mec="black")
-        ax.set_xlim(0, w)
-        ax.set_ylim(0, h)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
         ax.set_title("reached" if reached else "settled", color=color)
 
 
