@@ -152,6 +152,7 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
     record = json.loads((out / "scaling.json").read_text())
     assert record["paper_best"] == 0.25 and record["budgets"] == budgets
     assert set(record["fits"]) == set(archs)
+    kept = {}
     for arch in archs:
         # A second method: numpy's lstsq on the runs' own files, errors counted by hand.
         t, e = [], []
@@ -162,10 +163,16 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
             pred, target = read_predictions(run)
             t.append(summary["cpu_seconds"])
             e.append(float(np.mean(pred != target)))
+        # A run on the clock makes as many steps as the machine allows, so a toy run may reach
+        # zero test error (150 examples); the study leaves such runs out of the fit (log 0).
         keep = [i for i in range(3) if e[i] > 0]
-        (log_a, slope), *_ = np.linalg.lstsq(np.stack([np.ones(len(keep)), -np.log(np.array(t)[keep])], 1), np.log(np.array(e)[keep]))
+        kept[arch] = len(keep)
         fit = record["fits"][arch]
-        assert fit["points"] == len(keep) == 3, e  # the toy never reaches zero error in seconds
+        assert fit["points"] == (len(keep) if len(keep) >= 2 else 0), e
+        if len(keep) < 2:
+            assert fit["a"] is None and fit["crossing_seconds"] is None
+            continue
+        (log_a, slope), *_ = np.linalg.lstsq(np.stack([np.ones(len(keep)), -np.log(np.array(t)[keep])], 1), np.log(np.array(e)[keep]))
         assert fit["a"] == pytest.approx(math.exp(log_a), rel=1e-6) and fit["b"] == pytest.approx(slope, rel=1e-6, abs=1e-9)
         if fit["crossing_seconds"] is not None:
             assert fit["a"] * fit["crossing_seconds"] ** -fit["b"] == pytest.approx(0.25)
@@ -174,7 +181,8 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
             assert fit["b"] <= 0 or (fit["a"] / 0.25) ** (1 / fit["b"]) > HORIZON * 2
     report = path.read_text()
     assert report.count("| mixin | ") == 4 and report.count("| baseline | ") == 4  # three runs and a fit each
-    assert "3 points" in report and "![" in report
+    assert ("fitted on 3 points" in report) == (3 in kept.values()) and "![" in report
+    assert ("zero test error" in report) == any(n < 3 for n in kept.values())
     for seconds in budgets:
         assert (out / budget_name(seconds) / "report.md").exists()
 
