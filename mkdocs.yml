@@ -12,6 +12,16 @@ validation:
   unrecognized_links: warn
   anchors: warn
 
+# The results pages show the figures committed under results/ (outside docs_dir): the hook
+# copies each figure a page shows into the site, and a missing one fails the strict build.
+hooks:
+  - docs/hooks/results_figures.py
+exclude_docs: |
+  hooks/
+# Long commands wrap, wide tables fit the column.
+extra_css:
+  - assets/extra.css
+
 theme:
   name: material
   features:
@@ -63,6 +73,7 @@ nav:
       - Comparisons and Ray: guides/comparisons.md
       - Tuning: guides/tuning.md
       - Using a model: guides/using-a-model.md
+      - Your own training loop: guides/own-loop.md
       - Your own data and plugins: guides/own-data.md
       - Speed: guides/speed.md
       - Dataset files: guides/dataset-files.md
@@ -78,9 +89,26 @@ nav:
       - A learned checker in a planner: results/planner.md
   - Development: development.md
   - Reference:
-      # One page per public module, each a single `::: module` line. This list is the one
-      # place to update when modules move.
-      - sidechannel.models: reference/models.md
+      # One page per public module, each a single `::: module` line (models, problems, predict
+      # and export with a usage example above it). This list is the one place to update when
+      # modules move.
+      - sidechannel.models:
+          - build_model and the registry: reference/models.md
+          - baseline: reference/models/baseline.md
+          - activation: reference/models/activation.md
+          - mixin: reference/models/mixin.md
+          - stack: reference/models/stack.md
+          - kernel: reference/models/kernel.md
+          - activation_deconv: reference/models/activation_deconv.md
+          - hybrid: reference/models/hybrid.md
+          - compact_stack: reference/models/compact_stack.md
+          - film: reference/models/film.md
+          - coordconv: reference/models/coordconv.md
+          - base: reference/models/base.md
+          - spec: reference/models/spec.md
+          - blocks: reference/models/blocks.md
+          - registry: reference/models/registry.md
+          - summary: reference/models/summary.md
       - sidechannel.problems: reference/problems.md
       - sidechannel.robots: reference/robots.md
       - sidechannel.config: reference/config.md
@@ -117,3 +145,4 @@ nav:
       - sidechannel.figures: reference/figures.md
       - sidechannel.errors: reference/errors.md
       - sidechannel.limits: reference/limits.md
+      - sidechannel.options: reference/options.md

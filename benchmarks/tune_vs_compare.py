@@ -143,7 +143,9 @@ def main() -> None:
         space = space_with_batch(problem, data, 100)
         arms = {"compare": c}
         for pruner in ("median", "none"):  # as many trials as compare has runs, sampled from the start
-            arms[f"tune ({pruner})"] = tune_arm(problem_id, data, folder / f"tune_{pruner}", c["runs"], per_trial, space, pruner)
+            arms[f"tune ({pruner})"] = tune_arm(
+                problem_id, data, folder / f"tune_{pruner}", c["runs"], per_trial, space, pruner, start_from="none"
+            )
         # Compare's total steps as the study's budget, its paper set queued first; the pruner's
         # savings buy more trials (at most 4x compare's runs).
         arms["tune, paper start, step budget (median)"] = tune_arm(

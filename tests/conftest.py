@@ -49,6 +49,7 @@ FIRST = (
     "experiments/test_tune.py",
     "data/test_import.py",
     "experiments/test_compare.py",
+    "experiments/test_signals.py",
     "problems/test_problems_simulation.py",
     "data/test_data.py",
     "deploy/test_export.py",

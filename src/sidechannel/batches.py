@@ -53,9 +53,15 @@ def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
 
 
 class EpochBatches:
-    """Mini-batches drawn from a fixed training set in epoch-wise permutations (the paper's way)."""
+    """Mini-batches drawn from a fixed training set in epoch-wise permutations (the paper's way).
+
+    Every batch holds exactly `batch_size` examples (an epoch's last `n % batch_size` wait
+    for a later permutation), so a run's count of examples seen is steps x batch_size; a
+    batch larger than the set could not be drawn (the trainer refuses it as a UserError)."""
 
     def __init__(self, examples: Examples, seed: int, batch_size: int):
+        if not 1 <= batch_size <= len(examples):
+            raise ValueError(f"a mini-batch of {batch_size} cannot be drawn from {len(examples)} examples")
         self.examples, self.seed, self.batch_size = examples, seed, batch_size
         self.epoch_size: int | None = len(examples)
 

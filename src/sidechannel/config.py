@@ -13,15 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sidechannel.errors import UserError
-
-SEED_MAX = 2**63 - 1  # torch.manual_seed and numpy SeedSequence both take it
-
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # sidechannel.precision says what each means
-MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
-# The precisions a trained model predicts in (sidechannel.deploy.predict; export and plan go through it).
-INFERENCE_PRECISIONS = ("fp32", "bf16")
-SCHEDULES = ("constant", "cosine", "cosine-time")
-CLOCKS = ("wall", "cpu")
+from sidechannel.limits import MAX_STEPS, SEED_MAX  # noqa: F401  (SEED_MAX: the commands' bound on a seed)
+from sidechannel.options import CLOCKS, INFERENCE_PRECISIONS, MEMORY_FORMATS, PRECISIONS, SCHEDULES, check_option  # noqa: F401
 
 
 @dataclass
@@ -97,36 +90,25 @@ class TrainConfig:
         return self.steps
 
     def validate(self) -> None:
-        """Check every value on its own (before any work): one UserError naming the first bad one."""
-        positive_ints = (
-            "train_size",
-            "val_size",
-            "test_size",
-            "batch_size",
-            "steps",
-            "eval_every",
-            "eval_subset",
-            "smooth",
-            "checkpoint_every",
-        )
-        for name in positive_ints:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise UserError(f"{name} must be a whole number >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
-            raise UserError(f"seed must be a whole number >= 0 and <= 2**63 - 1, got {self.seed!r}")
-        if not isinstance(self.warmup, int) or isinstance(self.warmup, bool) or self.warmup < 0:
-            raise UserError(f"warmup must be a whole number of steps >= 0, got {self.warmup!r}")
-        for name, value, low in (("lr", self.lr, 0.0), ("epochs", self.epochs, 0.0), ("time_limit", self.time_limit, 0.0)):
-            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > low):
-                raise UserError(f"{name} must be a finite number > 0, got {value!r}")
-        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise UserError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
-        if any(not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) for v in self.error_levels):
-            raise UserError(f"error_levels must be finite numbers >= 0, got {list(self.error_levels)}")
-        for name, allowed in (("precision", PRECISIONS), ("memory_format", MEMORY_FORMATS), ("schedule", SCHEDULES), ("clock", CLOCKS)):
-            if getattr(self, name) not in allowed:
-                raise UserError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        """Check every value before any work: each field against its row of the table in
+        `sidechannel.options` (the command line's rules), then the fields together; one
+        UserError naming the first bad one."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value is None and f.default is not None:
+                raise UserError(f"{f.name} must be given (its default is {f.default!r}), got None")
+            check_option(None, f.name, f.name, value)
+        if not (self.online or self.data is not None):
+            if self.batch_size > self.train_size:
+                raise UserError(
+                    f"batch_size {self.batch_size:,} is larger than the training set (train_size {self.train_size:,}): a "
+                    f"mini-batch draws from it; give a batch_size of at most {self.train_size:,}, a larger train_size, or online"
+                )
+            if self.total_steps(self.train_size) > MAX_STEPS:
+                raise UserError(
+                    f"epochs {self.epochs:g} of {self.train_size:,} examples at batch_size {self.batch_size:,} are "
+                    f"{self.total_steps(self.train_size):,} steps, more than {MAX_STEPS:,}; give fewer epochs"
+                )
         if self.schedule == "cosine-time" and self.time_limit is None:
             raise UserError("schedule cosine-time decays over the time budget; give a time_limit too")
         if self.online and (self.data is not None or self.test_data is not None):

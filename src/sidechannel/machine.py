@@ -1,17 +1,24 @@
 """What machine this is, in the words a report uses: the CPU model, its cores, the vector
-and bf16 units a step's speed depends on, and the GPU. A leaf: it imports only torch and
-`sidechannel.precision`'s flag reader."""
+and bf16 units a step's speed depends on, and the GPU; and the torch threads a run takes
+of its cores. A leaf: it imports only torch, `sidechannel.precision`'s flag reader and
+`UserError`."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import multiprocessing
 import os
 import platform
+import re
+from collections.abc import Iterator
 
 import torch
 
+from sidechannel.errors import UserError
 from sidechannel.precision import cpu_flags
+
+THREADS_MAX = 256  # torch threads per run (a Ray task's node may have more cores than this machine)
 
 # The CPU flags that decide a training step's speed, as lscpu spells them, and as a report names them.
 SPEED_FLAGS = {"avx2": "AVX2", "avx512f": "AVX-512", "avx512_bf16": "AVX512-BF16", "amx_bf16": "AMX-BF16"}
@@ -23,6 +30,41 @@ def cpu_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # macOS, Windows
         return os.cpu_count() or 1
+
+
+def check_threads(threads: int | None) -> None:
+    """`--threads` as given: None (not given) or a whole number from 1 to THREADS_MAX."""
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= THREADS_MAX):
+        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1 and <= {THREADS_MAX}")
+
+
+def omp_threads() -> int | None:
+    """OMP_NUM_THREADS, the variable torch and every OpenMP program read for their thread
+    count, or None where it is unset or empty. Read as torch reads it (its leading number:
+    `4,2`, OpenMP's nested form, is 4); a value that is no such number is a UserError, where
+    torch would only warn and take all the cores."""
+    text = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if not text:
+        return None
+    found = re.fullmatch(r"(\d{1,9})(,.*)?", text)
+    if found is None or not 1 <= int(found[1]) <= THREADS_MAX:
+        raise UserError(f"OMP_NUM_THREADS={text[:40]!r}: not a number of threads; give a whole number from 1 to {THREADS_MAX}, or unset it")
+    return int(found[1])
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Torch's intra-op threads at `threads` for the block (None: left as they are), and the
+    caller's count again after it, however it ends: a run trained in the caller's process
+    (a test, a notebook, `isolate=False`) must not leave it changed."""
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if threads:
+            torch.set_num_threads(before)
 
 
 @functools.cache

@@ -1,6 +1,14 @@
 """Problem units <-> network units, and batched inference (paper Section III-A: the
 network's inputs are the occupancy grid and the side-channel vector; its output a class
-score or a value): the one conversion that training, evaluation and prediction share."""
+score or a value): the one conversion that training, evaluation and prediction share.
+
+    grid      (B, *grid) 0/1         -> (B, 1, *grid) float 0/1 (the channel axis added)
+    side      (B, d) problem units   -> (B, d) float, [-1, 1] over the problem's side range
+    target    regression values      -> [0, 1] over the problem's target range; labels as they are
+    output    (B, C) logits          -> class index (argmax); (B, 1) -> value in problem units
+
+Your own training loop (docs/guides/own-loop.md) uses the same `Normalizer`, or
+`scale_side` for the side channel alone."""
 
 from __future__ import annotations
 
@@ -14,6 +22,21 @@ from sidechannel.precision import autocast
 from sidechannel.problems import Batch, Problem
 
 
+def side_scaling(low, high) -> tuple[np.ndarray, np.ndarray]:
+    """(low, scale), float32 arrays of (d,): `(side - low) * scale - 1` maps the side range
+    [low, high] onto [-1, 1], entry by entry (a range of zero width maps its one value to -1)."""
+    low, high = (np.asarray(v, dtype=np.float32) for v in (low, high))
+    return low, (2.0 / np.maximum(high - low, 1e-12)).astype(np.float32)
+
+
+def scale_side(side: np.ndarray, problem: Problem) -> np.ndarray:
+    """Side-channel vectors (n, d) in the problem's units -> what the network sees: (n, d)
+    float32, [-1, 1] over `problem.side_range()` (a value outside the range lands outside
+    [-1, 1]), exactly as the trainer, its evaluation and the Predictor scale them."""
+    low, scale = side_scaling(*problem.side_range())
+    return ((np.asarray(side, dtype=np.float32) - low) * scale - 1).astype(np.float32)
+
+
 class Normalizer:
     """Problem units <-> network units: occupancy as 0/1 floats, side channel to
     [-1, 1] by the problem's side range, regression targets to [0, 1] by its range.
@@ -22,9 +45,9 @@ class Normalizer:
     copy of step t+1 overlaps the compute of step t."""
 
     def __init__(self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format):
-        low, high = (np.asarray(v, dtype=np.float32) for v in problem.side_range())
+        low, scale = side_scaling(*problem.side_range())
         self.side_low = torch.as_tensor(low, device=device)
-        self.side_scale = torch.as_tensor(2.0 / np.maximum(high - low, 1e-12), device=device)
+        self.side_scale = torch.as_tensor(scale, device=device)
         self.regression = not problem.task.classification
         self.t_low, t_high = problem.target_range
         self.t_scale = t_high - self.t_low

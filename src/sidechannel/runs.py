@@ -375,10 +375,21 @@ def finished_summary(run_dir: Path) -> dict:
 
 
 def finished_run(run: str | Path) -> Path:
-    """The run folder, if it holds a finished run (config, checkpoint and summary)."""
+    """The run folder, if it holds a finished run (config, checkpoint and summary). The
+    UserError says what the folder is instead: a comparison's (listing its finished runs
+    to pick from), one that was never a run, or an unfinished run (resume it)."""
     run = Path(run)
     if not run.is_dir():
         raise UserError(f"{run}: no such run folder")
+    if has_comparison(run):
+        runs = sorted(p.parent for p in run.glob(f"*/{SUMMARY}"))
+        shown = ", ".join(str(p) for p in runs[:6]) + (f" and {len(runs) - 6} more" if len(runs) > 6 else "")
+        raise UserError(
+            f"{run} is a comparison folder, not a finished run: give one of its runs"
+            + (f", e.g. {shown}" if runs else " (none has finished yet)")
+        )
+    if not any((run / name).is_file() for name in (CONFIG, METRICS, CHECKPOINT, SUMMARY)):
+        raise UserError(f"{run} is not a finished run: it was never a run (no {CONFIG}); give a run folder written by `sidechannel train`")
     missing = [name for name in (CONFIG, CHECKPOINT, SUMMARY) if not (run / name).is_file()]
     if missing:
         raise UserError(

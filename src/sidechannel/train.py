@@ -34,6 +34,7 @@ import dataclasses
 import math
 import os
 import resource
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -49,9 +50,11 @@ from sidechannel.config import TrainConfig
 from sidechannel.data import check_memory, config_problem, open_dataset
 from sidechannel.errors import UserError
 from sidechannel.fsio import folder_lock
+from sidechannel.limits import MAX_STEPS
 from sidechannel.machine import cpu_features, machine_description
 from sidechannel.models import arch_family, build_model
 from sidechannel.normalize import Normalizer, predict
+from sidechannel.options import check_error_levels
 from sidechannel.precision import autocast, grad_scaler, memory_format, pick_device, resolve_precision, to_memory_format
 from sidechannel.problems import Batch, problem_spec
 from sidechannel.runs import load_checkpoint, save_checkpoint
@@ -140,6 +143,7 @@ class Run:
         problem = config_problem(cfg)
         self.cfg = cfg = dataclasses.replace(cfg, problem=problem.id, spec=problem_spec(problem, cfg.spec))
         self.problem, self.task = problem, problem.task
+        check_error_levels(cfg.error_levels, problem.task.classification)
         self.source = runs.data_source(prints, problem)
         if ckpt is not None:
             self._check_resumed_config(ckpt)
@@ -209,6 +213,15 @@ class Run:
         if cfg.test_data is not None:
             open_dataset(cfg.test_data, problem.id, validate=True).close()  # checked now, read at the end
         cut = n - held
+        if cfg.batch_size > cut:
+            raise UserError(
+                f"batch_size {cfg.batch_size:,} is larger than the training set ({cut:,} rows of {cfg.data} before the {n - cut:,} "
+                f"held out): a mini-batch draws from it; give a --batch-size of at most {cut:,}, or a smaller --val-size or --test-size"
+            )
+        if cfg.total_steps(cut) > MAX_STEPS:
+            raise UserError(
+                f"epochs {cfg.epochs:g} of {cut:,} rows are {cfg.total_steps(cut):,} steps, more than {MAX_STEPS:,}; give fewer epochs"
+            )
         val = Examples(self._train_file, np.arange(cut, cut + cfg.val_size))
         return EpochBatches(Examples(self._train_file, np.arange(cut)), cfg.seed, cfg.batch_size), val
 
@@ -385,7 +398,9 @@ class _Log:
             torch.cuda.reset_peak_memory_stats(run.device)
         self.peak_rss = _rss_mb()
         self.board = _tensorboard(run.out) if run.cfg.tensorboard and enabled else None
-        self.bar = _Progress(run.total, run.state.step, enabled=progress and enabled, label=run.label)
+        self.bar = _Progress(
+            run.total, run.state.step, enabled=progress and enabled, label=run.label, note=lambda row: progress_note(row, run.cfg, run.task)
+        )
 
     def evaluation(self, state: RunState, loss: float) -> None:
         if not math.isfinite(loss):  # a GPU run's NaN shows here, before it reaches a checkpoint
@@ -550,15 +565,36 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tensorboard"))
 
 
-class _Progress:
-    """A rich progress bar: steps, loss, smoothed error, time left."""
+PLAIN_EVERY = 30.0  # seconds, at least, between two plain progress lines of a run (a log file, not a terminal)
 
-    def __init__(self, total: int, done: int, *, enabled: bool, label: str):
-        self.enabled = enabled
-        if not enabled:
-            return
+
+def progress_note(row: dict, cfg: TrainConfig, task) -> str:
+    """A metrics row in a few words, for a progress line: "val 12.4%  412 CPU s of 1,800"
+    (the smoothed validation error; the time on the run's clock, and its limit)."""
+    cpu = cfg.time_limit is not None and cfg.clock == "cpu"
+    used = f"{row['cpu_time']:,.0f} CPU s" if cpu else f"{row['time']:,.0f} s"
+    limit = "" if cfg.time_limit is None else f" of {cfg.time_limit:,g}"
+    return f"val {task.format(row['smoothed_error'])}  {used}{limit}"
+
+
+class _Progress:
+    """The run's progress: a rich bar (steps, loss, smoothed error, time left) where stdout
+    is a terminal; elsewhere (a log file, a pipe) a plain line on stderr at an evaluation, at
+    most every PLAIN_EVERY seconds, and the last one held back at the end, so that the log of
+    a long run shows it going and where it stopped."""
+
+    def __init__(self, total: int, done: int, *, enabled: bool, label: str, note: Callable[[dict], str]):
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+        console = Console() if enabled else None
+        self.live = console is not None and (console.is_terminal or console.is_jupyter)
+        self.plain = enabled and not self.live and sys.stderr is not None
+        self.total, self.label, self.note = total, label, note
+        self.held: str | None = None  # the last evaluation's line, not yet said
+        self.said_at = -math.inf
+        if not self.live:
+            return
         self.bar = Progress(
             TextColumn("{task.description}"),
             BarColumn(),
@@ -567,17 +603,27 @@ class _Progress:
             TimeElapsedColumn(),
             TimeRemainingColumn(),
             transient=False,
+            console=console,
         )
         self.task = self.bar.add_task(label, total=total, completed=done, loss="-", err="-")
         self.bar.start()
 
     def update(self, step: int, row: dict | None = None) -> None:
-        if not self.enabled:
-            return
-        fields = {} if row is None else {"loss": f"{row['loss']:.4g}", "err": f"{row['smoothed_error']:.4g}"}
-        self.bar.update(self.task, completed=step, **fields)
+        if self.live:
+            fields = {} if row is None else {"loss": f"{row['loss']:.4g}", "err": f"{row['smoothed_error']:.4g}"}
+            self.bar.update(self.task, completed=step, **fields)
+        elif self.plain and row is not None:
+            self.held = f"[{self.label}] {step:,}/{self.total:,} steps  loss {row['loss']:.4g}  {self.note(row)}"
+            if time.monotonic() - self.said_at >= PLAIN_EVERY:
+                self._say()
+
+    def _say(self) -> None:
+        print(self.held, file=sys.stderr, flush=True)
+        self.held, self.said_at = None, time.monotonic()
 
     def close(self) -> None:
-        if self.enabled:
+        if self.live:
             self.bar.stop()
-            self.enabled = False
+        elif self.plain and self.held is not None:
+            self._say()
+        self.live = self.plain = False

@@ -62,7 +62,7 @@ def test_every_training_command_takes_the_train_config_fields(command):
 
 def test_train_help_shows_the_help_of_its_own_options():
     text = _help("train")
-    for piece in ("A JSON TrainConfig", "Run folder; default runs/", "Continue the run in --out", "Show a progress bar."):
+    for piece in ("A JSON TrainConfig", "Run folder; default runs/", "Continue the run in --out", "Show a progress bar"):
         assert piece in text, piece
 
 

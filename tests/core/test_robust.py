@@ -424,13 +424,19 @@ def test_generator_parameters_are_bounded(pid, params, message):
 
 
 OUT_OF_RANGE = [
-    (["generate", "2d-block", "--n", "0", "--out", "x.h5"], "error: --n must be >= 1 and <= 1,000,000,000,000, got 0"),
+    (["generate", "2d-block", "--n", "0", "--out", "x.h5"], "error: --n must be a whole number >= 1 and <= 1,000,000,000,000, got 0"),
     (
         ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--seed", "-1"],
-        "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -1",
+        "error: --seed must be a whole number >= 0 and <= 2**63 - 1, got -1",
     ),
-    (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--workers", "0"], "error: --workers must be >= 1 and <= 256, got 0"),
-    (["generate", "2d-block", "--n", "5", "--out", "x.h5", "--chunk", "0"], "error: --chunk must be >= 1 and <= 1,048,576, got 0"),
+    (
+        ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--workers", "0"],
+        "error: --workers must be a whole number >= 1 and <= 256, got 0",
+    ),
+    (
+        ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--chunk", "0"],
+        "error: --chunk must be a whole number >= 1 and <= 1,048,576, got 0",
+    ),
     (
         ["generate", "2d-block", "--n", "5", "--out", "/dev/null"],
         "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
@@ -439,15 +445,36 @@ OUT_OF_RANGE = [
         ["generate", "2d-block", "--n", "5", "--out", "x.h5", "--param", "num_boxes=5000"],
         "error: num_boxes must be in [0, 1000], got 5000",
     ),
-    (["show", "2d-block", "--n", "0"], "error: --n must be >= 1 and <= 64, got 0"),
-    (["show", "2d-block", "--n", "65"], "error: --n must be >= 1 and <= 64, got 65"),
-    (["show", "2d-block", "--seed", "-3"], "error: --seed must be >= 0 and <= 9,223,372,036,854,775,807, got -3"),
+    (["show", "2d-block", "--n", "0"], "error: --n must be a whole number >= 1 and <= 64, got 0"),
+    (["show", "2d-block", "--n", "65"], "error: --n must be a whole number >= 1 and <= 64, got 65"),
+    (["show", "2d-block", "--seed", "-3"], "error: --seed must be a whole number >= 0 and <= 2**63 - 1, got -3"),
     (
         ["show", "2d-block", "--out", "/dev/null"],
         "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",
     ),
-    (["models", "--main", "1x20x20", "--side", "0", "--spec", "F10"], "error: --side must be >= 1 and <= 1,000,000, got 0"),
-    (["models", "--problem", "2d-block", "--out-dim", "0"], "error: --out-dim must be >= 1 and <= 1,000,000, got 0"),
+    (["models", "--main", "20x20", "--side", "0", "--spec", "F10"], "error: --side must be a whole number >= 1 and <= 65,536, got 0"),
+    (["models", "--problem", "2d-block", "--out-dim", "0"], "error: --out-dim must be a whole number >= 1 and <= 65,536, got 0"),
+    # issue 29: these were tracebacks, an allocation of 87 TiB, or accepted
+    (["plot", "maps", "run", "--n", "0"], "error: --n must be a whole number >= 1 and <= 64, got 0"),
+    (["plot", "maps", "run", "--n", "-2"], "error: --n must be a whole number >= 1 and <= 64, got -2"),
+    (["plot", "maps", "run", "--n", "1000000000000"], "error: --n must be a whole number >= 1 and <= 64, got 1000000000000"),
+    (["plot", "maps", "run", "--seed", "-1"], "error: --seed must be a whole number >= 0 and <= 2**63 - 1, got -1"),
+    (["train", "--problem", "2d-block", "--lr", "1e300"], "error: --lr must be a finite number > 0 and <= 10, got 1e+300"),
+    (["train", "--problem", "2d-block", "--epochs", "1e300"], "error: --epochs must be a finite number > 0 and <= 1,000,000, got 1e+300"),
+    (
+        ["train", "--problem", "2d-block", "--error-levels", "2"],
+        "error: error_levels 2 is above 1: a classification problem's error level is an error rate from 0 to 1 (0.1 is 10%)",
+    ),
+    (
+        ["train", "--problem", "2d-block", "--batch-size", "200", "--train-size", "100"],
+        "error: batch_size 200 is larger than the training set (train_size 100): a mini-batch draws from it; "
+        "give a batch_size of at most 100, a larger train_size, or online",
+    ),
+    (
+        ["tune", "--problem", "2d-block", "--trials", "1000000000000"],
+        "error: --trials must be a whole number >= 1 and <= 1,000,000, got 1000000000000",
+    ),
+    (["tune", "--problem", "2d-block", "--trials", "2", "--study", ""], "error: --study must not be empty, got ''"),
     (
         ["models", "--problem", "2d-block", "--json", "/dev/null"],
         "error: /dev/null exists and is not a regular file (a device, pipe or socket); refusing to replace it",

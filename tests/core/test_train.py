@@ -128,11 +128,22 @@ def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     assert steps == list(range(200, 801, 200))  # no duplicate or missing log lines
 
 
-def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
-    # Adam moves every weight by about lr a step: after the first step, weights of 1e10
-    # (finite) give outputs past float32's range, so the second step's loss is inf, on any
-    # CPU. (lr=1e6 took 1,505 steps, one checkpoint each, 54 s on a Skylake Xeon.)
-    cfg = replace(BASE, lr=1e10, steps=2000, checkpoint_every=1, arch="mixin", problem="toy-distance-v1")
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    # A learning rate large enough to overflow is refused up front (lr <= 10), so the blow-up
+    # is made by hand: after each Adam step every weight is multiplied by 1e10 (still finite),
+    # which gives outputs past float32's range, so the second step's loss is inf on any CPU.
+    adam_step = torch.optim.Adam.step
+
+    def exploding_step(self, *args, **kwargs):
+        result = adam_step(self, *args, **kwargs)
+        with torch.no_grad():
+            for group in self.param_groups:
+                for p in group["params"]:
+                    p.mul_(1e10)
+        return result
+
+    monkeypatch.setattr(torch.optim.Adam, "step", exploding_step)
+    cfg = replace(BASE, steps=2000, checkpoint_every=1, arch="mixin", problem="toy-distance-v1")
     with pytest.raises(UserError, match=r"loss became (nan|inf) at step 1 .* last good checkpoint \(step 1\)"):
         train(cfg, tmp_path / "nan", progress=False)
     state = load_checkpoint(tmp_path / "nan" / "checkpoint.pt")
@@ -207,3 +218,26 @@ def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
     step = int(err.split("interrupted at step ")[1].split(";")[0])
     assert load_checkpoint(run / "checkpoint.pt")["step"] == step
     assert "--resume" in err
+
+
+def test_train_threads_and_its_progress_without_a_terminal(tmp_path, monkeypatch, capsys):
+    """`train --threads 2` trains on two threads (summary.json) and gives the caller its own
+    count back; with stdout no terminal, the progress is plain lines on stderr: the first
+    evaluation's, then none within PLAIN_EVERY seconds, and the last one held back at the end."""
+    from runners import in_process, one_line_error
+
+    monkeypatch.setattr(torch, "set_num_threads", torch._C.set_num_threads)  # the real one (conftest's is a no-op)
+    torch._C.set_num_threads(1)
+    args = ["train", "--problem", "toy-lookup", "--steps", "20", "--eval-every", "5", "--train-size", "200", "--val-size", "50"]
+    args += ["--test-size", "50", "--batch-size", "16", "--eval-subset", "50", "--precision", "fp32", "--device", "cpu"]
+    try:
+        result = in_process(monkeypatch, capsys, *args, "--threads", "2", "--out", tmp_path / "run")
+        assert result.returncode == 0, result.stderr[-2000:]
+        assert json.loads((tmp_path / "run" / "summary.json").read_text())["threads"] == 2
+        assert torch.get_num_threads() == 1
+    finally:
+        torch._C.set_num_threads(1)
+    lines = result.stderr.splitlines()
+    assert [line.split(" steps")[0] for line in lines] == ["[toy-lookup-v1 mixin [fp32]] 5/20", "[toy-lookup-v1 mixin [fp32]] 20/20"]
+    assert all("  loss " in line and "  val " in line and line.endswith(" s") for line in lines), lines
+    assert one_line_error(in_process(monkeypatch, capsys, *args, "--threads", "0")).startswith("error: --threads ")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from toy_problem import tiny_config  # also registers the toy problems
 
-from sidechannel.batches import OnlineBatches
+from sidechannel.batches import EpochBatches, Examples, OnlineBatches, batch_indices
+from sidechannel.data import save_batch
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.train import lr_at, train
@@ -100,8 +101,8 @@ def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
 @pytest.mark.parametrize(
     "change, message",
     [
-        ({"batch_size": 0}, "batch_size must be a whole number >= 1, got 0"),
-        ({"steps": -5}, "steps must be a whole number >= 1, got -5"),
+        ({"batch_size": 0}, "batch_size must be a whole number >= 1 and <= 1,000,000, got 0"),
+        ({"steps": -5}, "steps must be a whole number >= 1 and <= 1,000,000,000, got -5"),
         ({"eval_every": 0}, "eval_every must be"),
         ({"checkpoint_every": 0}, "checkpoint_every must be"),
         ({"smooth": 0}, "smooth must be"),
@@ -113,7 +114,7 @@ def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
         ({"lr": float("inf")}, "lr must be a finite number > 0"),
         ({"epochs": -1.0}, "epochs must be a finite number > 0"),
         ({"time_limit": 0.0}, "time_limit must be a finite number > 0"),
-        ({"warmup": -1}, "warmup must be a whole number of steps >= 0"),
+        ({"warmup": -1}, "warmup must be a whole number >= 0"),
         ({"weight_decay": -0.1}, "weight_decay must be a finite number >= 0"),
         ({"schedule": "linear"}, "schedule must be one of constant, cosine"),
         ({"precision": "fp8"}, "precision must be one of"),
@@ -124,7 +125,13 @@ def test_weight_decay_uses_adamw_and_shrinks_weights(tmp_path):
         ({"online": True, "data": "x.h5"}, "cannot be combined with a dataset file"),
         ({"online": True, "epochs": 2.0}, "an online run has none"),
         ({"test_data": "x.h5"}, "test_data given without data"),
-        ({"error_levels": (0.1, float("nan"))}, "error_levels must be finite"),
+        ({"error_levels": (0.1, float("nan"))}, "error_levels must be a finite number > 0"),
+        ({"lr": 1e300}, "lr must be a finite number > 0 and <= 10, got 1e.300"),
+        ({"epochs": 1e300}, "epochs must be a finite number > 0 and <= 1,000,000"),
+        ({"epochs": 1e6, "batch_size": 1}, "are 2,000,000,000 steps, more than 1,000,000,000; give fewer epochs"),
+        ({"error_levels": (0.5, 2.0)}, "error_levels 2 is above 1"),
+        ({"batch_size": 2001}, "batch_size 2,001 is larger than the training set (train_size 2,000)"),
+        ({"spec": ""}, "spec must not be empty"),
     ],
 )
 def test_every_bad_value_is_one_line_and_leaves_no_folder(tmp_path, change, message):
@@ -149,3 +156,41 @@ def test_an_existing_file_is_not_a_run_folder(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(UserError, match="exists and is not a folder"):
         train(BASE, tmp_path / "f", progress=False)
+
+
+# --- a mini-batch is never larger than the set it draws from ------------------------------
+
+
+def test_every_epoch_batch_holds_batch_size_distinct_examples():
+    # 23 examples, batches of 5: 4 a permutation (3 left over), so 12 steps are 3 epochs,
+    # 60 examples drawn, no row twice within an epoch.
+    problem = get_problem("toy-lookup-v1")
+    examples = Examples(problem.generate(23, np.random.default_rng(0)))
+    source = EpochBatches(examples, seed=1, batch_size=5)
+    for epoch in range(3):
+        rows = np.concatenate([batch_indices(1, 4 * epoch + s, 23, 5) for s in range(4)])
+        assert len(rows) == 20 and len(set(rows.tolist())) == 20
+    assert sum(len(source.batch(s).target) for s in range(12)) == 12 * 5
+    with pytest.raises(ValueError, match="a mini-batch of 24 cannot be drawn from 23 examples"):
+        EpochBatches(examples, seed=1, batch_size=24)
+
+
+def test_a_batch_larger_than_the_files_training_rows_is_refused_and_equal_is_trained(tmp_path):
+    problem = get_problem("toy-lookup-v1")
+    data = save_batch(tmp_path / "d.h5", problem, problem.generate(60, np.random.default_rng(0)))
+    cfg = replace(BASE, data=str(data), val_size=20, test_size=20, steps=6, eval_every=3, eval_subset=20)  # 20 training rows
+    with pytest.raises(UserError, match=r"batch_size 21 is larger than the training set \(20 rows of .*d\.h5 before the 40 held out\)"):
+        train(replace(cfg, batch_size=21), tmp_path / "big", progress=False)
+    assert not (tmp_path / "big").exists()
+    summary = train(replace(cfg, batch_size=20), tmp_path / "run", progress=False)
+    assert summary["steps"] == 6 and summary["examples_seen"] == 6 * 20  # each step drew the whole set
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["examples"] for r in rows] == [60, 120]
+
+
+def test_a_generated_set_takes_a_batch_of_its_size_and_online_any(tmp_path):
+    summary = train(replace(BASE, train_size=32, batch_size=32, steps=2, eval_every=2), tmp_path / "a", progress=False)
+    assert summary["examples_seen"] == 64
+    train(replace(BASE, train_size=10, batch_size=32, online=True, steps=2, eval_every=2), tmp_path / "b", progress=False)
+    with pytest.raises(UserError, match="batch_size 33 is larger than the training set"):
+        replace(BASE, train_size=32, batch_size=33).validate()

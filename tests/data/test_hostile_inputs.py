@@ -77,7 +77,7 @@ def _import_case(kind: str, folder: Path) -> tuple[list[str], list[str]]:
     cls = ["--task", "classification", "--name", "mine"]
     reg = ["--task", "regression", "--name", "mine"]
     if kind == "classes":
-        return npy(folder) + cls + ["--classes", str(10**12)], ["--classes 1000000000000 must be from 2 to 65,536", "MAX_CLASSES"]
+        return npy(folder) + cls + ["--classes", str(10**12)], ["--classes must be a whole number >= 2 and <= 65,536, got 1000000000000"]
     if kind == "huge label":
         return npy(folder, target=np.where(target > 0, 10**12, 0)) + cls, ["target[", "= 1000000000000 is above the largest label"]
     if kind == "float label":  # 1e300 as int64 is an invalid cast (a RuntimeWarning before)

@@ -18,9 +18,9 @@ from runners import in_process
 import sidechannel.experiments.compare as compare_module
 from sidechannel.data import open_dataset, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.models import build_model, list_models
+from sidechannel.models import build_model, default_spec, list_models
 from sidechannel.models.spec import resolve_spec
-from sidechannel.problems.imported import ImportedProblem, default_spec
+from sidechannel.problems.imported import ImportedProblem
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 
@@ -196,6 +196,46 @@ def test_bad_input_is_one_line_exit_2_and_no_file(tmp_path, monkeypatch, capsys,
     assert not out.parent.exists()  # nothing written, not even the folder
 
 
+@pytest.mark.parametrize(
+    "shape, fix",
+    [
+        ((20, 1, 8, 8), "give main[:, 0], grids of shape (n, 8, 8)"),  # torch's (B, 1, h, w)
+        ((20, 8, 8, 1), "give main[..., 0], grids of shape (n, 8, 8)"),  # channel last
+        ((20, 1, 6, 7, 5), "give main[:, 0], grids of shape (n, 6, 7, 5)"),  # a 3D grid with its channel
+    ],
+)
+def test_a_channel_axis_is_refused_with_the_fix(tmp_path, monkeypatch, capsys, shape, fix):
+    # Read as a grid axis, the 1 made (n, 1, 8, 8) a "3D" grid of 1x8x8 with no room for a
+    # convolution, trained as F100-F100 without a word.
+    main, side, target = toy_arrays(20, shape=tuple(s for s in shape[1:] if s != 1))
+    grids = main.reshape(shape)
+    out = tmp_path / "out.h5"
+    args = [*save(tmp_path, grids, side, target), "--task", "classification", "--name", "mine", "--out", out]
+    code, _, err = in_process(monkeypatch, capsys, "import", *args)
+    assert code == 2 and err.count("\n") == 1, err
+    assert err.startswith(f"error: main has shape {shape}, with an axis of size 1 where a channel axis would be") and fix in err
+    assert not out.exists()
+    # The fix it names imports, and the grid gets a network with a convolution.
+    fixed = grids[:, 0] if fix.startswith("give main[:, 0]") else grids[..., 0]
+    import_ok(monkeypatch, capsys, *save(tmp_path, fixed, side, target), "--task", "classification", "--name", "mine", "--out", out)
+    with open_dataset(out) as ds:
+        assert ds.problem.grid_shape == fixed.shape[1:] and ds.problem.spec.startswith("C3/50")
+
+
+def test_a_grid_too_small_for_a_convolution_needs_a_spec(tmp_path, monkeypatch, capsys):
+    main, side, target = toy_arrays(20, shape=(2, 8))
+    out = tmp_path / "out.h5"
+    args = [*save(tmp_path, main, side, target), "--task", "classification", "--name", "thin", "--out", out]
+    code, _, err = in_process(monkeypatch, capsys, "import", *args)
+    assert code == 2 and err.count("\n") == 1, err
+    assert "a 2x8 grid has a side below 3 cells" in err and "give one, e.g. spec F100-F100 (--spec)" in err
+    assert "channel" not in err  # no side of 1: no channel axis to suspect
+    assert not out.exists()
+    import_ok(monkeypatch, capsys, *args, "--spec", "F100-F100")  # asked for by name, it is the user's network
+    with open_dataset(out) as ds:
+        assert ds.problem.spec == "F100-F100"
+
+
 def test_a_broken_description_is_one_line(tmp_path):
     main, side, target = toy_arrays(30)
     path = tmp_path / "x.h5"
@@ -234,6 +274,24 @@ def test_default_spec_is_the_papers_shape_on_20x20():
     # Table I's 2D Block network pools 20x20 to 3x3 in two stages before F100-F100.
     spec = default_spec((20, 20))
     assert resolve_spec(spec, (1, 20, 20)).shapes[-1] == (30, 3, 3) and spec.endswith("F100-F100")
+
+
+def test_default_spec_is_build_models_default_and_keeps_its_old_name():
+    import sidechannel.problems.imported as imported
+
+    assert imported.default_spec is default_spec  # the name of 0.2, kept
+    model = build_model("mixin", main_shape=(1, 16, 16), side_dim=3, out_dim=2)
+    assert model.spec == default_spec((16, 16)) == "C3/50-M2-F100-F100"
+    assert build_model("mixin", main_shape=(1, 16, 16), side_dim=3, out_dim=2, spec="F8").spec == "F8"
+    for shape, message in (
+        ((2, 16), r"a 2x16 grid has a side below 3 cells"),
+        ((1, 16, 16), r"a 1x16x16 grid has a side below 3 cells.*a side of 1 is most often a channel axis"),
+    ):
+        with pytest.raises(UserError, match=message):
+            build_model("mixin", main_shape=(1, *shape), side_dim=3, out_dim=2)
+    # The grid given as the module's input shape, without the channel axis: refused with the fix.
+    with pytest.raises(UserError, match=r"main_shape \(16, 16\) has no channel axis.*give main_shape=\(1, 16, 16\)"):
+        build_model("mixin", main_shape=(16, 16), side_dim=3, out_dim=2)
 
 
 # --- train and compare on the file ------------------------------------------------------
@@ -445,7 +503,7 @@ for key, args in [
     ("compare", ["compare", "plug-fuller", "--arch", "plug-linear", "--steps", "2", "--no-progress", "--threads", "1",
                  "--out", {str(tmp_path / "cmp")!r}]),
     ("builtin", ["train", "--problem", "2d-block", "--arch", "baseline", "--steps", "1", "--train-size", "50",
-                 "--test-size", "20", "--val-size", "20", "--eval-every", "1", "--no-progress", "--out", {str(tmp_path / "run3")!r}]),
+                 "--batch-size", "50", "--test-size", "20", "--val-size", "20", "--eval-every", "1", "--no-progress", "--out", {str(tmp_path / "run3")!r}]),
 ]:
     res = r.invoke(app, args)
     out[key] = [res.exit_code, res.output, repr(res.exception)]

@@ -1,7 +1,7 @@
 """`sidechannel export`: for every registered architecture, trained a few steps, onnxruntime's
-and TorchScript's outputs on fresh examples equal the Predictor's (fp32, 1e-5); an
-architecture whose graph fixes the batch size is refused by name, and nothing is left at the
-output path. Every export starts as in a fresh `sidechannel export` process, where the export
+and TorchScript's outputs on fresh examples equal the Predictor's (fp32, 1e-5), the kernel's
+for every `impl`; an architecture whose graph fixes the batch size is refused by name, and
+nothing is left at the output path. Every export starts as in a fresh `sidechannel export` process, where the export
 is the models' first forward: a cache filled while the exporter traced once broke the
 Predictor after it (issue 21). ONNX costs seconds per architecture: the default run exports
 two (FAST_ONNX), `-m slow` all of them."""
@@ -21,6 +21,7 @@ from sidechannel import Predictor
 from sidechannel.deploy.export import export_run, run_onnx, run_torchscript
 from sidechannel.errors import UserError
 from sidechannel.models import list_models
+from sidechannel.models.kernel import ModulatedConv
 from sidechannel.train import train
 
 TINY = tiny_config()
@@ -108,18 +109,28 @@ def test_regression_export_gives_values_in_problem_units(tmp_path):
     np.testing.assert_allclose(run_torchscript(export_run(run, "torchscript", tmp_path / "m.pt"), main, side), want, rtol=0, atol=1e-5)
 
 
-def test_an_architecture_that_fixes_the_batch_is_refused_by_name(tmp_path):
-    run = _run(tmp_path, "kernel:hidden=8,impl=loop")  # one convolution per example: the trace unrolls the batch
+@pytest.mark.parametrize("impl", ["loop", "grouped"])
+def test_a_kernel_of_every_impl_exports_and_equals_its_own_eager_form(tmp_path, impl):
+    # The trace runs bmm; the Predictor runs the run's own impl (one convolution per
+    # example, or one grouped convolution), an independent computation of the same function.
+    run = _run(tmp_path, f"kernel:hidden=8,impl={impl}")
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    got = run_torchscript(export_run(run, "torchscript", tmp_path / "m.pt"), main, side)
+    np.testing.assert_allclose(got, predictor.outputs(main, side), rtol=0, atol=1e-5)
+    if impl == "loop":
+        np.testing.assert_allclose(
+            run_onnx(export_run(run, "onnx", tmp_path / "m.onnx", optimize=False), main, side), got, rtol=0, atol=1e-5
+        )
+
+
+def test_an_architecture_whose_trace_fixes_the_batch_is_refused_by_name(tmp_path, monkeypatch):
+    run = _run(tmp_path, "kernel:hidden=8,impl=loop")
+    # A kernel that loops over the examples in its trace too: the graph unrolls the traced batch.
+    monkeypatch.setattr(ModulatedConv, "resolve_impl", lambda self, x: "loop")
     for fmt, name in (("onnx", "m.onnx"), ("torchscript", "m.pt")):
         with pytest.raises(UserError, match=f"architecture 'kernel:hidden=8,impl=loop' cannot be exported to {fmt}"):
             export_run(run, fmt, tmp_path / name, optimize=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
-
-
-def test_grouped_kernel_is_refused_too(tmp_path):
-    run = _run(tmp_path, "kernel:hidden=8,impl=grouped")  # groups = the traced batch size
-    with pytest.raises(UserError, match="architecture 'kernel:hidden=8,impl=grouped' cannot be exported to torchscript"):
-        export_run(run, "torchscript", tmp_path / "m.pt")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 

@@ -14,6 +14,7 @@ from runners import in_process
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import compare
 from sidechannel.experiments.report import steps_got, write_report, write_table2
+from sidechannel.runs import load_checkpoint
 
 SMALL = {"steps": 150, "train_size": 3000, "test_size": 300, "eval_every": 25, "eval_subset": 200, "time_limit": None}
 
@@ -193,11 +194,14 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
         return real_evaluate(*args, **kw)
 
     monkeypatch.setattr(train_module.Run, "evaluate", evaluate_then_interrupt)
-    with pytest.raises(UserError, match="interrupted; finished runs are kept"):
+    with pytest.raises(UserError, match="interrupted; finished runs are kept") as stopped:
         compare(
             "toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1
         )
-    assert "interrupted at step 20" in json.loads((tmp_path / "resumed" / "toy-lookup-v1__stack__0" / "failed.json").read_text())["error"]
+    assert stopped.value.exit_code == 128 + signal.SIGINT
+    run = tmp_path / "resumed" / "toy-lookup-v1__stack__0"
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 20  # stopped at the step of the second evaluation
+    assert not (run / "failed.json").exists()  # stopped, not failed
     monkeypatch.setattr(train_module.Run, "evaluate", real_evaluate)
     again = compare(
         "toy-lookup-v1", tmp_path / "resumed", archs=["stack"], overrides=TINY, progress=False, isolate=False, device="cpu", threads=1
@@ -286,7 +290,7 @@ def test_an_output_path_that_is_a_file_is_refused(tmp_path):
 def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
     compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides=TINY, progress=False, isolate=False, device="cpu")
     stamp = (tmp_path / "compare.json").stat().st_mtime_ns
-    with pytest.raises(UserError, match="holds a run of another config \\(differs in steps\\)"):
+    with pytest.raises(UserError, match=r"holds a comparison of another config \(differs in steps \(40 there, 41 here\)\)"):
         compare("toy-lookup-v1", tmp_path, archs=["mixin"], overrides={**TINY, "steps": 41}, progress=False, isolate=False, device="cpu")
     assert (tmp_path / "compare.json").stat().st_mtime_ns == stamp
 
@@ -301,16 +305,16 @@ def test_a_folder_of_another_budget_is_refused_before_any_work(tmp_path):
         (["compare", "toy-lookup", "--seeds", "-1"], "'-1' is not a seed"),
         (["compare", "toy-lookup", "--preset", "huge"], "unknown preset 'huge'; known: quick, cpu, fast, long, paper"),
         (["compare", "toy-lookup", "--executor", "dask"], "--executor 'dask': known executors are local, ray"),
-        (["compare", "toy-lookup", "--steps", "0"], "steps=0: must be an integer >= 1"),
-        (["compare", "toy-lookup", "--time-limit", "-5"], "time_limit=-5.0: must be a number of seconds > 0"),
-        (["compare", "toy-lookup", "--threads", "0"], "--threads 0: threads per run must be an integer >= 1"),
+        (["compare", "toy-lookup", "--steps", "0"], "--steps must be a whole number >= 1 and <= 1,000,000,000, got 0"),
+        (["compare", "toy-lookup", "--time-limit", "-5"], "--time-limit must be a finite number > 0 and <= 1,000,000,000, got -5.0"),
+        (["compare", "toy-lookup", "--threads", "0"], "--threads must be a whole number >= 1 and <= 256, got 0"),
         (["compare", "toy-lookup", "--arch", "mixin", "--arch", "mixin"], "an architecture is named twice"),
         (["compare", "toy-lookup", "--spec", "C9/4-F8"], "larger than its input"),
         (["reproduce", "--problems", "2d-block,,col2d-v"], "--problems '2d-block,,col2d-v': an empty name"),
         (["reproduce", "--problems", "2d-block,nope"], "unknown problem 'nope'"),
         (["reproduce", "--problems", "2d-block,2d-block-v1"], "a problem is named twice"),
         (["reproduce", "--jobs", "-2"], "--jobs -2: runs at once must be an integer >= 1"),
-        (["reproduce", "--seeds", ""], "'' is not a seed"),
+        (["reproduce", "--seeds", ""], "--seeds must not be empty, got ''"),
         (["reproduce", "--preset", "slow"], "unknown preset 'slow'"),
     ],
 )

@@ -45,17 +45,17 @@ _HAS_OPTUNA = importlib.util.find_spec("optuna") is not None
         (["compare", "toy-lookup", "--seeds", str(10**23)], f"{10**23} is too large; a seed is at most 2**63 - 1"),
         (["compare", "toy-lookup", "--seeds", "9" * 5000], "is too large; a seed is at most 2**63 - 1"),  # no int() ValueError
         (["compare", "toy-lookup", "--seeds", ",".join(map(str, range(SEEDS_MAX + 1)))], "1,001 seeds; a comparison takes at most 1,000"),
-        (["compare", "toy-lookup", "--threads", "1000000"], "--threads 1000000: threads per run must be an integer >= 1 and <= 256"),
+        (["compare", "toy-lookup", "--threads", "1000000"], "--threads must be a whole number >= 1 and <= 256, got 1000000"),
         (["compare", "toy-lookup", "--jobs", "1000000"], "--jobs 1000000: runs at once must be an integer >= 1 and <= 256"),
         (["compare", "toy-lookup", "--jobs", "9" * 5000], "runs at once must be an integer >= 1 and <= 256"),
-        (["reproduce", "--problems", "toy-lookup", "--threads", "257"], "--threads 257: threads per run must be"),
+        (["reproduce", "--problems", "toy-lookup", "--threads", "257"], "--threads must be a whole number >= 1 and <= 256, got 257"),
         (["reproduce", "--problems", "toy-lookup", "--seeds", str(2**63)], "is too large"),
-        (["recipes", "toy-lookup", "--arch", "mixin", "--jobs", "257"], "--jobs 257: runs at once must be an integer >= 1 and <= 256"),
-        (["recipes", "toy-lookup", "--arch", "mixin", "--threads", "1000000"], "--threads 1000000: threads per run must be"),
+        (["recipes", "toy-lookup", "--arch", "mixin", "--jobs", "257"], "--jobs must be a whole number >= 1 and <= 256, got 257"),
+        (["recipes", "toy-lookup", "--arch", "mixin", "--threads", "1000000"], "--threads must be a whole number >= 1 and <= 256"),
         (["recipes", "toy-lookup", "--arch", "mixin", "--seeds", str(10**23)], "is too large"),
         pytest.param(
             ["tune", "--problem", "toy-lookup", "--trials", "2", "--jobs", "300"],
-            "--jobs 300: runs at once must be",
+            "--jobs must be a whole number >= 1 and <= 256, got 300",
             marks=pytest.mark.skipif(not _HAS_OPTUNA, reason="tune needs optuna"),
         ),
         (["train", "--problem", "toy-lookup", "--seed", str(10**23)], "seed must be a whole number >= 0 and <= 2**63 - 1"),
@@ -125,9 +125,9 @@ def test_compare_exits_1_when_a_run_failed_with_the_report_written(tmp_path, mon
     args = ["compare", "toy-lookup", "--arch", "baseline", "--arch", "mixin", "--device", "cpu", "--no-progress", "--out", str(out)]
     result = in_process(monkeypatch, capsys, *args, *TINY_FLAGS)
     assert result.returncode == 1, result.stderr
-    assert (
-        result.stderr
-        == "error: 1 of 2 runs failed, toy-lookup-v1__mixin__0: loss became nan at step 3 of mixin; the report lists every one; run the same command again to retry them\n"
+    assert (  # the last line of stderr: the runs' progress lines come first (--no-progress: plain lines, not none)
+        result.stderr.splitlines()[-1]
+        == "error: 1 of 2 runs failed, toy-lookup-v1__mixin__0: loss became nan at step 3 of mixin; the report lists every one; run the same command again to retry them"
     )
     rows = {r["arch"]: r["status"] for r in json.loads((out / "table.json").read_text())["rows"]}
     assert rows == {"baseline": "done", "mixin": "failed: loss became nan at step 3 of mixin"}

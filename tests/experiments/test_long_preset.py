@@ -38,10 +38,18 @@ def test_the_long_plan_gives_every_architecture_the_same_cpu_seconds(tmp_path, p
     assert not (tmp_path / "c").exists()  # planning creates nothing
 
 
-def test_an_explicit_step_budget_is_kept_under_the_cpu_clock(tmp_path):
+def test_an_explicit_step_budget_replaces_the_cpu_seconds(tmp_path):
+    """The budget rule: --steps alone is the whole budget, so the CPU seconds lift and the
+    cosine follows the steps; with --time-limit too, both hold and the probe sets the rest."""
     costs = {a: {"step": 0.01, "evaluation": 0.1} for a in ("mixin",)}
-    _, runs = plan("2d-block", tmp_path / "c", preset="long", archs=["mixin"], overrides={"steps": 77}, costs=costs)
-    assert runs[0].config.steps == 77 and runs[0].config.time_limit == 600
+    meta, runs = plan("2d-block", tmp_path / "c", preset="long", archs=["mixin"], overrides={"steps": 600}, costs=costs)
+    c = runs[0].config
+    assert (c.steps, c.time_limit, c.schedule, c.eval_every, c.warmup) == (600, None, "cosine", 600 // EVALUATIONS, 600 // 50)
+    assert meta["preset"]["budget"]["cpu_seconds"] is None and "costs" not in meta  # nothing probed: no seconds to turn into steps
+    _, runs = plan("2d-block", tmp_path / "c", preset="long", archs=["mixin"], overrides={"steps": 77, "time_limit": 300.0}, costs=costs)
+    c = runs[0].config
+    fits = int((300 - EVALUATIONS * 0.1) / 0.01)  # steps the 300 s hold, by hand
+    assert (c.steps, c.time_limit, c.clock, c.schedule, c.eval_every) == (77, 300.0, "cpu", "cosine-time", fits // EVALUATIONS)
 
 
 def test_a_timed_comparison_probes_once_and_table2_chooses_among_all(tmp_path, monkeypatch):

@@ -37,7 +37,7 @@ def _study(out: Path, name: str = "toy-lookup-v1"):
 
 
 def test_a_small_study_improves_on_its_first_trial(tmp_path):
-    report = tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False)
+    report = tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False, start_from="none")
     trials = _study(tmp_path / "s").trials
     assert len(trials) == 6 and all(counted(t) for t in trials)
     values = [t.value for t in trials if t.state.name == "COMPLETE"]
@@ -50,7 +50,7 @@ def test_a_small_study_improves_on_its_first_trial(tmp_path):
     for name in ("history", "parallel", "pareto"):
         assert (tmp_path / "s" / f"tune_{name}.png").stat().st_size > 5_000
     # Run again with the same total: nothing more to do, nothing retrained.
-    tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False)
+    tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False, start_from="none")
     assert len(_study(tmp_path / "s").trials) == 6
 
 
@@ -96,7 +96,7 @@ def _script(out: Path, trials: int, steps: int) -> str:
         import sys; sys.path.insert(0, {str(TESTS)!r})
         import toy_problem
         from sidechannel.experiments.tune import tune
-        tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False, threads=1)
+        tune("toy-lookup", {str(out)!r}, trials={trials}, steps={steps}, overrides={SMALL!r}, progress=False, isolate=False, threads=1, start_from="none")
     """)
 
 
@@ -135,7 +135,7 @@ def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     before = {t.number: (t.state.name, t.value) for t in _study(out).trials if t.state.name in ("COMPLETE", "PRUNED")}
     running = [t.number for t in _study(out).trials if t.state.name == "RUNNING"]
     assert before and running
-    tune("toy-lookup", out, trials=4, steps=400, overrides=SMALL, progress=False, isolate=False)
+    tune("toy-lookup", out, trials=4, steps=400, overrides=SMALL, progress=False, isolate=False, start_from="none")
     after = _study(out).trials
     assert sum(counted(t) for t in after) == 4
     assert {t.number: (t.state.name, t.value) for t in after if t.number in before} == before  # kept, not rerun
@@ -144,6 +144,9 @@ def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     reruns = [t for t in after if "rerun_of" in t.user_attrs]
     assert sorted(t.user_attrs["rerun_of"] for t in reruns) == sorted(running)
     assert all(r.params == next(t for t in killed if t.number == r.user_attrs["rerun_of"]).params for r in reruns)
+    # Each rerun trained in the killed trial's run folder: from its last checkpoint, where it had one.
+    assert all(r.user_attrs["run"] == f"trials/{r.user_attrs['rerun_of']:04d}/run" for r in reruns)
+    assert not any((out / "trials" / f"{r.number:04d}" / "run").exists() for r in reruns)
 
 
 def test_two_processes_on_one_study_reach_the_total_exactly(tmp_path):
@@ -172,6 +175,7 @@ def test_ray_executor_on_a_local_instance_gives_a_valid_study(tmp_path):
             progress=False,
             overrides={**SMALL, "eval_every": 10, "eval_subset": 100, "train_size": 500},
             threads=1,
+            start_from="none",
         )
     finally:
         ray.shutdown()
@@ -274,6 +278,7 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
 
     monkeypatch.setattr(tune_module, "lock_is_held", finished_meanwhile)
     setup = types.SimpleNamespace(trial_dir=lambda n: tmp_path / "trials" / f"{n:04d}")
+    setup.run_path = lambda trial: tune_module.Setup.run_path(setup, trial)
     tune_module._recover(study, setup)
     trials = optuna.load_study(study_name="s", storage=url).trials
     assert [(t.state.name, t.value) for t in trials] == [("COMPLETE", 0.5)]  # kept, nothing queued
@@ -285,6 +290,7 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
     assert [t.state.name for t in trials] == ["COMPLETE", "FAIL", "WAITING"]
     assert trials[1].number == dead.number and trials[1].user_attrs["interrupted"]
     assert trials[2].user_attrs["rerun_of"] == dead.number
+    assert trials[2].user_attrs["run"] == f"trials/{dead.number:04d}/run"  # the rerun resumes the dead trial's run folder
 
 
 def test_start_from_paper_queues_compares_set_first(tmp_path):
@@ -310,12 +316,15 @@ def test_start_from_paper_queues_compares_set_first(tmp_path):
     tune("toy-lookup", tmp_path / "s", trials=7, steps=10, overrides=TINY, progress=False, isolate=False, start_from="paper")
     assert sum("start" in t.user_attrs for t in _study(tmp_path / "s").trials) == 5
     with pytest.raises(UserError, match=r"another start \(--start-from\) \(\"paper\", not \"none\"\)"):
-        tune("toy-lookup", tmp_path / "s", trials=7, steps=10, overrides=TINY, progress=False, isolate=False)
+        tune("toy-lookup", tmp_path / "s", trials=7, steps=10, overrides=TINY, progress=False, isolate=False, start_from="none")
 
 
 def test_total_steps_stops_the_study_before_it_would_go_past(tmp_path):
     # 3 trials of 40 steps spend 120; a 4th would reach 160 > 130. The trial cap (10) is not reached.
-    tune("toy-lookup", tmp_path / "s", trials=10, steps=40, total_steps=130, pruner="none", overrides=SMALL, progress=False, isolate=False)
+    tune(
+        "toy-lookup", tmp_path / "s", trials=10, steps=40, total_steps=130, pruner="none", overrides=SMALL, progress=False, isolate=False,
+        start_from="none",
+    )  # fmt: skip
     trials = _study(tmp_path / "s").trials
     assert [(t.state.name, t.user_attrs["steps"]) for t in trials] == [("COMPLETE", 40)] * 3
     assert "120 steps run in all (the study's budget: 130 steps" in (tmp_path / "s" / "report.md").read_text()

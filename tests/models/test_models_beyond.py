@@ -1,16 +1,19 @@
 """Behaviour of the architectures beyond the paper (issue 6): the extensions its
 Section VI proposes (activation-deconv, hybrid, compact-stack) and the modern peers
 (film, coordconv). Shapes, gradients and batch independence are in test_models.py,
-which runs over the whole registry."""
+which runs over the whole registry; what each does on a network without a convolution, at
+the end."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from sidechannel.models import build_model
+from sidechannel.errors import UserError
+from sidechannel.models import build_model, list_models
 from sidechannel.models.activation_deconv import deconv_plan
 from sidechannel.models.coordconv import coordinates
+from sidechannel.models.registry import model_class
 from sidechannel.models.summary import model_size
 
 BLOCK_2D = dict(main_shape=(1, 20, 20), side_dim=4, out_dim=2, spec="C3/50-M2-C4/30-M2-F100-F100")
@@ -197,3 +200,35 @@ def test_coordconv_feeds_coordinates_and_mixes_the_side_in():
     torch.testing.assert_close(seen["x"][:, :1], main)
     torch.testing.assert_close(seen["x"][:, 1:], coordinates((52, 52, 34)).expand(2, -1, -1, -1, -1))
     assert "coords" not in model.state_dict()  # derived from the shape, not a weight
+
+
+# --- the architectures whose side channel enters at a convolution ------------------
+
+
+@pytest.mark.parametrize("arch", ["coordconv", "compact-stack", "film", "kernel"])
+@pytest.mark.parametrize("main_shape, spec", [((1, 8, 8), "F100-F100"), ((1, 6, 6, 6), "F50"), ((1, 8, 8), "M2-F10")])
+def test_an_architecture_that_needs_a_convolution_is_refused_without_one(arch, main_shape, spec):
+    with pytest.raises(UserError, match=f"{arch} needs a convolution in its network: .*; spec {spec} has none") as err:
+        build_model(arch, main_shape=main_shape, side_dim=3, out_dim=2, spec=spec)
+    assert "\n" not in str(err.value) and "mixin" in str(err.value)
+
+
+@pytest.mark.parametrize("arch", ["coordconv", "compact-stack", "film", "kernel"])
+def test_with_one_convolution_it_builds_and_uses_the_side_channel(arch):
+    torch.manual_seed(0)
+    model = build_model(arch, main_shape=(1, 8, 8), side_dim=3, out_dim=2, spec="C3/4-F10")
+    main = torch.rand(5, 1, 8, 8)
+    a, b = model(main, torch.zeros(5, 3)), model(main, torch.ones(5, 3))
+    assert a.shape == (5, 2) and not torch.allclose(a, b)  # the side channel changes the output
+
+
+@pytest.mark.parametrize("arch", list_models())
+def test_every_architecture_runs_on_a_network_without_a_convolution_or_says_why_not(arch):
+    # The four above crashed on one (a shape mismatch in the head) or left the side
+    # channel unused; every other one must run there.
+    if model_class(arch).needs_conv:
+        with pytest.raises(UserError, match="needs a convolution"):
+            build_model(arch, main_shape=(1, 6, 6, 6), side_dim=2, out_dim=3, spec="F12")
+        return
+    model = build_model(arch, main_shape=(1, 6, 6, 6), side_dim=2, out_dim=3, spec="F12")
+    assert model(torch.rand(4, 1, 6, 6, 6), side_batch(4, 2)).shape == (4, 3)

@@ -19,7 +19,7 @@ plot_app = typer.Typer(help="Draw one figure of a finished run or comparison.", 
 app.add_typer(plot_app, name="plot")
 
 _PRESETS_HELP = ", ".join(f"{name} ({p.description})" for name, p in PRESETS.items())
-_JOBS_HELP = "Runs at once; each gets max(1, cores // jobs) torch threads unless --threads is given."
+_JOBS_HELP = "Runs at once; each gets --threads torch threads, else OMP_NUM_THREADS, else max(1, cores // jobs)."
 _SEEDS_HELP = "Comma-separated seeds (of data, order and initialization); several give mean ± std per cell."
 # "\[ray]": rich markup would take [ray] for a style tag and drop it from the help.
 _EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pip install 'sidechannel\\[ray]')."
@@ -28,8 +28,16 @@ _EXECUTOR_HELP = "local (a fresh process per run) or ray (a Ray task per run; pi
 _Seeds = Annotated[str, typer.Option(help=_SEEDS_HELP)]
 _Executor = Annotated[str, typer.Option(help=_EXECUTOR_HELP)]
 _Device = Annotated[str, typer.Option(help="auto, cpu, cuda, mps, ...")]
-_Threads = Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")]
-_Progress = Annotated[bool, typer.Option(help="Show the progress of the runs.")]
+_Threads = Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: OMP_NUM_THREADS if set, else cores // jobs).")]
+_Progress = Annotated[bool, typer.Option(help="Live progress on a terminal; --no-progress (or no terminal): plain lines on stderr.")]
+_Add = Annotated[
+    bool,
+    typer.Option(
+        "--add",
+        help="Add these runs (other architectures or seeds, same budget) to the comparison already in --out; its report then covers all of them. "
+        "Without it a folder holding other runs is refused.",
+    ),
+]
 
 
 def exit_if_failed(folders: list[Path]) -> None:
@@ -90,6 +98,7 @@ def compare(
     device: _Device = "auto",
     threads: _Threads = None,
     progress: _Progress = True,
+    add: _Add = False,
     **fields,
 ) -> None:
     """Train the baseline and every architecture on PROBLEM under one budget; write report.md."""
@@ -114,6 +123,7 @@ def compare(
         threads=threads,
         jobs=n_jobs,
         executor=executor,
+        add=add,
     )
     typer.echo(f"wrote {out / 'report.md'}")
     exit_if_failed([out])
@@ -136,6 +146,7 @@ def reproduce(
     device: _Device = "auto",
     threads: _Threads = None,
     progress: _Progress = True,
+    add: _Add = False,
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
@@ -158,6 +169,7 @@ def reproduce(
         threads=threads,
         jobs=n_jobs,
         executor=executor,
+        add=add,
     )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")

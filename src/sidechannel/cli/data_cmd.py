@@ -112,7 +112,10 @@ def import_(
     task: Annotated[str, typer.Option(help="classification (integer labels 0, 1, ...) or regression (values).")],
     out: Annotated[Path, typer.Option(help="HDF5 file to write (only once every check has passed).", parser=output_path)],
     main: Annotated[
-        Optional[Path], typer.Option(help=".npy of occupancy grids, (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype.")
+        Optional[Path],
+        typer.Option(
+            help=".npy of occupancy grids, (n, h, w) or (n, l, w, h) with no channel axis ((n, 1, h, w) is refused: give main[:, 0]), 0/1 of an integer or bool dtype."
+        ),
     ] = None,
     side: Annotated[Optional[Path], typer.Option(help=".npy of side-channel vectors, (n, d).")] = None,
     target: Annotated[Optional[Path], typer.Option(help=".npy of targets, (n,): class labels or values.")] = None,
@@ -130,11 +133,14 @@ def import_(
     spec: Annotated[
         Optional[str],
         typer.Option(
-            help="The problem's network in the paper's notation (default: derived from the grid shape, see sidechannel.problems.imported.default_spec)."
+            help="The problem's network in the paper's notation (default: derived from the grid shape, sidechannel.models.default_spec; a grid with a side below 3 needs one)."
         ),
     ] = None,
 ) -> None:
-    """Write your own arrays as a self-describing dataset file, to train and compare on."""
+    """Write your own arrays as a self-describing dataset file, to train and compare on.
+
+    A grid is (h, w) or (l, w, h) with no channel axis, in these arrays as in every file,
+    the Predictor and exported models; only the torch module takes (B, 1, *grid)."""
     from sidechannel.data import import_arrays, load_arrays
     from sidechannel.outputs import check_output
 

@@ -17,13 +17,20 @@ from sidechannel.errors import UserError
 
 
 def parse_shape(text: str) -> tuple[int, ...]:
-    """`"1x20x20"` -> (1, 20, 20)."""
+    """A grid shape, as in dataset files: `"20x20"` -> (20, 20), `"52x52x34"` -> (52, 52, 34).
+
+    No channel axis (the module's input, (1, *grid), is built from it): a leading 1, the
+    form this option took before 0.3 (`1x20x20`), is refused with the fix; a grid whose
+    first side is 1 has no room for a convolution anyway."""
     try:
         shape = tuple(int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise UserError(f"bad shape {text!r}; expected channels x sizes, e.g. 1x20x20 or 1x20x20x20") from None
-    if len(shape) not in (3, 4) or min(shape) < 1:
-        raise UserError(f"bad shape {text!r}; expected 3 or 4 positive sizes, e.g. 1x20x20 or 1x52x52x34")
+        raise UserError(f"bad shape {text!r}; expected the grid's sizes, e.g. 20x20 or 52x52x34") from None
+    if shape[0] == 1:
+        fix = f": give {'x'.join(map(str, shape[1:]))}" if len(shape) in (3, 4) else ""
+        raise UserError(f"bad shape {text!r}: it starts with 1, a channel axis; --main is the grid alone, as in dataset files{fix}")
+    if len(shape) not in (2, 3) or min(shape) < 1:
+        raise UserError(f"bad shape {text!r}; expected the grid's 2 or 3 positive sizes, e.g. 20x20 or 52x52x34")
     return shape
 
 
@@ -38,7 +45,10 @@ def _human(value: float, unit: str = "") -> str:
 @app.command()
 def models(
     problem: Annotated[Optional[str], typer.Option(help="Take shapes and spec from this problem (e.g. 2d-block).")] = None,
-    main: Annotated[Optional[str], typer.Option(help="Main-channel shape, e.g. 1x20x20 or 1x20x20x20.")] = None,
+    data: Annotated[
+        Optional[Path], typer.Option(help="Take shapes and spec from this dataset file's problem (`sidechannel import` or `generate`).")
+    ] = None,
+    main: Annotated[Optional[str], typer.Option(help="Grid shape, no channel axis: e.g. 20x20 or 52x52x34.")] = None,
     side: Annotated[Optional[int], typer.Option(help="Side-channel size d.")] = None,
     spec: Annotated[
         Optional[str],
@@ -52,11 +62,14 @@ def models(
     ] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the table as JSON here.", parser=output_path)] = None,
 ) -> None:
-    """Print parameters, forward+backward FLOPs and activation memory per example."""
+    """Print parameters, forward+backward FLOPs and activation memory per example, for a
+    problem (--problem), a dataset file's problem (--data) or a grid (--main, --side, --spec)."""
     import torch
 
     from sidechannel.fsio import write_text
     from sidechannel.models import build_model, list_models
+    from sidechannel.models.registry import model_class
+    from sidechannel.models.spec import Conv, resolve_spec
     from sidechannel.models.summary import model_size
     from sidechannel.outputs import check_output
 
@@ -65,21 +78,34 @@ def models(
     if json_out is not None:
         check_output(json_out)
 
-    if problem is not None:
+    if problem is not None and data is not None:
+        raise UserError("give --problem or --data, not both: a dataset file names its problem")
+    if (problem is not None or data is not None) and (main is not None or side is not None):
+        raise UserError("--main and --side come from the problem with --problem or --data; give either, not both")
+    if problem is not None or data is not None:
         from sidechannel.problems import get_problem, problem_spec
 
-        p = get_problem(problem)
-        main_shape, side_dim, out_dim = p.main_shape, p.side_dim, p.out_dim
-        spec = problem_spec(p, spec)
-        title = f"{p.id}: main {'x'.join(map(str, main_shape))}, side {side_dim}, {spec}"
+        if data is not None:
+            from sidechannel.data import open_dataset
+
+            with open_dataset(data) as ds:
+                p = ds.problem
+        else:
+            p = get_problem(problem)
+        side_dim, out_dim = p.side_dim, p.out_dim
+        grid, spec = p.grid_shape, problem_spec(p, spec)
+        title = f"{p.id}: grid {'x'.join(map(str, grid))}, side {side_dim}, {spec}"
     else:
         if main is None or side is None or spec is None:
-            raise UserError("give --problem, or all of --main, --side and --spec")
-        main_shape, side_dim = parse_shape(main), side
-        title = f"main {main}, side {side_dim}, {spec}"
+            raise UserError("give --problem, --data FILE, or all of --main, --side and --spec")
+        grid, side_dim = parse_shape(main), side
+        title = f"grid {main}, side {side_dim}, {spec}"
+    main_shape = (1, *grid)  # the module's input, channel first
     torch.manual_seed(0)
+    # All of them: those that need a convolution (sidechannel.models.base) only where the spec has one.
+    convolves = any(isinstance(layer, Conv) for layer in resolve_spec(spec, main_shape).conv)
     rows = []
-    for name in arch or list_models():
+    for name in arch or [n for n in list_models() if convolves or not model_class(n).needs_conv]:
         model = build_model(name, main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         rows.append({"arch": name, **model_size(model).as_dict()})
     table = Table(title=title)

@@ -18,15 +18,29 @@ from sidechannel.errors import UserError
 _RUN = typer.Argument(help="A finished run folder of `sidechannel train`.")
 _DEVICE = typer.Option(help="auto (CUDA, then MPS, then CPU), cpu, cuda:0, ...")
 _PRECISION = typer.Option(help="fp32 or bf16 (autocast).")
-_BATCH = typer.Option(help="Examples per forward pass.", min=1)
+_BATCH = typer.Option(help="Examples per forward pass.")
+_ALL_ROWS = typer.Option(
+    "--all-rows", help="On the file the run trained on, every row, not only the rows it held out (validation and test)."
+)
 
 
-def _predictions(predictor, ds, batch_size: int):
-    """Yield (start, stop, Prediction, Batch) over a dataset file, in row order."""
-    for start in range(0, len(ds), batch_size):
-        stop = min(start + batch_size, len(ds))
-        batch = ds.read(start, stop)
+def _predictions(predictor, ds, rows: range, batch_size: int):
+    """Yield (start, stop, Prediction, Batch) over `rows` of a dataset file, in row order;
+    start and stop count from the first of `rows`."""
+    for start in range(0, len(rows), batch_size):
+        stop = min(start + batch_size, len(rows))
+        batch = ds.read(rows.start + start, rows.start + stop)
         yield start, stop, predictor(batch.main, batch.side), batch
+
+
+def _rows(run: Path, predictor, data: Path, ds, all_rows: bool):
+    """The rows to use (`rows_to_use`), its note printed as one line on stderr."""
+    from sidechannel.deploy.predict import rows_to_use
+
+    choice = rows_to_use(run, predictor.cfg, data, len(ds), all_rows=all_rows)
+    if choice.note:
+        typer.echo(f"note: {choice.note}", err=True)
+    return choice
 
 
 @app.command()
@@ -37,9 +51,14 @@ def predict(
     device: Annotated[str, _DEVICE] = "auto",
     precision: Annotated[str, _PRECISION] = "fp32",
     batch_size: Annotated[int, _BATCH] = 1024,
+    all_rows: Annotated[bool, _ALL_ROWS] = False,
 ) -> None:
-    """Predict every row of a dataset file; write `prediction` (n,) and, for
-    classification, `probabilities` (n, C) to an HDF5 file."""
+    """Predict the rows of a dataset file; write `prediction` (n,) and, for
+    classification, `probabilities` (n, C) to an HDF5 file.
+
+    On the file the run trained on (the SHA-256 its source.json records), only the rows
+    it held out, unless --all-rows; the file's attribute `first_row` says which row the
+    first prediction is of (0 otherwise). Grids (n, h, w) or (n, l, w, h), no channel axis."""
     from sidechannel.data import open_dataset
     from sidechannel.deploy.predict import Predictor
     from sidechannel.fsio import atomic_h5
@@ -50,14 +69,15 @@ def predict(
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
     with open_dataset(data, problem.id) as ds:
-        n = len(ds)
+        rows = _rows(run, predictor, data, ds, all_rows).rows
+        n = len(rows)
         t0 = time.perf_counter()
 
         def fill(f, check) -> None:
             classification = problem.task.classification
             pred = f.create_dataset("prediction", shape=(n,), dtype=problem.task.target_dtype)
             prob = f.create_dataset("probabilities", shape=(n, problem.out_dim), dtype=np.float32) if classification else None
-            for start, stop, p, _ in _predictions(predictor, ds, 16 * batch_size):
+            for start, stop, p, _ in _predictions(predictor, ds, rows, 16 * batch_size):
                 pred[start:stop] = p.value
                 if prob is not None:
                     prob[start:stop] = p.probabilities
@@ -70,6 +90,7 @@ def predict(
                 data=str(data),
                 precision=precision,
                 n=n,
+                first_row=rows.start,
             )
 
         atomic_h5(out, fill)
@@ -86,21 +107,28 @@ def evaluate(
     device: Annotated[str, _DEVICE] = "auto",
     precision: Annotated[str, _PRECISION] = "fp32",
     batch_size: Annotated[int, _BATCH] = 1024,
+    all_rows: Annotated[bool, _ALL_ROWS] = False,
 ) -> None:
     """The run's error on a dataset file, with a 95% interval (error rate with Wilson's
-    interval, or RMSE in problem units)."""
+    interval, or RMSE in problem units).
+
+    On the file the run trained on (the SHA-256 its source.json records), the rows it
+    held out (validation and test, each also alone), unless --all-rows."""
     from sidechannel.data import open_dataset
     from sidechannel.deploy.predict import Predictor
 
     predictor = Predictor.from_run(run, device=device, precision=precision, batch_size=batch_size)
     problem = predictor.problem
     with open_dataset(data, problem.id) as ds:
+        choice = _rows(run, predictor, data, ds, all_rows)
         preds, targets = [], []
-        for _, _, p, batch in _predictions(predictor, ds, 16 * batch_size):
+        for _, _, p, batch in _predictions(predictor, ds, choice.rows, 16 * batch_size):
             preds.append(p.value)
             targets.append(batch.target)
+        n = len(ds)
     pred, target = np.concatenate(preds), np.concatenate(targets)
-    table = Table(title=f"{predictor.arch} on {data.name} ({problem.id}, {len(target):,} examples, {precision})")
+    which = "" if len(choice.rows) == n else f" of {n:,}: held out"
+    table = Table(title=f"{predictor.arch} on {data.name} ({problem.id}, {len(target):,} examples{which}, {precision})")
     for col in ("subset", "examples", "metric", "value", "95% interval"):
         table.add_column(col, justify="left" if col in ("subset", "metric") else "right")
     task = problem.task
@@ -114,7 +142,10 @@ def evaluate(
         fmt = (lambda v: f"{100 * v:.2f}%") if classification else (lambda v: f"{v:.4g}")
         table.add_row(name, f"{int(mask.sum()):,}", metric, fmt(err), f"{fmt(lo)} .. {fmt(hi)}")
 
-    row("all", np.ones(len(target), dtype=bool))
+    row("all" if len(choice.rows) == n else "held out", np.ones(len(target), dtype=bool))
+    index = np.arange(choice.rows.start, choice.rows.stop)
+    for name, part in choice.parts.items():  # the training file: its rows by their use
+        row(f"{name} rows", (index >= part.start) & (index < part.stop))
     if classification:
         for c in range(problem.out_dim):
             row(f"true class {c}", target == c)
@@ -127,9 +158,10 @@ def export(
     fmt: Annotated[str, typer.Option("--format", help="onnx or torchscript.")],
     out: Annotated[Path, typer.Option(help="File to write (replaced atomically when checked).", parser=output_path)],
 ) -> None:
-    """Write the run's model as one ONNX or TorchScript file: inputs main (B, *grid) and
-    side (B, d) float32 in problem units, normalization inside; output probabilities
-    (B, C) or value (B,). The file is checked against the Predictor before it is kept."""
+    """Write the run's model as one ONNX or TorchScript file: inputs main (B, *grid), no
+    channel axis, and side (B, d) float32 in problem units, normalization inside; output
+    probabilities (B, C) or value (B,). The file is checked against the Predictor before
+    it is kept."""
     from sidechannel.deploy.export import export_run
 
     export_run(run, fmt, out)
@@ -139,11 +171,11 @@ def export(
 @app.command()
 def plan(
     run: Annotated[Path, _RUN],
-    scenes: Annotated[int, typer.Option("--scenes", help="Planning queries, drawn by the run's problem generator.", min=1)] = 200,
-    seed: Annotated[int, typer.Option(help="Seed of the scenes and the roadmaps.", min=0)] = 0,
-    nodes: Annotated[int, typer.Option(help="Roadmap nodes in the first round (doubled each further round).", min=1)] = 50,
-    neighbors: Annotated[int, typer.Option(help="Candidate edges per node (its nearest nodes).", min=1)] = 10,
-    rounds: Annotated[int, typer.Option(help="Roadmap rounds before a query counts as failed.", min=1)] = 3,
+    scenes: Annotated[int, typer.Option("--scenes", help="Planning queries, drawn by the run's problem generator.")] = 200,
+    seed: Annotated[int, typer.Option(help="Seed of the scenes and the roadmaps.")] = 0,
+    nodes: Annotated[int, typer.Option(help="Roadmap nodes in the first round (doubled each further round).")] = 50,
+    neighbors: Annotated[int, typer.Option(help="Candidate edges per node (its nearest nodes).")] = 10,
+    rounds: Annotated[int, typer.Option(help="Roadmap rounds before a query counts as failed.")] = 3,
     device: Annotated[str, _DEVICE] = "cpu",
     precision: Annotated[str, _PRECISION] = "fp32",
     picture: Annotated[Optional[Path], typer.Option(help="PNG of one plan (default RUN/plan.png).", parser=output_path)] = None,

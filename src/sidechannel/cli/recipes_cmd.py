@@ -60,8 +60,18 @@ def recipes(
         typer.Option(help="Network instead of the problem's Table I one: a layer string or a name of the problem's networks (efficient)."),
     ] = None,
     test_size: Annotated[int, typer.Option(help="Held-out test examples, evaluated once per run.")] = 5_000,
-    threads: Annotated[int, typer.Option(help="Torch CPU threads per run.")] = 1,
+    threads: Annotated[
+        Optional[int], typer.Option(help="Torch CPU threads per run (default: OMP_NUM_THREADS if set, else cores // jobs).")
+    ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Folder; default runs/recipes__{problem}. Running again resumes it.")] = None,
+    add: Annotated[
+        bool,
+        typer.Option(
+            "--add",
+            help="Add these architectures and seeds (same budget and settings) to the recipe comparison already in --out; "
+            "its report then covers all of them. Without it a folder holding other runs is refused.",
+        ),
+    ] = False,
     **fields,
 ) -> None:
     """Train ARCHs under the paper's recipe and the fast one (online, augment, cosine, bf16), same time budget; write recipes.md."""
@@ -100,10 +110,11 @@ def recipes(
         jobs=jobs,
         overrides=overrides,
         progress=True,
+        add=add,
     )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
-    exit_if_failed(recipe_folders(out, arch))
+    exit_if_failed(recipe_folders(out))  # every architecture of the comparison, those --add added to included
 
 
 # The TrainConfig fields a recipe comparison leaves open, as options for every run.

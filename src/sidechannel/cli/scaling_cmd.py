@@ -29,16 +29,16 @@ def scaling(
     preset: Annotated[str, typer.Option(help=f"Budget of every run but its CPU seconds; one in CPU seconds: {_TIMED}.")] = "long",
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds: every architecture once per seed and budget.")] = "0",
     jobs: Annotated[
-        str, typer.Option(help="Runs at once, over all budgets; each gets max(1, cores // jobs) torch threads unless --threads is given.")
+        str, typer.Option(help="Runs at once, over all budgets; torch threads each: --threads, else OMP_NUM_THREADS, else cores // jobs.")
     ] = "1",
-    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per run (default: cores // jobs).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="Torch threads per run (default: OMP_NUM_THREADS, else cores // jobs).")] = None,
     out: Annotated[
         Optional[Path],
         typer.Option(
             help="Folder, one comparison folder per budget inside; default runs/scaling__{problem}__{preset}__{seeds}. Running again resumes it."
         ),
     ] = None,
-    progress: Annotated[bool, typer.Option(help="Show the progress of the runs.")] = True,
+    progress: Annotated[bool, typer.Option(help="Live progress on a terminal; --no-progress: plain lines on stderr.")] = True,
 ) -> None:
     """Train ARCHs on PROBLEM at each CPU-second budget; fit error = a * t^(-b) per architecture; write scaling.md."""
     from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_seeds

@@ -32,14 +32,22 @@ def train_command(
     ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder; default runs/{problem}__{arch}__{seed}__{time}.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    progress: Annotated[
+        bool, typer.Option(help="Show a progress bar (on a terminal; elsewhere a line on stderr per evaluation, at most every 30 s).")
+    ] = True,
+    threads: Annotated[
+        Optional[int], typer.Option(help="Torch CPU threads (1 to 256); default: OMP_NUM_THREADS if set, else torch's own choice.")
+    ] = None,
     **fields,
 ) -> None:
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.config import config_from_dict
     from sidechannel.data import resolve_problem
+    from sidechannel.machine import check_threads, torch_threads
     from sidechannel.runs import run_name
     from sidechannel.train import train
+
+    check_threads(threads)
 
     saved = _read_config(config) if config is not None else {}
     given = {name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"}
@@ -59,7 +67,8 @@ def train_command(
         if resume:
             raise UserError("--resume needs --out, the run folder to continue")
         out = Path("runs") / f"{run_name(problem.id, cfg.arch, cfg.seed)}__{int(time.time())}"
-    summary = train(cfg, out, resume=resume, progress=progress)
+    with torch_threads(threads):
+        summary = train(cfg, out, resume=resume, progress=progress)
     typer.echo(summary_line(summary, out))
 
 

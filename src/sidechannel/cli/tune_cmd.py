@@ -39,11 +39,15 @@ def tune(
         ),
     ] = None,
     start_from: Annotated[
-        str, typer.Option(help="none, or paper: queue compare's paper set (the preset's widths, default options) as the first trials.")
-    ] = "none",
+        str,
+        typer.Option(
+            help="The trials queued before sampling: known-good (the project's best for the task, then compare's paper set), "
+            "paper (compare's set as it runs it) or none (every trial sampled)."
+        ),
+    ] = "known-good",
     timeout: Annotated[Optional[float], typer.Option(help="Start no trial after this many seconds.")] = None,
     jobs: Annotated[int, typer.Option(help="Trials at once (processes, or Ray tasks in flight at most).")] = 1,
-    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads per trial (default: cores // jobs).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="Torch threads per trial (default: OMP_NUM_THREADS, else cores // jobs).")] = None,
     executor: Annotated[
         str, typer.Option(help="local (processes) or ray (a Ray task per trial; pip install 'sidechannel\\[ray]').")
     ] = "local",
@@ -54,7 +58,7 @@ def tune(
     ] = None,
     pruner: Annotated[str, typer.Option(help="median, halving (successive halving) or none.")] = "median",
     seed: Annotated[int, typer.Option(help="Seed of the sampler and of every trial's data and initialization.")] = 0,
-    progress: Annotated[bool, typer.Option(help="Show the study's progress.")] = True,
+    progress: Annotated[bool, typer.Option(help="Live progress on a terminal; --no-progress: plain lines on stderr.")] = True,
     **fields,
 ) -> None:
     """Search the fusion families, their options and the training settings for the lowest validation error; report the best."""

@@ -131,6 +131,10 @@ def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: 
         raise UserError(
             f"name {name!r} is taken by the registered problem {taken}; choose another --name (names are compared ignoring case and version)"
         )
+    # The network (`--spec`, or the default for the grid) is the models' notation; the
+    # models package loads torch, here rather than under the strict warnings below.
+    from sidechannel.models.spec import resolve_spec
+
     arrays = [np.asarray(a) for a in (main, side, target)]
     cells = math.prod(arrays[0].shape[1:])
     if all(a.ndim >= 1 for a in arrays) and cells <= limits.MAX_GRID_CELLS:  # (larger grids: from_arrays says so)
@@ -148,8 +152,6 @@ def import_arrays(path: str | Path, main: np.ndarray, side: np.ndarray, target: 
             f"the arrays do not convert to the dataset's types ({failure_reason(err)}); check them for values out of range"
         ) from None
     if describe.get("spec"):
-        from sidechannel.models.spec import resolve_spec
-
         resolve_spec(problem.spec, problem.main_shape)  # a bad token or a kernel larger than its input: one line
     write_batch(Path(path), problem, batch, {"problem": json.dumps(problem.describe())})
     return problem

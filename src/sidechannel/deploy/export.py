@@ -3,7 +3,7 @@
 The file is the Predictor's `InferenceNet` (normalization inside), so it takes the inputs
 in problem units and needs no sidechannel code to run:
 
-    inputs   main   float32 (B, *grid)  occupancy, 0 free, 1 occupied
+    inputs   main   float32 (B, *grid)  occupancy, 0 free, 1 occupied; no channel axis
              side   float32 (B, d)      side channel as the problem states it
     output   probabilities  float32 (B, C)   classification
              value          float32 (B,)     regression
@@ -14,7 +14,8 @@ Every file is checked before it is moved into place: run on fresh inputs at batc
 sizes other than the one traced, it must give the Predictor's outputs (fp32, 1e-5). An
 architecture whose graph cannot be exported, or whose traced graph fixes the batch size
 (e.g. a per-example Python loop), fails that check and raises a UserError naming it;
-nothing is left at the output path. The file is written under the output policy
+nothing is left at the output path. (The kernel's `impl=loop` and `impl=grouped` export: a
+traced kernel runs its `bmm` form, the same function, see sidechannel.models.kernel.) The file is written under the output policy
 (sidechannel.fsio): into a temporary file, renamed over the output only once checked.
 """
 

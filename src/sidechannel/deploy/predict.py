@@ -10,7 +10,14 @@ construction and the tests check that the runtimes do.
 
 Input checks run on the numpy arrays, before any compute, with messages in the problem's
 terms (its id, grid shape, side size); the network's own tensor checks are then redundant
-and switched off.
+and switched off. Grids have no channel axis here, as in arrays, dataset files and the
+exported files: (n, h, w) or (n, l, w, h); only the torch module inside takes
+(B, 1, *grid) (docs/guides/using-a-model.md, "Shapes").
+
+A run knows its data: `rows_to_use` tells whether a dataset file is the one the run
+trained on (by the SHA-256 that source.json records) and which of its rows the run held
+out, so that `evaluate` and `predict` on that file use the held-out rows unless asked
+for all of them.
 """
 
 from __future__ import annotations
@@ -23,11 +30,12 @@ import torch
 from torch import nn
 
 from sidechannel.config import TrainConfig
+from sidechannel.data import fingerprint
 from sidechannel.errors import UserError
 from sidechannel.normalize import Normalizer
 from sidechannel.precision import autocast, check_inference_precision, pick_device
 from sidechannel.problems import Problem
-from sidechannel.runs import finished_run, load_run
+from sidechannel.runs import finished_run, load_run, read_source
 
 
 class InferenceNet(nn.Module):
@@ -65,7 +73,7 @@ class Predictor:
     """A trained model as a function of numpy arrays in problem units.
 
     pred = Predictor.from_run("runs/my_run")
-    out = pred(main, side)      # main (n, *grid) 0/1, side (n, d)
+    out = pred(main, side)      # main (n, *grid) 0/1 (no channel axis), side (n, d)
     out.value                   # (n,) classes or values; out.probabilities (n, C)
     """
 
@@ -99,7 +107,10 @@ class Predictor:
         main, side = np.asarray(main), np.asarray(side)
         grid = ", ".join(map(str, p.grid_shape))
         if main.ndim != len(p.grid_shape) + 1 or main.shape[1:] != tuple(p.grid_shape):
-            raise UserError(f"{p.id}: main must be occupancy grids of shape (n, {grid}), got shape {main.shape}")
+            # The torch module's layout, (n, 1, *grid), or channel last: say which index drops it.
+            fix = {(1, *p.grid_shape): "main[:, 0]", (*p.grid_shape, 1): "main[..., 0]"}.get(main.shape[1:])
+            hint = f" with a channel axis; grids have none here (only the torch module takes (B, 1, *grid)): give {fix}" if fix else ""
+            raise UserError(f"{p.id}: main must be occupancy grids of shape (n, {grid}), got shape {main.shape}{hint}")
         if side.ndim != 2 or side.shape[1] != p.side_dim:
             raise UserError(f"{p.id}: side must be side-channel vectors of shape (n, {p.side_dim}), got shape {side.shape}")
         if len(main) != len(side):
@@ -138,3 +149,73 @@ class Predictor:
         if not self.problem.task.classification:
             return Prediction(out, None)
         return Prediction(out.argmax(axis=1).astype(np.int64), out)
+
+
+@dataclass(frozen=True)
+class RowChoice:
+    """The rows of a dataset file that `evaluate` and `predict` use (`rows_to_use`).
+
+    rows: the rows used, a contiguous range of the file's; parts: for the run's training
+    file, its rows by their use in training ("training", "validation", "test"), else
+    empty; note: one line saying what the file is to the run, or None for any other file."""
+
+    rows: range
+    parts: dict[str, range]
+    note: str | None
+
+
+def training_parts(cfg: TrainConfig, n: int) -> dict[str, range]:
+    """The rows of a run's training file (`cfg.data`, n rows) by their use, as the trainer
+    splits it (`sidechannel.train.Run._data`; tests/deploy/test_predict.py compares the
+    two): in order, the training rows, then `val_size` validation rows, then `test_size`
+    test rows; with a test file (`test_data`) the test set is that file's, and the
+    validation rows are the training file's last."""
+    held = cfg.val_size + (0 if cfg.test_data is not None else cfg.test_size)
+    cut = n - held
+    parts = {"training": range(0, cut), "validation": range(cut, cut + cfg.val_size)}
+    if cfg.test_data is None:
+        parts["test"] = range(n - cfg.test_size, n)
+    return parts
+
+
+def run_file(run: str | Path, path: str | Path) -> str | None:
+    """Which of the run's dataset files `path` is, by content: "data" (the file it trained
+    on), "test_data" (its test file) or None. Compared with what the run's source.json
+    records, the size first, so that only a file of the recorded size is hashed; None
+    for a run on generated data (or one trained before runs kept a source)."""
+    source = read_source(Path(run)) or {}
+    size = Path(path).stat().st_size
+    digest = None
+    for key in ("data", "test_data"):
+        recorded = source.get(key)
+        if recorded and recorded.get("bytes") == size:
+            digest = digest or fingerprint(path)["sha256"]
+            if digest == recorded.get("sha256"):
+                return key
+    return None
+
+
+def rows_to_use(run: str | Path, cfg: TrainConfig, path: str | Path, n: int, *, all_rows: bool = False) -> RowChoice:
+    """The rows of the dataset file `path` (n rows) to evaluate or predict for the run.
+
+    On the file the run trained on (the same SHA-256 as its source.json records, under
+    any name): its held-out rows, validation and test, the rows it did not train on,
+    unless `all_rows`; the note says so. On its test file, or any other file: every row."""
+    role = run_file(run, path)
+    if role != "data":
+        note = (
+            f"{path} is the test file of the run in {run} (its sha256 is the one the run records): every row is held out" if role else None
+        )
+        return RowChoice(range(n), {}, note)
+    parts = training_parts(cfg, n)
+    held = range(parts["training"].stop, n)
+    sizes = ", ".join(f"{name} {len(r):,}" for name, r in parts.items() if name != "training")
+    same = f"{path} is the file the run in {run} trained on (its sha256 is the one the run records)"
+    if all_rows:
+        note = f"{same}: all {n:,} rows as asked (--all-rows), the {len(parts['training']):,} it trained on included"
+        return RowChoice(range(n), parts, note)
+    note = (
+        f"{same}: its {len(held):,} held-out rows {held.start:,} to {held.stop - 1:,} ({sizes}), "
+        f"not the {len(parts['training']):,} it trained on; --all-rows for every row"
+    )
+    return RowChoice(held, parts, note)

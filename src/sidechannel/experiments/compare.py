@@ -4,14 +4,18 @@ problem under one budget, then a report with the table and the figures.
 A comparison folder holds one run folder per architecture (`{problem}__{arch}__{seed}`),
 plus compare.json (the plan), report.md, table.csv, table.json and the figures. Here the
 runs are planned; `sidechannel.experiments.launch` trains each in a fresh process, so its
-peak memory is its own. Interrupting is safe: a finished run is kept, an unfinished one
-resumes from its checkpoint when `compare` is run again.
+peak memory is its own. Interrupting is safe (Ctrl-C, SIGINT or SIGTERM): a finished run
+is kept, an unfinished one resumes from its checkpoint when `compare` is run again.
+
+A folder holds one comparison: the same command run again continues it, one of another
+preset or config is refused before any work, and one of other architectures or seeds is
+refused too unless `add` merges its runs into the folder's comparison (its compare.json
+and report then cover all of them).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import re
 import sys
 from collections.abc import Mapping
@@ -24,14 +28,16 @@ import torch
 from sidechannel.config import TrainConfig
 from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.experiments.launch import PlannedRun, check_run_options, execute, parse_seeds, threads_per_run
-from sidechannel.experiments.presets import PRESETS, Preset, recipe_overrides
+from sidechannel.experiments.launch import INTERRUPTED, PlannedRun, check_run_options, execute, parse_seeds, short, threads_per_run
+from sidechannel.experiments.presets import PRESETS, Preset
 from sidechannel.experiments.probe import clock_fields, probe_costs
 from sidechannel.experiments.report import write_report
 from sidechannel.fsio import locks_folder, write_text
 from sidechannel.machine import machine_description
 from sidechannel.models import PAPER_FAMILIES, arch_family, list_models, parse_arch, resolve_spec
+from sidechannel.options import check_error_levels
 from sidechannel.problems import Problem, problem_spec
+from sidechannel.processes import stops_on_signals
 from sidechannel.runs import (
     COMPARISON_META,
     check_comparison_files,
@@ -86,18 +92,6 @@ _PLANNED_FIELDS = (
     "time_limit",
     "clock",
 )
-_POSITIVE_INTS = ("steps", "batch_size", "train_size", "val_size", "test_size", "eval_every", "eval_subset", "smooth", "checkpoint_every")
-
-
-def _check_budget(cfg: TrainConfig) -> None:
-    for key in _POSITIVE_INTS:
-        value = getattr(cfg, key)
-        if not isinstance(value, int) or value < 1:
-            raise UserError(f"{key}={value!r}: must be an integer >= 1")
-    if cfg.time_limit is not None and not (math.isfinite(cfg.time_limit) and cfg.time_limit > 0):
-        raise UserError(f"time_limit={cfg.time_limit!r}: must be a number of seconds > 0")
-    if not (math.isfinite(cfg.lr) and cfg.lr > 0):
-        raise UserError(f"lr={cfg.lr!r}: must be a number > 0")
 
 
 def budget_label(preset: str, overrides: Mapping[str, Any] | None = None) -> str:
@@ -133,6 +127,7 @@ def plan(
     overrides: dict | None = None,
     device: str = "auto",
     costs: Mapping[str, dict] | None = None,
+    existing: str = "refuse",
 ) -> tuple[dict, list[PlannedRun]]:
     """The comparison's meta data (compare.json) and its runs; checks everything and
     creates nothing.
@@ -140,7 +135,11 @@ def plan(
     costs: where the preset's budget is in CPU seconds, each architecture's probed step and
     evaluation (`probe_costs`), which set its step cap, warm-up and evaluation interval
     (`clock_fields`); without them the runs keep the budget's nominal steps and are not
-    yet checked against the folders there (`plan_on_clock` plans, probes, plans again)."""
+    yet checked against the folders there (`plan_on_clock` plans, probes, plans again).
+    existing: what a comparison already in `out` (its compare.json) may be (`_continued`):
+    "refuse" anything but this one (the same config and runs: it resumes), "add" the runs
+    to one of the same config, or "replan" (a folder whose plan its caller owns, as
+    `equal_time`'s: only each run folder is checked)."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     p = PRESETS[preset]
@@ -165,22 +164,22 @@ def plan(
         parse_arch(arch)  # every name and option is checked before the first run starts
     if len(set(archs)) != len(archs):
         raise UserError(f"an architecture is named twice in {', '.join(archs)}")
-    budget = p.budget(problem.id)
-    base = TrainConfig(problem=problem.id, data=data, seed=seeds[0], device=device, **budget.config_fields())
-    if p.recipe is not None:
-        base = replace(base, **recipe_overrides(p.recipe, problem, overrides.get("steps", budget.steps)))
-    base = replace(base, **p.fixed)
-    if overrides:
-        unknown = sorted(set(overrides) - set(asdict(base)))
-        if unknown:
-            raise UserError(f"unknown training options {', '.join(unknown)}")
-        base = replace(base, **overrides)
+    budget = p.budget(problem.id, overrides)  # the budget rule: the user's steps lift the preset's time
+    base = TrainConfig(**{"problem": problem.id, "data": data, "seed": seeds[0], "device": device, **p.run_fields(problem, overrides)})
     base = replace(base, spec=problem_spec(problem, base.spec))  # as train() writes it, so folders compare equal
     resolve_spec(base.spec, problem.main_shape)  # a network that does not fit the grid fails here, not in every run
-    _check_budget(base)
+    base.validate()  # every value against sidechannel.options' rows, and the fields together
+    check_error_levels(base.error_levels, problem.task.classification)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
+    if existing not in EXISTING:
+        raise ValueError(f"existing must be one of {', '.join(EXISTING)}, not {existing!r}")
+    pairs = [(arch, seed) for arch in archs for seed in seeds]
+    if existing != "replan" and has_comparison(out):
+        pairs = _continued(out, read_comparison(out), p.name, base, pairs, add=existing == "add")
+        archs, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
+        base = replace(base, seed=seeds[0])
     module = type(problem).__module__
     timed = {}  # per architecture: the fields its probed step sets under a CPU-second budget
     if budget.cpu_seconds is not None and costs:
@@ -189,8 +188,7 @@ def plan(
         timed = {a: {**clock_fields(base.time_limit, costs[a]), **keep} for a in archs if a in costs}
     runs = [
         PlannedRun(replace(base, arch=arch, seed=seed, **timed.get(arch, {})), out / run_name(problem.id, arch, seed), module)
-        for arch in archs
-        for seed in seeds
+        for arch, seed in pairs
     ]
     if budget.cpu_seconds is None or costs is not None:  # else the runs are not final: their steps await the probe
         for run in runs:
@@ -240,6 +238,59 @@ def plan_on_clock(
     return plan(problem_id, out, **kwargs, costs=costs)
 
 
+EXISTING = ("refuse", "add", "replan")  # `plan`'s answers to a comparison already in its folder
+
+
+def _continued(out: Path, saved: dict, preset: str, base: TrainConfig, pairs: list[tuple[str, int]], *, add: bool) -> list[tuple[str, int]]:
+    """The (architecture, seed) runs a plan of `pairs` gives the comparison already in
+    `out` (its compare.json, `saved`). A folder belongs to one comparison: one of another
+    preset or config (any TrainConfig field but the architecture and the seed) is refused;
+    one of the same config continues when it plans the same runs (it resumes), or with
+    `add` takes the new runs after its own, so that its report covers all of them; other
+    runs are refused, naming the flag that adds them."""
+    was = saved.get("preset", {}).get("name")
+    if was != preset:
+        raise UserError(f"{out} holds a comparison under the preset {was}, not {preset}; give another --out")
+    diff = _config_diff(saved.get("config", {}), asdict(base))
+    if diff:
+        raise UserError(
+            f"{out} holds a comparison of another config (differs in {diff}); give another --out, or remove that folder to start again"
+        )
+    if "runs" in saved:
+        had = [(r["arch"], r["seed"]) for r in saved["runs"]]
+    else:  # a compare.json before the runs (and seeds) were listed: every architecture at its seeds
+        had = [(a, s) for a in saved["archs"] for s in saved.get("seeds", [saved["config"]["seed"]])]
+    if set(had) == set(pairs):
+        return had  # in the folder's order, whatever the order asked
+    if add:
+        return had + [p for p in pairs if p not in had]
+    raise UserError(
+        f"{out} holds a comparison of {_runs_text(had)}, not {_runs_text(pairs)}; give another --out, "
+        "or --add to add these runs to it (its report then covers all of them)"
+    )
+
+
+def _config_diff(saved: dict, wanted: dict) -> str:
+    """The TrainConfig fields but arch and seed where `saved` (a compare.json's config; a
+    field it lacks, from an older version, has its default) and `wanted` differ, in words."""
+    wanted, default = json.loads(json.dumps(wanted)), json.loads(json.dumps(asdict(TrainConfig())))
+    return ", ".join(
+        f"{key} ({short(json.dumps(saved.get(key, default[key])), 40)} there, {short(json.dumps(value), 40)} here)"
+        for key, value in wanted.items()
+        if key not in ("arch", "seed") and saved.get(key, default[key]) != value
+    )
+
+
+def _runs_text(pairs: list[tuple[str, int]]) -> str:
+    """`mixin, stack (seeds 0, 1)`, or each run where they are not every architecture at every seed."""
+    archs, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
+    if len(pairs) == len(archs) * len(seeds):
+        text = f"{', '.join(archs)} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+    else:
+        text = ", ".join(f"{a} seed {s}" for a, s in pairs)
+    return short(text, 160)
+
+
 def _check_existing(run: PlannedRun) -> None:
     """A run folder already there is resumed or reused only if it is of the same budget."""
     if not has_config(run.path):
@@ -268,6 +319,7 @@ def _results(runs: list[PlannedRun], outcomes: dict[Path, dict]) -> list[dict]:
     return out
 
 
+@stops_on_signals(INTERRUPTED)
 @locks_folder("out", "comparison folder")
 def compare(
     problem_id: str,
@@ -285,12 +337,15 @@ def compare(
     jobs: int = 1,
     executor: str = "local",
     isolate: bool = True,
+    add: bool = False,
 ) -> list[dict]:
     """Train each architecture on `problem_id` under `preset` for each seed, write the
     report in `out`; returns each run's summary (or {"status": "failed", "error": ...}).
 
     overrides: TrainConfig fields that replace the preset's (e.g. {"steps": 300}).
-    isolate: train each run in a fresh process (measures its own peak memory)."""
+    isolate: train each run in a fresh process (measures its own peak memory).
+    add: add these runs to the comparison of the same config already in `out` (without
+    it, a comparison there of other runs is refused; of the same runs, resumed)."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
     meta, runs = plan_on_clock(
         problem_id,
@@ -303,6 +358,7 @@ def compare(
         data=data,
         overrides=overrides,
         device=device,
+        existing="add" if add else "refuse",
     )
     check_comparison_files(out)  # before the runs: a link in place of report.md is refused, not found after hours
     write_meta(Path(out), meta)

@@ -105,8 +105,16 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
         "eval_every": max(1, steps // EVALUATIONS),
         "checkpoint_every": max(1, steps // 10),
     }
+    # "replan": the folder's plan is the current best's (a rerun whose best changed plans that one).
     t_meta, runs = plan(
-        problem.id, out, preset=meta["preset"]["name"], archs=[best["arch"]], seeds=meta["seeds"], overrides=overrides, device=device
+        problem.id,
+        out,
+        preset=meta["preset"]["name"],
+        archs=[best["arch"]],
+        seeds=meta["seeds"],
+        overrides=overrides,
+        device=device,
+        existing="replan",
     )
     t_meta["equal_time"] = {**saved, "steps": steps, "ratio": ratio}
     return t_meta, runs

@@ -12,21 +12,33 @@ The executors run calls (a module-level function and its arguments):
     inline  one call after another in this process and thread (tests, notebooks)
 
 A fresh process per run gives each run its own peak memory and contains a crash.
+
+Stopping: the commands run under `sidechannel.processes.interruptible`, so SIGINT and
+SIGTERM both reach an executor as a KeyboardInterrupt. The local executor's workers sit in
+process groups of their own (a Ctrl-C at the terminal reaches this process alone); it
+starts no further call, sends each running worker one SIGINT (its trainer stops at the
+next step and saves its checkpoint), waits up to STOP_GRACE seconds for them, kills what
+is left, and raises the KeyboardInterrupt again. The command then ends with one line
+saying how to resume (`Interrupted`, exit status 130 or 143), and the same command run
+again resumes every unfinished run from its checkpoint.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import functools
 import importlib
+import math
 import multiprocessing
+import multiprocessing.connection
 import os
 import re
+import signal
 import socket
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,20 +49,21 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
+from sidechannel.data import config_problem
 from sidechannel.errors import UserError
 from sidechannel.experiments.presets import PRESETS
-from sidechannel.machine import cpu_cores
+from sidechannel.machine import THREADS_MAX, check_threads, cpu_cores, omp_threads, torch_threads  # noqa: F401  (THREADS_MAX: --threads's bound, named here too)
 from sidechannel.precision import pick_device
 from sidechannel.problems import get_problem
-from sidechannel.processes import die_with_parent
-from sidechannel.runs import clear_failure, has_checkpoint, last_row, last_step, read_summary, started_since, write_failure
-from sidechannel.train import train
+from sidechannel.processes import Interrupted, die_with_parent, own_signals, received_signal, signals_blocked
+from sidechannel.runs import clear_failure, has_checkpoint, last_row, read_summary, started_since, write_failure
+from sidechannel.train import PLAIN_EVERY, progress_note, train
 
 EXECUTORS = ("local", "ray")
 SEEDS_MAX = 1000  # seeds in one comparison; each is a run of every architecture
 JOBS_MAX = 256  # runs at once
-THREADS_MAX = 256  # torch threads per run (a Ray task's node may have more cores than this machine)
 RAY_CONNECT_TIMEOUT = 10.0  # seconds for RAY_ADDRESS to answer; Ray itself retries for minutes
+STOP_GRACE = 10.0  # seconds a stopped worker has to reach its next step and save its checkpoint before it is killed
 
 # ----------------------------------------------------------------------------- checks
 
@@ -105,8 +118,9 @@ def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: 
         raise UserError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     if not isinstance(jobs, int) or isinstance(jobs, bool) or not 1 <= jobs <= JOBS_MAX:
         raise UserError(f"--jobs {jobs}: runs at once must be an integer >= 1 and <= {JOBS_MAX}")
-    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= THREADS_MAX):
-        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1 and <= {THREADS_MAX}")
+    check_threads(threads)  # 1 to THREADS_MAX
+    if threads is None:
+        omp_threads()  # an OMP_NUM_THREADS that is no number of threads is refused before any work
     if executor not in EXECUTORS:
         raise UserError(f"--executor {executor!r}: known executors are {', '.join(EXECUTORS)}")
     if executor == "ray" and not ray_module().is_initialized():
@@ -117,8 +131,15 @@ def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: 
 
 
 def threads_per_run(threads: int | None, jobs: int) -> int:
-    """`--threads` as given, else this machine's cores split over the jobs."""
-    return threads or max(1, cpu_cores() // jobs)
+    """Torch threads for each of `jobs` runs at once, chosen as torch and OpenMP programs
+    choose them: `threads` (--threads) as given; else OMP_NUM_THREADS; else this machine's
+    cores split over the jobs, so that jobs x threads <= cores, and no more than this
+    process's own torch threads, so that a Python caller's `torch.set_num_threads(n)` holds
+    for its runs too. (A run on more threads than its share of the cores waits for them: on
+    a loaded 2-core machine, stacking's step took 410 ms on two threads, 37 ms on one.)"""
+    if threads:
+        return threads
+    return omp_threads() or max(1, min(cpu_cores() // jobs, torch.get_num_threads()))
 
 
 def ray_module():
@@ -181,38 +202,141 @@ def run_inline(calls: Iterable[Call], *, on_start: Callable[[Any], Any], on_end:
             on_end(call.key, result, None)
 
 
+class WorkerDied(RuntimeError):
+    """A worker process that ended without an answer (killed, or crashed below Python)."""
+
+
+class RemoteTraceback(Exception):
+    """The traceback of an exception raised in a worker process, kept as its cause."""
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def _child(conn, parent: int, fn: Callable, args: tuple) -> None:
+    """The body of a local worker process: end with the parent, take the stop signals as
+    `own_signals` says, tell the parent it runs, and send back `fn(*args)`'s outcome:
+    ("done", result) or ("error", exception, traceback text; empty for a UserError)."""
+    die_with_parent(parent)
+    own_signals()
+    try:
+        conn.send(("started",))
+        outcome = ("done", fn(*args))
+    except BaseException as err:  # KeyboardInterrupt included: a stop before the trainer took SIGINT over
+        outcome = ("error", err, "" if isinstance(err, UserError) else "".join(traceback.format_exception(err)))
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # answered: a late stop request changes nothing
+    try:
+        conn.send(outcome)
+    except Exception as err:  # a result or exception that does not pickle
+        conn.send(("error", RuntimeError(f"{_message(outcome[1])} (not sent back: {type(err).__name__})"), ""))
+    conn.close()
+    # Everything the call kept is on disk (written atomically) and its answer is in the pipe:
+    # the interpreter's teardown (torch's included) took seconds on a loaded machine, which
+    # a stopped comparison would spend waiting.
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
+
+
+def _exit_text(code: int | None) -> str:
+    if code is not None and code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+    return f"exit status {code}"
+
+
+class _Worker:
+    """One call in a fresh spawned process (`_child`), as its parent sees it."""
+
+    def __init__(self, ctx, call: Call):
+        self.call, self.started = call, False
+        self.conn, child_end = ctx.Pipe(duplex=False)
+        self.process = ctx.Process(target=_child, args=(child_end, os.getpid(), call.fn, call.args), name="sidechannel-worker")
+        with signals_blocked():  # inherited: no stop signal reaches it before `own_signals`
+            self.process.start()
+        child_end.close()
+
+    def read(self) -> tuple[Any, BaseException | None] | None:
+        """The next message, once `conn` is ready: None for "started", else (result, error)."""
+        try:
+            message = self.conn.recv()
+        except EOFError:
+            self.process.join()
+            message = ("error", WorkerDied(f"its process ended without an answer ({_exit_text(self.process.exitcode)})"), "")
+        if message[0] == "started":
+            self.started = True
+            return None
+        self.process.join()
+        self.conn.close()
+        if message[0] == "done":
+            return message[1], None
+        error, text = message[1], message[2]
+        if text:
+            error.__cause__ = RemoteTraceback(text)
+        return None, error
+
+    def stop(self) -> None:
+        """SIGINT once the call runs (a trainer stops at its next step and checkpoints);
+        before, there is nothing to keep: SIGKILL."""
+        if not self.started:
+            self.process.kill()
+        elif self.process.exitcode is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.process.pid, signal.SIGINT)
+
+
+def _stop_workers(workers: list[_Worker]) -> None:
+    """Stop each worker once (`_Worker.stop`), wait up to STOP_GRACE seconds for them to
+    end (a second stop signal: not at all), then kill and reap any left."""
+    for w in workers:
+        w.stop()
+    deadline = time.monotonic() + STOP_GRACE
+    try:
+        while (left := [w.process.sentinel for w in workers if w.process.exitcode is None]) and time.monotonic() < deadline:
+            multiprocessing.connection.wait(left, timeout=min(0.5, max(0.0, deadline - time.monotonic())))
+            for w in workers:
+                w.process.join(0)  # sets exitcode of one that ended
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for w in workers:
+            w.process.kill()
+        for w in workers:
+            w.process.join()
+            w.conn.close()
+
+
 def run_local(
     calls: Iterable[Call], *, jobs: int, on_start: Callable[[Any], Any] | None = None, on_end: OnEnd, tick: Callable[[], Any] | None = None
 ) -> None:
     """Each call in a fresh spawned process, `jobs` at once; `tick` about once a second.
-    Ctrl-C: the processes going get it too (they stop at a checkpoint), none other starts,
-    and the KeyboardInterrupt is raised once they have ended."""
+    A KeyboardInterrupt (Ctrl-C, or SIGTERM under `interruptible`; or one raised by
+    `on_end`), or any other exception here, starts no further call, stops the workers
+    going (`_stop_workers`: each trainer stops at its next step with a checkpoint) and is
+    raised again once they ended: no worker outlives the call."""
     ctx = multiprocessing.get_context("spawn")
-    stop = threading.Event()
-
-    def one(call: Call):
-        if stop.is_set():
-            return None
-        if on_start is not None:
-            on_start(call.key)
-        with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            return pool.submit(call.fn, *call.args).result()
-
-    with cf.ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = {pool.submit(one, call): call for call in calls}
-        waiting = set(futures)
-        try:
-            while waiting:
-                done, waiting = cf.wait(waiting, timeout=1.0, return_when=cf.FIRST_COMPLETED)
-                for fut in done:
-                    err = fut.exception()
-                    on_end(futures[fut].key, None if err else fut.result(), err)
-                if tick is not None:
-                    tick()
-        except KeyboardInterrupt:
-            stop.set()
-            cf.wait(waiting)
-            raise
+    todo = iter(calls)
+    live: dict[Any, _Worker] = {}
+    try:
+        while True:
+            while len(live) < jobs and (call := next(todo, None)) is not None:
+                if on_start is not None:
+                    on_start(call.key)
+                worker = _Worker(ctx, call)
+                live[worker.conn] = worker
+            if not live:
+                return
+            for conn in multiprocessing.connection.wait(list(live), timeout=1.0):
+                outcome = live[conn].read()
+                if outcome is not None:
+                    on_end(live.pop(conn).call.key, *outcome)
+            if tick is not None:
+                tick()
+    except BaseException:
+        _stop_workers(list(live.values()))
+        raise
 
 
 @contextlib.contextmanager
@@ -284,37 +408,103 @@ def run_ray(
 
 
 class Board:
-    """Rich progress on stderr, a row per task: its state, name, bar, count, a note and the
-    time taken. Nothing is drawn when disabled (--no-progress, or no stderr); subclasses
-    read their rows' progress in `refresh`."""
+    """Progress on stderr, a row per task: its state, name, bar, count, a note and the time
+    taken. Live (rich) on a terminal or in a notebook; elsewhere (a log file, a pipe, or
+    `live=False`: --no-progress) plain lines, so that a log shows what is running: a row's
+    line when it moved, at most every PLAIN_EVERY seconds, and each line given to `log`.
+    Nothing where there is no stderr. Subclasses read their rows' progress in `refresh`,
+    which may run in another thread (`ticking`)."""
 
-    def __init__(self, enabled: bool):
-        self.enabled = enabled and sys.stderr is not None
-        if not self.enabled:
-            return
-        self.progress = Progress(
-            TextColumn("{task.fields[state]:>8}"),
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[note]}"),
-            TimeElapsedColumn(),
-            # Not a terminal (a log file): wide enough that names and states are not cut.
-            console=Console(stderr=True) if sys.stderr.isatty() else Console(stderr=True, width=160),
-        )
-        self.progress.start()
+    def __init__(self, live: bool):
+        self.stream = sys.stderr
+        console = Console(stderr=True) if self.stream is not None else None
+        self.enabled = live and console is not None and (console.is_terminal or console.is_jupyter)  # live
+        self.plain = self.stream is not None and not self.enabled
+        self.lock = threading.RLock()
+        self.plain_rows: dict[Any, dict] = {}  # each plain row's fields, and what its last line said, when
+        if self.enabled:
+            self.progress = Progress(
+                TextColumn("{task.fields[state]:>8}"),
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[note]}"),
+                TimeElapsedColumn(),
+                console=console,
+            )
+            self.progress.start()
 
-    def add(self, name: str, total: int, state: str = "", start: bool = True):
-        """A new row; returns its id for `progress.update`."""
-        return self.progress.add_task(name, total=total, state=state, note="", start=start)
+    def add(self, name: str, total: int | None, state: str = "", start: bool = True, unit: str = "steps"):
+        """A new row (`total` None: not known); returns its id for `update`."""
+        if self.enabled:
+            return self.progress.add_task(name, total=total, state=state, note="", start=start)
+        row = len(self.plain_rows)
+        self.plain_rows[row] = {"name": name, "total": total, "completed": 0, "note": "", "unit": unit, "said": None, "at": -math.inf}
+        return row
+
+    def update(self, row, *, now: bool = False, **fields) -> None:
+        """Set a row's fields (completed, total, note, state); plain: its line, where it moved
+        since the last one and that one is PLAIN_EVERY seconds old (`now`: however recent)."""
+        with self.lock:
+            if self.enabled:
+                self.progress.update(row, **fields)
+            elif self.plain:
+                r = self.plain_rows[row]
+                r.update({k: v for k, v in fields.items() if k in ("completed", "total", "note")})
+                if (r["completed"], r["note"]) != r["said"] and (now or time.monotonic() - r["at"] >= PLAIN_EVERY):
+                    r["said"], r["at"] = (r["completed"], r["note"]), time.monotonic()
+                    self.log(self.line(row))
+
+    def settle(self, row) -> None:
+        """Take a plain row's fields as said: a row whose end another line told."""
+        if self.plain:
+            r = self.plain_rows[row]
+            r["said"] = (r["completed"], r["note"])
+
+    def line(self, row) -> str:
+        """A plain row's line: `[name] 1,200/4,000 steps  note`."""
+        r = self.plain_rows[row]
+        count = f"{r['completed']:,}" + ("" if r["total"] is None else f"/{r['total']:,}")
+        return f"[{r['name']}] {count} {r['unit']}" + (f"  {r['note']}" if r["note"] else "")
+
+    def log(self, text: str) -> None:
+        """One line on stderr (above a live display)."""
+        with self.lock:
+            if self.enabled:
+                self.progress.console.print(text, markup=False, highlight=False)
+            elif self.plain:
+                print(text, file=self.stream, flush=True)
 
     def refresh(self) -> None:
         pass
 
     def close(self) -> None:
-        if self.enabled:
+        """The last refresh, and in a log each row's last state not yet said."""
+        with self.lock:
             self.refresh()
-            self.progress.stop()
+            if self.enabled:
+                self.progress.stop()
+            for row in self.plain_rows:
+                self.update(row, now=True)
+
+
+@contextlib.contextmanager
+def ticking(tick: Callable[[], Any], every: float = 1.0) -> Iterator[None]:
+    """`tick()` about every `every` seconds in a thread while the block runs: the progress of
+    runs trained in this thread (the inline executor), which has no loop of its own to call it."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(every):
+            tick()
+
+    thread = threading.Thread(target=loop, name="progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 # ----------------------------------------------------------------------------- planned runs
@@ -335,64 +525,139 @@ class PlannedRun:
         return self.path.name
 
 
+def stops_at(configs: list[TrainConfig]) -> str:
+    """Where runs of these configs stop, in words: "500 steps", "1,500 steps or 150 s of wall
+    time, whichever comes first", "2,400-9,600 steps or 1,800 CPU s, ..." (the epochs and time
+    of the first config; a range where the steps differ)."""
+    c, steps = configs[0], sorted({c.steps for c in configs})
+    if c.epochs is not None:
+        budget = f"{c.epochs:g} epochs"
+    else:
+        budget = (f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}") + " steps"
+    if c.time_limit is None:
+        return budget
+    return f"{budget} or {c.time_limit:,g} {'CPU s' if c.clock == 'cpu' else 's of wall time'}, whichever comes first"
+
+
+def budget_line(runs: list[PlannedRun]) -> str:
+    """What each run stops at, for the line a command prints before its runs start ("each run
+    stops at 500 steps"); per problem where they differ."""
+    groups: dict[tuple, list[TrainConfig]] = {}
+    for run in runs:
+        c = run.config
+        groups.setdefault((c.problem, c.epochs, c.time_limit, c.clock if c.time_limit else None), []).append(c)
+    texts: dict[str, list[str]] = {}
+    for (problem, *_), configs in groups.items():
+        texts.setdefault(stops_at(configs), []).append(problem)
+    if len(texts) == 1:
+        return f"each run stops at {next(iter(texts))}"
+    return "each run stops at " + "; ".join(f"{text} ({', '.join(dict.fromkeys(problems))})" for text, problems in texts.items())
+
+
+def run_labels(runs: list[PlannedRun]) -> dict[Path, str]:
+    """Each run's name on the board: its folder below the one all of them share
+    (`2d-block-v1__mixin__0`; `paper/mixin/2d-block-v1__mixin__0` for a recipe's arm), so
+    that runs of one architecture and seed in two comparisons are told apart."""
+    if not runs:
+        return {}
+    root = Path(os.path.commonpath([r.path.absolute().parent for r in runs]))
+    return {r.path: r.path.absolute().relative_to(root).as_posix() for r in runs}
+
+
 class RunBoard(Board):
     """A row per planned run (waiting, queued, running, done, reused or failed; its last
-    logged step and smoothed validation error) and a row for the whole set."""
+    logged step, smoothed validation error and time on its clock; once it ended, the step it
+    stopped at and why, where that was not its budget: `168/500 time limit`) and a row for
+    the whole set. Plain: a run's line at its evaluations, at most every PLAIN_EVERY seconds,
+    and one line when it starts and when it ends (its status and final errors)."""
 
-    def __init__(self, runs: list[PlannedRun], enabled: bool):
-        super().__init__(enabled)
+    def __init__(self, runs: list[PlannedRun], live: bool):
+        super().__init__(live)
         self.runs = runs
         self.state = {r.path: "waiting" for r in runs}
         self.since = time.time() - 1  # file times are coarse on some file systems
-        if self.enabled:
-            self.total = self.add("all runs", len(runs))
-            self.rows = {r.path: self.add(r.name, r.config.steps, "waiting", start=False) for r in runs}
+        self.labels = run_labels(runs)
+        tasks: dict[tuple, Any] = {}  # how a problem's errors are written, asked of it once, before any run starts
+        for r in runs:
+            key = (r.config.problem, r.config.data, r.config.test_data)
+            if key not in tasks:
+                tasks[key] = config_problem(r.config).task
+        self.tasks = {r.path: tasks[(r.config.problem, r.config.data, r.config.test_data)] for r in runs}
+        self.total = self.add("all runs", len(runs), unit="runs")
+        self.rows = {r.path: self.add(self.labels[r.path], _total(r.config), "waiting", start=False) for r in runs}
 
-    def set(self, run: PlannedRun, state: str, note: str = "") -> None:
-        self.state[run.path] = state
-        if not self.enabled:
-            return
-        row = self.rows[run.path]
+    def set(self, run: PlannedRun, state: str, note: str = "", summary: dict | None = None) -> None:
+        """A run's new state; `summary` (done, reused): the step it stopped at and its status."""
+        with self.lock:
+            self.state[run.path] = state
+            row = self.rows[run.path]
+            fields = {"state": state}
+            if summary is not None:
+                fields.update(completed=summary["steps"], note="" if summary["status"] == "done" else summary["status"])
+            if state == "failed":
+                fields["note"] = note[:80]
+            if self.enabled:
+                if state == "running":
+                    self.progress.start_task(row)
+                if state == "failed":
+                    self.log(f"{self.labels[run.path]} failed: {note}")
+                if state in ("done", "reused", "failed"):
+                    self.progress.stop_task(row)
+                self.progress.update(row, **fields)
+            elif self.plain and state in ("running", "done", "reused", "failed"):
+                self.log(self._line(run, state, note, summary))
+                if state != "running":
+                    self.settle(row)
+
+    def _line(self, run: PlannedRun, state: str, note: str, summary: dict | None) -> str:
+        """A plain line for a run that started or ended: `[name] done at 168/500 steps (time
+        limit) in 151 s; validation 12.4%, test 13.0%`."""
+        label = f"[{self.labels[run.path]}]"
         if state == "running":
-            self.progress.start_task(row)
-        fields = {"state": state}
-        if state in ("done", "reused"):
-            fields["completed"] = run.config.steps
+            return f"{label} running"
         if state == "failed":
-            fields["note"] = note[:80]
-            self.progress.console.log(f"{run.name} failed: {note}")
-        if state in ("done", "reused", "failed"):
-            self.progress.stop_task(row)
-        self.progress.update(row, **fields)
+            return f"{label} failed: {note}"
+        task, total = self.tasks[run.path], _total(run.config)
+        steps = f"{summary['steps']:,}" + ("" if total is None else f"/{total:,}")
+        why = "" if summary["status"] == "done" else f" ({summary['status']})"  # e.g. the time limit stopped it
+        return (
+            f"{label} {state} at {steps} steps{why} in {summary['seconds']:,.0f} s; "
+            f"validation {task.format(summary.get('val_error'))}, test {task.format(summary.get('test_error'))}"
+        )
 
     def refresh(self) -> None:
-        for run in self.runs:
-            # Ray does not say when a task starts; train writes config.json when it does.
-            if self.state[run.path] == "queued" and started_since(run.path, self.since):
-                self.set(run, "running")
-        if not self.enabled:
-            return
-        for run in self.runs:
-            if self.state[run.path] == "running":
-                row = last_row(run.path)
-                err = None if row is None else row.get("smoothed_error")
-                self.progress.update(self.rows[run.path], completed=last_step(run.path), note="" if err is None else f"err {err:.4g}")
-        counts = {s: list(self.state.values()).count(s) for s in ("done", "reused", "failed", "running")}
-        finished = counts["done"] + counts["reused"] + counts["failed"]
-        left = len(self.runs) - finished - counts["running"]
-        note = f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left"
-        self.progress.update(self.total, completed=finished, note=note)
+        with self.lock:
+            for run in self.runs:
+                # Ray does not say when a task starts; train writes config.json when it does.
+                if self.state[run.path] == "queued" and started_since(run.path, self.since):
+                    self.set(run, "running")
+            for run in self.runs:
+                if self.state[run.path] == "running":
+                    row = last_row(run.path)
+                    if row is not None:
+                        self.update(self.rows[run.path], completed=row["step"], note=progress_note(row, run.config, self.tasks[run.path]))
+            counts = {s: list(self.state.values()).count(s) for s in ("done", "reused", "failed", "running")}
+            finished = counts["done"] + counts["reused"] + counts["failed"]
+            left = len(self.runs) - finished - counts["running"]
+            note = f"{counts['running']} going, {counts['done'] + counts['reused']} done, {counts['failed']} failed, {left} left"
+            self.update(self.total, completed=finished, note=note)
+
+
+def _total(cfg: TrainConfig) -> int | None:
+    """A run's steps, where its config says them (a budget in epochs counts its training set's rows)."""
+    return cfg.steps if cfg.epochs is None else None
 
 
 def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidechannel.problems") -> dict:
-    """Train (or resume) one run; executed in a fresh process by either executor."""
+    """Train (or resume) one run on `threads` torch threads; executed in a fresh process by
+    either executor, or in this one by the inline executor, whose caller gets its own
+    thread count back."""
     importlib.import_module(module)
-    if threads:
-        torch.set_num_threads(threads)
     out_path = Path(out)
     clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
-    return train(cfg, out_path, resume=has_checkpoint(out_path), progress=False)
+    with torch_threads(threads):
+        return train(cfg, out_path, resume=has_checkpoint(out_path), progress=False)
 
 
 def _message(err: BaseException) -> str:
@@ -401,7 +666,13 @@ def _message(err: BaseException) -> str:
     return " ".join(text.split()) or type(err).__name__
 
 
-_INTERRUPTED = "interrupted; finished runs are kept and unfinished ones resume from their checkpoints: run the same command again"
+INTERRUPTED = "interrupted; finished runs are kept and unfinished ones resume from their checkpoints: run the same command again"
+
+
+def interrupted_run(error: BaseException | None) -> bool:
+    """Whether a run's error is train's answer to a stop request (it stopped at a step
+    boundary and saved its checkpoint): the command was stopped, the run did not fail."""
+    return isinstance(error, UserError) and str(error).startswith("interrupted at step")
 
 
 def execute(
@@ -417,36 +688,37 @@ def execute(
     folder {"state": "done" | "reused" | "failed", "summary": ..., "error": ...}.
 
     Each run trains in a fresh process (local, or a Ray task with `executor="ray"`; in this
-    process with `isolate=False`), with `threads` torch threads (default: the cores split
-    over the jobs). A run that fails is recorded in its folder's failed.json and does not
-    stop the others. An interrupted comparison resumes when run again."""
+    process with `isolate=False`), with `threads` torch threads (`threads_per_run`). Before
+    they start, one line on stderr says what each run stops at and its threads; the progress
+    follows (`RunBoard`: live on a terminal, else plain lines, with progress=False too). A run that fails is recorded in its folder's failed.json and does not
+    stop the others. A stop (SIGINT, SIGTERM, or a run stopped by one) stops every run at
+    its next step with a checkpoint and raises `Interrupted`: run again, the comparison
+    resumes."""
     threads = threads_per_run(threads, jobs)
     board = RunBoard(runs, progress)
+    board.log(f"{budget_line(runs)}; {threads} torch thread{'s' if threads > 1 else ''} per run, {jobs} at once")
     outcomes: dict[Path, dict] = {}
     pending = []
     for run in runs:
         summary = read_summary(run.path)
         if summary is not None:
             outcomes[run.path] = {"state": "reused", "summary": summary}
-            board.set(run, "reused")
+            board.set(run, "reused", summary=summary)
         else:
             pending.append(run)
     board.refresh()
 
     def record(run: PlannedRun, summary: dict | None, error: BaseException | None) -> None:
+        if interrupted_run(error) or isinstance(error, KeyboardInterrupt):
+            raise KeyboardInterrupt  # the run was stopped, not failed: so is the command
         if error is None:
             outcomes[run.path] = {"state": "done", "summary": summary}
-            board.set(run, "done")
+            board.set(run, "done", summary=summary)
         else:
             message = _message(error)
             write_failure(run.path, message)
             outcomes[run.path] = {"state": "failed", "error": message}
             board.set(run, "failed", message)
-
-    def record_inline(run: PlannedRun, summary: dict | None, error: BaseException | None) -> None:
-        record(run, summary, error)
-        if isinstance(error, UserError) and str(error).startswith("interrupted"):  # train's answer to Ctrl-C
-            raise UserError(_INTERRUPTED) from None
 
     calls = [Call(run, _run_one, (asdict(run.config), str(run.path), threads, run.module)) for run in pending]
     running = functools.partial(board.set, state="running")
@@ -459,9 +731,10 @@ def execute(
         elif isolate:
             run_local(calls, jobs=jobs, on_start=running, on_end=record, tick=board.refresh)
         else:
-            run_inline(calls, on_start=running, on_end=record_inline)
+            with ticking(board.refresh):
+                run_inline(calls, on_start=running, on_end=record)
     except KeyboardInterrupt:
-        raise UserError(_INTERRUPTED) from None
+        raise Interrupted(INTERRUPTED, received_signal()) from None
     finally:
         board.close()
     return outcomes

@@ -3,16 +3,27 @@ under each preset (`quick`, `cpu`, `fast`, `long`, `paper`), the training recipe
 may take (`paper`, `fast`), the project's own architectures a preset runs beside the
 paper's (`Budget.beyond`), and Table II's problems in its order.
 
+The budget rule: a step or epoch budget the user gives (`--steps`, `--epochs`) without a
+`--time-limit` is the whole budget of every run, so the time a preset adds lifts: its
+safety net in seconds (`quick`'s 150 s would otherwise stop a `--steps 500` run early on a
+busy machine, and the ranking would depend on the load) or its budget in CPU seconds
+(`long`). A `--time-limit` given replaces the preset's and keeps the steps: a run stops at
+whichever comes first (`Budget.under`).
+
 Plain data, imported by the command line to write its help without loading torch."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
+
+EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps (or its steps are the user's)
 
 
 @dataclass(frozen=True)
@@ -46,6 +57,21 @@ class Budget:
             fields.update(time_limit=self.cpu_seconds, clock="cpu")
         return fields
 
+    def under(self, overrides: Mapping[str, Any]) -> Budget:
+        """This budget under the user's TrainConfig `overrides`, by the budget rule: `steps` or
+        `epochs` given without `time_limit` are the whole budget, so `time_limit` and
+        `cpu_seconds` lift (where the budget was in CPU seconds, the evaluations then follow
+        the steps, about EVALUATIONS a run, not a probe); otherwise the budget as it is,
+        whose steps and time the overrides replace field by field."""
+        if "time_limit" in overrides or not {"steps", "epochs"} & set(overrides):
+            return self
+        lifted = replace(self, time_limit=None, cpu_seconds=None)
+        steps = overrides.get("steps")
+        if isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1:  # else the plan refuses it, in words
+            every = max(1, steps // EVALUATIONS) if self.cpu_seconds is not None else self.eval_every
+            lifted = replace(lifted, steps=steps, eval_every=every)
+        return lifted
+
 
 @dataclass(frozen=True)
 class Preset:
@@ -61,12 +87,29 @@ class Preset:
     recipe: str | None = None  # the training recipe of every run (`recipe_overrides`); None: the trainer's defaults
     fixed: Mapping[str, Any] = field(default_factory=dict)  # TrainConfig fields every run takes, after the recipe's
 
-    def budget(self, problem_id: str) -> Budget:
+    def budget(self, problem_id: str, overrides: Mapping[str, Any] | None = None) -> Budget:
+        """The budget of a run of `problem_id`; with the user's `overrides`, by the budget rule (`Budget.under`)."""
         bare = re.sub(r"-v\d+$", "", problem_id)
         changes = (
             self.per_problem.get(problem_id) or self.per_problem.get(bare) or self.per_problem.get(bare.removesuffix("-paperbase")) or {}
         )
-        return replace(self.default, **changes)
+        return replace(self.default, **changes).under(overrides or {})
+
+    def run_fields(self, problem, overrides: Mapping[str, Any] | None = None) -> dict:
+        """The TrainConfig fields of a run of `problem` under this preset: its budget (by the
+        budget rule), its recipe's, `fixed`, then the user's `overrides` over all of them."""
+        overrides = dict(overrides or {})
+        unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(TrainConfig)})
+        if unknown:
+            raise UserError(f"unknown training options {', '.join(unknown)}")
+        budget = self.budget(problem.id, overrides)
+        fields = budget.config_fields()
+        if self.recipe is not None:
+            fields.update(recipe_overrides(self.recipe, problem, overrides.get("steps", budget.steps)))
+        fields.update(self.fixed)
+        if fields.get("schedule") == "cosine-time" and fields["time_limit"] is None:
+            fields["schedule"] = "cosine"  # the user's steps lifted the clock it decayed over: it decays over them
+        return {**fields, **overrides}
 
 
 RECIPES = ("paper", "fast")

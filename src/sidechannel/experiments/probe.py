@@ -13,14 +13,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-
 from sidechannel.config import TrainConfig
+from sidechannel.experiments.presets import EVALUATIONS
+from sidechannel.machine import torch_threads
 from sidechannel.train import Run, RunState
 
 PROBE_STEPS = 8  # steps in one round of a probe
 PROBE_ROUNDS = 5  # rounds a probe measures, at most; the step cost is their median
-EVALUATIONS = 60  # validation evaluations per run, about, where a budget in seconds becomes steps
 # A run whose cosine follows the clock (`cosine-time`) is capped at this many times the steps
 # its probed budget holds: the clock, not the cap, ends it, whichever way the probe erred
 # (a probe taken while the machine is busy can measure more than twice the real step).
@@ -59,11 +58,11 @@ def probe_costs(
 
     limit: seconds on `clock`; once the probe has used them it takes no further step (the
     second warm-up step included), so it spends at most `limit` plus its floor: one warm-up
-    step, one measured step and one evaluation."""
-    if threads:
-        torch.set_num_threads(threads)
+    step, one measured step and one evaluation.
+
+    threads: torch threads of the probe (None: as they are); the caller's count is restored after it."""
     now = time.process_time if clock == "cpu" else time.perf_counter
-    with tempfile.TemporaryDirectory() as tmp:
+    with torch_threads(threads), tempfile.TemporaryDirectory() as tmp:
         small = {"train_size": 4 * fields["batch_size"], "val_size": fields["eval_subset"], "test_size": 10}
         cfg = TrainConfig(problem=problem_id, arch=arch, **{**fields, **small, "device": "cpu"})
         run = Run(cfg, Path(tmp) / "probe", resume=False)

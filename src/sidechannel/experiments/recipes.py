@@ -29,7 +29,9 @@ the warm-up and the evaluation interval; the probe is the median of several roun
 burst of other load in one of them is not the plan. The probes are measured once and kept
 in plan.json, with the machine they were measured on, so a re-run resumes; a re-run on another
 machine (another CPU model, core count or bf16 support) is refused, since its runs would not
-compare like for like with those already done.
+compare like for like with those already done. plan.json also holds the architectures, the
+seeds and the settings every run takes: a re-run with other run settings is refused, and one
+with other architectures or seeds too, unless `add` adds them (the report then covers all).
 A probe is capped by the budget: it stops measuring steps once it has used PROBE_SHARE
 of one run's budget on the clock, so the probes of both recipes take at most about a
 fifth of one run's time per architecture (beyond their floor of two steps and one
@@ -49,7 +51,7 @@ import numpy as np
 from sidechannel.config import CLOCKS
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import plan, write_meta
-from sidechannel.experiments.launch import check_run_options, execute, parse_seeds
+from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_seeds, short, threads_per_run
 from sidechannel.experiments.presets import RECIPES, recipe_overrides
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.experiments.report import fmt_mean_std, mean_std
@@ -59,22 +61,65 @@ from sidechannel.machine import machine_description
 from sidechannel.models import parse_arch
 from sidechannel.precision import cpu_native_bf16
 from sidechannel.problems import get_problem
-from sidechannel.runs import read_comparison, read_metrics, read_predictions, read_summary, run_name
+from sidechannel.processes import stops_on_signals
+from sidechannel.runs import has_comparison, read_comparison, read_metrics, read_predictions, read_summary, run_name
 from sidechannel.stats import format_p
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
+PLAN = "plan.json"  # a recipe comparison's plan: budget, machine, architectures, seeds, settings and probed costs
 
 
 def _folder(out: Path, recipe: str, arch: str) -> Path:
     return out / recipe / arch.replace(":", "_")
 
 
-def recipe_folders(out: str | Path, archs: list[str]) -> list[Path]:
-    """The comparison folders of a recipe comparison in `out`: one per recipe and architecture."""
+def recipe_folders(out: str | Path, archs: list[str] | None = None) -> list[Path]:
+    """The comparison folders of a recipe comparison in `out`: one per recipe and
+    architecture (default: every architecture its plan.json holds; none without one)."""
+    if archs is None:
+        plan_file = Path(out) / PLAN
+        archs = _planned(Path(out), json.loads(plan_file.read_text()))[0] if plan_file.is_file() else []
     return [_folder(Path(out), recipe, arch) for recipe in RECIPES for arch in archs]
 
 
+def _planned(out: Path, saved: dict) -> tuple[list[str], list[int] | None]:
+    """The architectures and seeds of the recipe comparison whose plan.json is `saved`
+    (plans before 0.3.0 name neither: the architectures are those probed, the seeds those
+    of a first comparison folder, or None where none was written yet)."""
+    archs = saved.get("archs") or list(dict.fromkeys(key.split(" ", 1)[1] for key in saved.get("costs", {})))
+    seeds = saved.get("seeds")
+    if seeds is None and archs and has_comparison(_folder(out, RECIPES[0], archs[0])):
+        seeds = read_comparison(_folder(out, RECIPES[0], archs[0]))["seeds"]
+    return archs, seeds
+
+
+def _continued(out: Path, saved: dict, archs: list[str], seeds: list[int], runs: dict, *, add: bool) -> tuple[list[str], list[int]]:
+    """The architectures and seeds a recipe comparison of `archs` and `seeds` runs in `out`,
+    whose plan.json is `saved`: the same ones (it resumes), or with `add` its own followed
+    by the new ones; a comparison of other runs or of other run settings (`runs`: the
+    fields every run takes) is refused."""
+    if "runs" in saved and saved["runs"] != json.loads(json.dumps(runs)):
+        diff = [k for k in sorted(set(saved["runs"]) | set(runs)) if saved["runs"].get(k) != json.loads(json.dumps(runs)).get(k)]
+        raise UserError(f"{out} holds a recipe comparison with other settings (differs in {', '.join(diff)}); give another --out")
+    had_archs, had_seeds = _planned(out, saved)
+    if had_seeds is None:  # planned, but stopped before its first comparison folder: nothing ran
+        had_seeds = seeds
+    if (set(had_archs), set(had_seeds)) == (set(archs), set(seeds)):
+        return archs, seeds
+    if add:
+        return had_archs + [a for a in archs if a not in had_archs], had_seeds + [s for s in seeds if s not in had_seeds]
+
+    def text(a, s):
+        return short(f"{', '.join(a)} (seed{'s' if len(s) > 1 else ''} {', '.join(map(str, s))})", 160)
+
+    raise UserError(
+        f"{out} holds a recipe comparison of {text(had_archs, had_seeds)}, not {text(archs, seeds)}; give another --out, "
+        "or --add to add these runs to it (its report then covers all of them)"
+    )
+
+
+@stops_on_signals(INTERRUPTED)
 def recipe_comparison(
     problem_id: str,
     out: str | Path,
@@ -88,16 +133,19 @@ def recipe_comparison(
     train_size: int = PAPER_TRAIN_SIZE,
     val_size: int = 5_000,
     test_size: int = 5_000,
-    threads: int | None = 1,
+    threads: int | None = None,
     jobs: int = 1,
     overrides: dict | None = None,
     progress: bool = False,
     isolate: bool = True,
+    add: bool = False,
 ) -> Path:
     """Train `archs` on `problem_id` under each recipe and seed for `seconds` each; returns recipes.md.
 
     overrides: TrainConfig fields every run of both recipes takes (e.g. {"lr": 3e-4});
-    not the ones the recipes or the time budget set."""
+    not the ones the recipes or the time budget set.
+    add: add these architectures and seeds to the recipe comparison already in `out` (of
+    the same budget and settings); without it, one of other runs is refused."""
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise UserError(f"the budget must be a positive number of seconds, got {seconds}")
     if clock not in CLOCKS:
@@ -108,6 +156,7 @@ def recipe_comparison(
         parse_arch(arch)
     seeds = parse_seeds(list(seeds))
     check_run_options(preset="quick", jobs=jobs, threads=threads, executor="local", device="cpu")
+    threads = threads_per_run(threads, jobs)  # the probes measure a step on the threads the runs take
     problem = get_problem(problem_id)
     out = check_folder_target(out)
     common = {
@@ -122,7 +171,7 @@ def recipe_comparison(
         **({"spec": spec} if spec else {}),
         **(overrides or {}),
     }
-    plan_file = out / "plan.json"  # the measured costs, fixed once so that a re-run resumes
+    plan_file = out / PLAN  # the measured costs, fixed once so that a re-run resumes
     saved = json.loads(plan_file.read_text()) if plan_file.exists() else {}
     if saved and (saved.get("seconds"), saved.get("clock")) != (seconds, clock):
         raise UserError(f"{out} was planned for {saved.get('seconds')} s on the {saved.get('clock')} clock; use another --out")
@@ -133,6 +182,9 @@ def recipe_comparison(
         raise UserError(
             f"{out} was planned on {saved['machine']}, this is {machine}: its runs would not compare like for like; use another --out"
         )
+    settings = {**common, "train_size": train_size}
+    if saved:
+        archs, seeds = _continued(out, saved, list(archs), seeds, settings, add=add)
     costs = saved.get("costs", {})
     for recipe in RECIPES:
         for arch in archs:
@@ -150,13 +202,28 @@ def recipe_comparison(
                 fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
             else:
                 fields.update(schedule="cosine-time", steps=STEP_CAP * n, checkpoint_every=max(10, n // 10))
+            folder = _folder(out, recipe, arch)
+            existing = "add" if add else "refuse"
             planned.append(
-                plan(problem.id, _folder(out, recipe, arch), preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu")
+                plan(problem.id, folder, preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu", existing=existing)
             )
     out.mkdir(parents=True, exist_ok=True)
     write_text(
         plan_file,
-        json.dumps({"seconds": seconds, "clock": clock, "machine": machine, "overrides": overrides or {}, "costs": costs}, indent=2) + "\n",
+        json.dumps(
+            {
+                "seconds": seconds,
+                "clock": clock,
+                "machine": machine,
+                "overrides": overrides or {},
+                "archs": archs,
+                "seeds": seeds,
+                "runs": settings,
+                "costs": costs,
+            },
+            indent=2,
+        )
+        + "\n",
     )
     for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
         write_meta(_folder(out, recipe, arch), meta)
@@ -188,7 +255,7 @@ def write_recipe_report(out: Path, problem, archs: list[str], seeds: list[int] =
     cells = [v for v in problem.paper_errors.values() if v is not None]  # None: the paper's "T!" cells
     best_paper = min(cells) if cells else None
     scale = 100 if task.classification else 1
-    budget = json.loads((out / "plan.json").read_text())
+    budget = json.loads((out / PLAN).read_text())
     clock = budget["clock"]
     meta = read_comparison(_folder(out, RECIPES[0], archs[0]))
     fast_meta = read_comparison(_folder(out, "fast", archs[0]))

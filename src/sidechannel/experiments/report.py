@@ -224,9 +224,14 @@ def steps_reached(rows: list[dict]) -> str:
 def machine_line(meta: dict, records: list[dict]) -> str:
     """The machines the runs trained on, as their summaries name them (with the CPU's
     speed-deciding flags); the comparison's planning machine for runs made before summaries
-    named theirs."""
+    named theirs; and the torch threads each run trained on ("; 1 torch thread per run")."""
     named = [r["summary"]["machine"] for r in records if r["state"] == "done" and r["summary"].get("machine")]
-    return ", and ".join(dict.fromkeys(named)) if named else meta["machine"]
+    threads = sorted({r["summary"]["threads"] for r in records if r["state"] == "done" and r["summary"].get("threads")})
+    per_run = ""
+    if threads:
+        count = str(threads[0]) if len(threads) == 1 else f"{threads[0]}-{threads[-1]}"
+        per_run = f"; {count} torch thread{'s' if threads[-1] > 1 else ''} per run"
+    return (", and ".join(dict.fromkeys(named)) if named else meta["machine"]) + per_run
 
 
 def on_cpu_clock(meta: dict) -> bool:
@@ -308,6 +313,7 @@ def write_report(folder: Path) -> Path:
         figures.append(plot_regression(folder / run["run"], folder / f"regression__{run['run']}.png"))
 
     unit = problem.task.unit(problem.target_range)
+    basis_label = dict(COLUMNS)["val_error" if basis == "validation" else "test_error"]  # the column choose_best read
     c = meta["config"]
     seeds = meta.get("seeds", [c["seed"]])
     lines = [
@@ -330,8 +336,10 @@ def write_report(folder: Path) -> Path:
             if problem.paper_errors
             else f"No paper cell exists: {problem.id} is not one of the paper's problems, so its Table II has nothing to compare with. "
         )
-        + "Validation: the curve and its smoothed last value, and the full validation set at the end; it chooses "
-        "the best architecture. Test: the full test set, evaluated once per run on its final weights. "
+        + "Validation (smoothed): the curve's last value, smoothed over its subset evaluations; validation: the full "
+        f'validation set on the final weights. The best architecture is the one with the lowest "{basis_label}" '
+        '("validation (smoothed)" chooses nothing; it shows where the curve ended). '
+        "Test: the full test set, evaluated once per run on its final weights. "
         "Time to error is wall time until the smoothed validation error first reached each level; "
         "peak memory is " + (done[0]["summary"]["memory_kind"] if done else "-") + ".",
         "",

@@ -2,6 +2,11 @@
 comparison folder per problem, all their runs sharing one pool of jobs; then Table II
 over them in table2.md.
 
+Each problem's folder is a comparison folder (`sidechannel.experiments.compare`): run again,
+the same command resumes it, and a folder of another budget or runs is refused (`add`
+adds runs to it). Another list of problems into the same folder is fine, each problem's
+folder its own: a campaign may run one problem at a time, then all of them for the table.
+
 Where a comparison ran on a problem's compute-efficient network (`--preset fast`), its
 best architecture is trained again on the Table I network at equal CPU time
 (`sidechannel.experiments.equal_time`), and table2.md gets a section that sets the two
@@ -15,12 +20,14 @@ from pathlib import Path
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import plan_on_clock, write_meta
 from sidechannel.experiments.equal_time import equal_time_section, plan_table1
-from sidechannel.experiments.launch import check_run_options, execute, parse_problems, threads_per_run
+from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_problems, threads_per_run
 from sidechannel.experiments.report import write_report, write_table2
 from sidechannel.fsio import check_file_target
+from sidechannel.processes import stops_on_signals
 from sidechannel.runs import check_comparison_files
 
 
+@stops_on_signals(INTERRUPTED)
 def reproduce(
     problem_ids: list[str],
     out: str | Path,
@@ -34,9 +41,11 @@ def reproduce(
     jobs: int = 1,
     executor: str = "local",
     isolate: bool = True,
+    add: bool = False,
 ) -> Path:
     """`compare` on each problem (one comparison folder per problem in `out`), all runs
-    sharing one pool of `jobs`; then Table II over them in out/table2.md, which it returns."""
+    sharing one pool of `jobs`; then Table II over them in out/table2.md, which it returns.
+    add: add the runs to a problem's comparison of the same budget already in `out`."""
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device=device)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -52,6 +61,7 @@ def reproduce(
             seeds=list(seeds),
             overrides=overrides,
             device=device,
+            existing="add" if add else "refuse",
         )
         for pid in problem_ids
     ]

@@ -8,7 +8,9 @@ whose budget is in CPU seconds (`long`), with `time_limit` that budget on the `c
 in one comparison folder per budget (`cpu225/`, `cpu900/`, ...), all runs sharing one pool
 of jobs. Each architecture's step is probed once and its costs are kept in every budget
 folder's compare.json, so that a re-run plans the same runs: finished runs are reused,
-unfinished ones resume.
+unfinished ones resume. A folder holds one scaling study: one whose budget folders hold
+other budgets, architectures or seeds (or another budget's config) is refused before any
+work, so that no report covers only part of what the folder holds.
 
 Then scaling.md, scaling.json and scaling.png in the folder: each run's test error with its
 95% interval against the CPU seconds it really took, one curve per architecture, the paper's
@@ -31,13 +33,14 @@ import numpy as np
 
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import plan, plan_on_clock, write_meta
-from sidechannel.experiments.launch import PlannedRun, check_run_options, execute, parse_seeds, threads_per_run
+from sidechannel.experiments.launch import INTERRUPTED, PlannedRun, check_run_options, execute, parse_seeds, short, threads_per_run
 from sidechannel.experiments.presets import PRESETS
 from sidechannel.experiments.report import run_records, write_report
 from sidechannel.figures import pyplot
 from sidechannel.fsio import check_file_target, locks_folder, save_figure, write_text
 from sidechannel.models import parse_arch
 from sidechannel.problems import Problem, get_problem
+from sidechannel.processes import stops_on_signals
 from sidechannel.runs import check_comparison_files, has_comparison, read_comparison, read_predictions
 
 SCALING_MD = "scaling.md"
@@ -188,6 +191,27 @@ def plan_scaling(
     return plans
 
 
+def _check_same_study(out: Path, budgets: Sequence[float], archs: Sequence[str], seeds: Sequence[int]) -> None:
+    """A folder holds one scaling study: one whose budget folders (their compare.json) hold
+    other budgets, architectures or seeds is refused (its report would cover only some of
+    them); each budget folder's own budget and config are `plan`'s to check."""
+    metas = [read_comparison(f) for f in sorted(out.glob("cpu*")) if has_comparison(f)]
+    if not metas:
+        return
+    had = (
+        sorted({float(m["config"]["time_limit"]) for m in metas}),
+        list(dict.fromkeys(a for m in metas for a in m["archs"])),
+        sorted({s for m in metas for s in m["seeds"]}),
+    )
+    if (set(had[0]), set(had[1]), set(had[2])) != (set(budgets), set(archs), set(seeds)):
+
+        def text(b, a, s):
+            return short(f"{', '.join(a)} at {', '.join(f'{x:g}' for x in b)} CPU s (seeds {', '.join(map(str, s))})", 160)
+
+        raise UserError(f"{out} holds a scaling study of {text(*had)}, not {text(budgets, archs, seeds)}; give another --out")
+
+
+@stops_on_signals(INTERRUPTED)
 @locks_folder("out", "scaling folder")
 def scaling(
     problem_id: str,
@@ -212,6 +236,7 @@ def scaling(
     seeds = parse_seeds(list(seeds))
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor="local", device=device)
     out = Path(out)
+    _check_same_study(out, budgets, archs, seeds)
     plans = plan_scaling(
         problem.id,
         out,

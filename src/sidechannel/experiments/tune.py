@@ -7,11 +7,14 @@ that choice a search: TPE sampling (seeded per trial), a pruner that stops hopel
 trials from their validation curves, and a study in a database that outlives the process.
 
 A study folder holds:
-    study.db          the Optuna study (SQLite), unless --storage names another database
+    study.db          the Optuna studies (SQLite), unless --storage names another database
     tune.json         what the study was started with: problem, budget, space, seed
     trials/NNNN/run/  trial NNNN's run folder (sidechannel.train); trials/NNNN/.lock is
                       held by the process running it
-    report.md, best.json, and the figures, written at the end
+    report.md, best.json, tune_trials.json and the figures, written at the end
+    studies/NAME/     each further study given this folder (another --study, or the same
+                      name in another --storage): its own tune.json, trials/ and report,
+                      so that no study's trial folders or report are another's
 
 The objective is the full validation error of the trial's final weights; every
 evaluation reports its smoothed validation error to the pruner. The test set is read
@@ -19,9 +22,11 @@ once, at the end, for the best trial. `trials` is the total the study should rea
 finished, pruned and failed trials count, so the same command run again after an
 interruption (kill -9 included) finishes the study. A trial whose process died is found
 by its lock (free: its holder is gone), marked failed as interrupted (not counted) and
-queued again with the same parameters. Several processes (--jobs, a second `tune`, Ray
-tasks) claim trials one at a time under a lock beside the database, so the total is
-exact.
+queued again with the same parameters and run folder, so that it resumes from its last
+checkpoint; SIGINT or SIGTERM stops each trial at its next step with a checkpoint and
+queues it the same way. Several processes (--jobs, a second `tune`, Ray tasks) claim
+trials one at a time under a lock beside the database, so the total is exact.
+`--storage sqlite://` (in memory) is refused: every trial process would open its own.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import importlib
 import itertools
 import json
 import math
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,19 +46,32 @@ import torch
 from sidechannel.config import config_from_dict, train_command  # noqa: F401  (train_command: tune's public name)
 from sidechannel.data import dataset_rows, resolve_problem
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import default_archs
-from sidechannel.experiments.launch import Board, Call, check_run_options, ray_session, run_local, run_ray, short, threads_per_run
+from sidechannel.experiments.launch import (
+    Board,
+    Call,
+    check_run_options,
+    interrupted_run,
+    ray_session,
+    run_local,
+    run_ray,
+    short,
+    stops_at,
+    threads_per_run,
+)
 from sidechannel.experiments.presets import PRESETS
 from sidechannel.experiments.tune_report import counted, steps_spent, write_tune_report
-from sidechannel.experiments.tune_space import Space, parse_space, read_space
+from sidechannel.experiments.tune_space import Space, parse_space, read_space, start_archs
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock, write_text
-from sidechannel.machine import machine_description
+from sidechannel.machine import machine_description, torch_threads
 from sidechannel.models import model_options, parse_arch
+from sidechannel.options import check_error_levels
 from sidechannel.problems import problem_spec
+from sidechannel.processes import stops_on_signals
 from sidechannel.runs import finished_summary, has_checkpoint, load_config
 from sidechannel.train import evaluate_test, train
 
 PRUNERS = ("median", "halving", "none")
+TUNE_JSON = "tune.json"  # a study folder's record of what the study was started with
 
 
 def _optuna():
@@ -82,10 +101,24 @@ class Setup:
     study: str
     threads: int
     total_steps: int | None = None  # training steps the study may spend in all (beside --trials)
-    start_from: str = "none"  # "paper": compare's set queued first (see `paper_start`)
+    start_from: str = "none"  # the architectures queued first (`tune_space.start_archs`); "none" in studies made before the option
+    folder: str = ""  # the study's own folder (`study_home`): `out`, or out/studies/NAME; "" is `out`
+
+    @property
+    def home(self) -> Path:
+        """Where this study's tune.json, trials and report live."""
+        return Path(self.folder or self.out)
 
     def trial_dir(self, number: int) -> Path:
-        return Path(self.out) / "trials" / f"{number:04d}"
+        return self.home / "trials" / f"{number:04d}"
+
+    def run_path(self, trial) -> str:
+        """The run folder of `trial` (an Optuna trial) relative to `home`: its own, or for a
+        trial queued again after an interruption, the interrupted trial's (`_requeue`)."""
+        return trial.user_attrs.get("run") or f"trials/{trial.number:04d}/run"
+
+    def run_dir(self, trial) -> Path:
+        return self.home / self.run_path(trial)
 
     def space_obj(self, problem) -> Space:
         return parse_space(self.space, problem, self.data, "the study's space")
@@ -134,10 +167,21 @@ def _trial_dir(setup: Setup, number: int) -> Path:
     return setup.trial_dir(number)
 
 
+def _requeue(study, trial, setup: Setup, why: str) -> None:
+    """Fail `trial` as interrupted (not counted toward --trials) and queue its parameters
+    again with its run folder, so that the rerun resumes from its last checkpoint."""
+    optuna = _optuna()
+    storage = study._storage  # the study's own storage object (Optuna's storage API is public)
+    storage.set_trial_user_attr(trial._trial_id, "interrupted", True)
+    storage.set_trial_user_attr(trial._trial_id, "error", why)
+    study.tell(trial.number, state=optuna.trial.TrialState.FAIL)
+    study.enqueue_trial(trial.params, user_attrs={"rerun_of": trial.number, "run": setup.run_path(trial)})
+
+
 def _recover(study, setup: Setup) -> None:
     """Trials left RUNNING by a process that died: failed as interrupted, queued again."""
     optuna = _optuna()
-    storage = study._storage  # the study's own storage object (Optuna's storage API is public)
+    storage = study._storage
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         if lock_is_held(_trial_dir(setup, t.number)):
             continue
@@ -145,24 +189,21 @@ def _recover(study, setup: Setup) -> None:
         # of the lock since. It tells before it lets go, so a fresh read after the lock was
         # seen free is the truth (a running trial is never served from Optuna's cache).
         if storage.get_trial(t._trial_id).state == optuna.trial.TrialState.RUNNING:
-            storage.set_trial_user_attr(t._trial_id, "interrupted", True)
-            storage.set_trial_user_attr(t._trial_id, "error", "interrupted: its process ended before the trial finished")
-            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-            study.enqueue_trial(t.params, user_attrs={"rerun_of": t.number})
+            _requeue(study, t, setup, "interrupted: its process ended before the trial finished")
 
 
-START_FROM = ("none", "paper")
+START_FROM = ("none", "paper", "known-good")  # tune_space.start_archs; the last is the default
 
 
-def paper_start(space: Space, problem, base: dict, preset: str) -> list[dict]:
-    """The trials that `compare` would run at this budget (the paper's set of the preset,
-    at its widths, default options and the budget's training settings), as fixed
+def paper_start(space: Space, problem, base: dict, preset: str, start_from: str = "paper") -> list[dict]:
+    """The start's trials (`tune_space.start_archs`: for "paper", those `compare` would run
+    at this budget) at their default options and the budget's training settings, as fixed
     parameters to queue first. A family the space lacks is left out (the baseline always:
     the default space has no grid-only family); a value the space cannot hold (an option's
     default outside its range, say) is left to the sampler."""
     settings = asdict(config_from_dict(base))  # the budget's fields over TrainConfig's defaults, as compare's runs
     queued = []
-    for arch in default_archs(problem, PRESETS[preset]):
+    for arch in start_archs(problem, PRESETS[preset], start_from):
         family, options = parse_arch(arch)
         if family not in space.families:
             continue
@@ -224,8 +265,8 @@ def _objective(setup: Setup, trial, problem) -> float:
         if trial.should_prune():
             raise optuna.TrialPruned(f"pruned at step {row['step']} (smoothed validation error {row['smoothed_error']:.4g})")
 
-    run = _trial_dir(setup, trial.number) / "run"
-    resume = has_checkpoint(run)
+    run = setup.run_dir(trial)
+    resume = has_checkpoint(run)  # a rerun of an interrupted trial continues its run
     summary = train(cfg, run, resume=resume, progress=False, on_evaluation=report, test=False)
     trial.set_user_attr("steps", summary["steps"])
     trial.set_user_attr("ms_per_step", 1000 * summary["seconds_per_step"])
@@ -260,8 +301,11 @@ def run_trials(
             trial.set_user_attr("pruned", str(err))
             study.tell(trial, state=optuna.trial.TrialState.PRUNED)
         except KeyboardInterrupt:
-            raise
+            raise  # the trial stays RUNNING; its free lock tells the next claim to queue it again
         except Exception as err:  # the trial's failure is recorded; the study goes on
+            if interrupted_run(err):  # SIGINT (or SIGTERM) stopped it at a step, with a checkpoint
+                _requeue(study, trial, setup, "interrupted: stopped before the trial finished")
+                raise KeyboardInterrupt from None
             text = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
             trial.set_user_attr("error", " ".join(text.split())[:500])
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
@@ -281,6 +325,50 @@ def _ray_trial(setup_dict: dict, trials: int, deadline: float | None, threads: i
     return run_trials(Setup(**setup_dict), trials, deadline, threads, module, max_trials=1)
 
 
+TUNE_INTERRUPTED = (
+    "interrupted; finished trials are kept in the study and an interrupted one resumes from its checkpoint: "
+    "run the same command again to finish it"
+)
+
+
+def _in_memory(url: str) -> bool:
+    """Whether a storage URL names an in-memory SQLite database (`sqlite://`, `sqlite:///:memory:`)."""
+    return re.fullmatch(r"sqlite(\+\w+)?://(/(:memory:)?)?(\?.*)?", url.strip()) is not None
+
+
+def _tune_json(folder: Path) -> dict | None:
+    path = folder / TUNE_JSON
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _same_study(saved: dict, name: str, url: str, out: Path) -> bool:
+    """Whether the tune.json `saved` is of study `name` in storage `url`. A folder's default
+    database counts as the same wherever the folder has moved since."""
+
+    def default(storage: str, folder: str | Path) -> bool:
+        return storage == f"sqlite:///{(Path(folder) / 'study.db').resolve()}"
+
+    storage = saved.get("storage", "")
+    return saved.get("study") == name and (storage == url or (default(storage, saved.get("out", "")) and default(url, out)))
+
+
+def study_home(out: Path, name: str, url: str) -> Path:
+    """The folder of study `name` (in storage `url`) in the study folder `out`: `out` for
+    the study whose tune.json it holds, or for the first study of a folder that holds none;
+    out/studies/NAME for any other, so that several studies in one folder (and storage)
+    keep their trial folders and reports apart. A studies/NAME folder of another study
+    (two names that make one folder name) is refused."""
+    own = _tune_json(out)
+    if own is None or _same_study(own, name, url, out):
+        return out
+    home = out / "studies" / (re.sub(r"[^A-Za-z0-9=._-]+", "_", name).strip(".") or "_")
+    other = _tune_json(home)
+    if other is not None and not _same_study(other, name, url, out):
+        raise UserError(f"{home} holds the study {other.get('study')!r} of {other.get('storage')}; give another --study or --out")
+    return home
+
+
+@stops_on_signals(TUNE_INTERRUPTED)
 def tune(
     problem_id: str | None,
     out: str | Path,
@@ -302,7 +390,7 @@ def tune(
     progress: bool = True,
     isolate: bool = True,
     total_steps: int | None = None,
-    start_from: str = "none",
+    start_from: str = "known-good",
 ) -> Path:
     """Run (or continue) the study until it holds `trials` trials, then evaluate the best on
     the test set once and write the report; returns report.md.
@@ -310,7 +398,9 @@ def tune(
     overrides: TrainConfig fields every trial takes instead of the preset's (e.g. train_size).
     total_steps: the training steps the study may spend in all; no trial starts that would
     go past it (a pruned trial spends only the steps it ran, so pruning buys more trials).
-    start_from: "paper" queues compare's paper set (`paper_start`) as the first trials."""
+    start_from: the trials queued before sampling (`tune_space.start_archs`): "known-good"
+    the project's best for the task and compare's paper set, "paper" compare's set as it
+    runs it, "none" nothing."""
     optuna = _optuna()
     for name, value in (("trials", trials), ("jobs", jobs)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -340,24 +430,46 @@ def tune(
         budget.update(steps=steps, checkpoint_every=max(budget["eval_every"], steps // 10))
     base = {**budget, "problem": problem.id, "data": data, "seed": seed, "device": "cpu", "time_limit": None, **(overrides or {})}
     config_from_dict(base).validate()  # an override that is not a field, or a bad value, fails here
+    check_error_levels(base.get("error_levels", ()), problem.task.classification)
     if base.get("spec"):
         base["spec"] = problem_spec(problem, base["spec"])  # a network name the problem lacks fails here, not in every trial
     if total_steps is not None and total_steps < base["steps"]:
         raise UserError(f"--total-steps {total_steps:,}: less than one trial's {base['steps']:,} steps")
-    queue = paper_start(space_obj, problem, base, preset) if start_from == "paper" else []
+    queue = paper_start(space_obj, problem, base, preset, start_from)
     study_name = study or f"{problem.id}"
+    if storage is not None and _in_memory(storage):
+        raise UserError(
+            f"--storage {storage}: an in-memory database lives in one process, and every trial runs in a process of "
+            "its own; give a database file (sqlite:///path/study.db, the default in --out) or a database server"
+        )
     url = storage or f"sqlite:///{(out / 'study.db').resolve()}"
     threads = threads_per_run(threads, jobs)
     data = None if data is None else str(Path(data).resolve())
     base["data"] = data
-    setup = Setup(problem.id, data, base, raw_space, seed, pruner, str(out.resolve()), url, study_name, threads, total_steps, start_from)
+    study_home(out, study_name, url)  # a study folder of another study is refused before any folder exists
     if storage is not None:
         _storage(url)  # a URL that cannot be opened is refused before any folder exists
     out.mkdir(parents=True, exist_ok=True)
-    attrs = {"problem": problem.id, "data": data, "base": base, "space": setup.space, "seed": seed, "pruner": pruner}
+    attrs = {"problem": problem.id, "data": data, "base": base, "space": raw_space, "seed": seed, "pruner": pruner}
     if start_from != "none":  # absent for "none", as in studies made before the option
         attrs["start_from"] = start_from
-    with waiting_lock(out / ".claim.lock"):
+    with waiting_lock(out / ".claim.lock"):  # one process at a time decides whose folder `out` is
+        home = study_home(out, study_name, url)
+        setup = Setup(
+            problem.id,
+            data,
+            base,
+            raw_space,
+            seed,
+            pruner,
+            str(out.resolve()),
+            url,
+            study_name,
+            threads,
+            total_steps,
+            start_from,
+            folder=str(home.resolve()),
+        )
         opened = optuna.create_study(study_name=study_name, storage=_storage(url), direction="minimize", load_if_exists=True)
         saved = opened.user_attrs.get("setup")
         if saved is None:
@@ -366,19 +478,20 @@ def tune(
                 opened.enqueue_trial(params, user_attrs={"start": start_from})
         else:
             _check_same(saved, attrs, study_name)
-    write_text(out / "tune.json", json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
+        write_text(home / TUNE_JSON, json.dumps({**asdict(setup), "trials": trials, "machine": machine_description()}, indent=2) + "\n")
     deadline = None if timeout is None else time.time() + timeout
     module = type(problem).__module__
     board = _StudyBoard(setup, trials, progress)
+    pruned = "" if pruner == "none" else f" (or earlier, where the {pruner} pruner stops it)"
+    board.log(f"each trial stops at {stops_at([config_from_dict(base)])}{pruned}; {threads} torch thread{'s' * (threads > 1)} per trial")
     try:
         if executor == "ray":
             _execute_ray(setup, trials, deadline, module, board)
         elif jobs == 1 and not isolate:
-            run_trials(setup, trials, deadline, threads, module)
+            with torch_threads(threads):  # trials in this process: the caller's count back after them
+                run_trials(setup, trials, deadline, threads, module)
         else:
             _execute_local(setup, trials, deadline, jobs, module, board)
-    except KeyboardInterrupt:
-        raise UserError("interrupted; finished trials are kept in the study: run the same command again to finish it") from None
     finally:
         board.close()
     return finish(setup, trials)
@@ -430,11 +543,10 @@ class _StudyBoard(Board):
     def __init__(self, setup: Setup, trials: int, enabled: bool):
         super().__init__(enabled)
         self.setup, self.trials = setup, trials
-        if self.enabled:
-            self.row = self.add(setup.study, trials, state="study")
+        self.row = self.add(setup.study, trials, state="study", unit="trials")
 
     def refresh(self) -> None:
-        if not self.enabled:
+        if not (self.enabled or self.plain):
             return
         try:
             ts = _open_study(self.setup, self.trials).get_trials(deepcopy=False)
@@ -446,7 +558,7 @@ class _StudyBoard(Board):
             f"{states.count('COMPLETE')} complete, {states.count('PRUNED')} pruned, {states.count('FAIL')} failed, "
             f"{states.count('RUNNING')} running" + (f"; best validation {min(values):.4g}" if values else "")
         )
-        self.progress.update(self.row, completed=sum(counted(t) for t in ts), note=note)
+        self.update(self.row, completed=sum(counted(t) for t in ts), note=note)
 
 
 # ----------------------------------------------------------------------------- the end
@@ -459,10 +571,10 @@ def finish(setup: Setup, trials: int) -> Path:
     best = min(complete, key=lambda t: (t.value, t.number)) if complete else None
     run = None
     if best is not None:
-        run = _trial_dir(setup, best.number) / "run"
+        run = setup.run_dir(best)
         with waiting_lock(Path(setup.out) / ".claim.lock"):  # a second process finishing too evaluates nothing twice
             if finished_summary(run).get("test_error") is None:
                 evaluate_test(run)
         cfg = load_config(run)
-        write_text(Path(setup.out) / "best.json", json.dumps(asdict(cfg), indent=2) + "\n")
+        write_text(setup.home / "best.json", json.dumps(asdict(cfg), indent=2) + "\n")
     return write_tune_report(setup, study, best, run)

@@ -8,6 +8,7 @@ Pareto front."""
 from __future__ import annotations
 
 import json
+import shlex
 import warnings
 from pathlib import Path
 
@@ -112,9 +113,37 @@ def steps_spent(trial) -> int:
     return int(trial.user_attrs.get("steps") or trial.last_step or 0)
 
 
+def _start_sentence(start_from: str, started: list, waiting: int, task) -> str:
+    """What the study queued before it sampled (`tune_space.start_archs`), in the report's
+    words: `started` the queued trials that ran, `waiting` those --trials did not reach."""
+    left = f"{waiting} more stay queued, for a larger --trials. " if waiting else ""
+    if start_from == "paper":
+        return (
+            f"The study started from compare's paper set: its first {len(started)} trials were queued with "
+            "the paper's architectures at the preset's widths, default options and the budget's training settings. " + left
+        )
+    if start_from == "known-good":
+        archs = ", ".join(f"`{t.user_attrs.get('config', {}).get('arch')}`" for t in started)
+        return (
+            f"The study started from the known-good set (`--start-from known-good`, the default): its first {len(started)} "
+            f"trials were queued ({archs}): the project's best architecture for {task.name} and compare's paper set "
+            "(the paper's architectures at the preset's widths), at default options and the budget's training settings; "
+            "`--start-from none` samples every trial. " + left
+        )
+    return "Every trial was sampled (`--start-from none`). "
+
+
+def _shown(path: Path) -> str:
+    """A path as a command in the report gives it: relative to the working folder when it
+    lies inside it (a report in a repository names a repository path), absolute otherwise."""
+    path = Path(path).resolve()
+    cwd = Path.cwd().resolve()
+    return str(path.relative_to(cwd)) if path.is_relative_to(cwd) else str(path)
+
+
 def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
-    """report.md of the study in `setup.out`; `best_run` is the best trial's run folder."""
-    out = Path(setup.out)
+    """report.md of the study in its folder (`setup.home`); `best_run` is the best trial's run folder."""
+    out = setup.home
     problem = resolve_problem(setup.problem, None, setup.data)
     task = problem.task
     trials = study.get_trials(deepcopy=False)
@@ -135,12 +164,7 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         f"{steps_run:,} steps run in all"
         + (f" (the study's budget: {setup.total_steps:,} steps; no trial starts that would go past it)" if setup.total_steps else "")
         + ". "
-        + (
-            f"The study started from compare's paper set: its first {len(started)} trials were queued with "
-            "the paper's architectures at the preset's widths, default options and the budget's training settings. "
-            if setup.start_from == "paper"
-            else ""
-        )
+        + _start_sentence(setup.start_from, started, sum(t.state.name == "WAITING" and "start" in t.user_attrs for t in trials), task)
         + f"TPE sampling, seed {setup.seed}. Objective: the full validation error of the final "
         "weights; the pruner reads the smoothed validation curve; the test set is read once, for the best trial.",
         "",
@@ -157,7 +181,15 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
             + task.interval_name
             + f"; {len(target):,} examples).",
             "",
-            "Train it again (or give `best.json` to `sidechannel train --config best.json`):",
+            f"Its run folder `{_shown(run)}` is a finished run (weights, normalization, test predictions): use it as it is, "
+            "from the command line or as `Predictor.from_run(RUN)` in Python; nothing needs training again.",
+            "",
+            "```sh",
+            f"sidechannel export {shlex.quote(_shown(run))} --format onnx --out model.onnx",
+            f"sidechannel predict {shlex.quote(_shown(run))} --data FILE --out predictions.h5",
+            "```",
+            "",
+            "To train it again (another seed, a longer budget), give `best.json` to `sidechannel train --config best.json`, or:",
             "",
             "```sh",
             train_command(cfg),
@@ -176,8 +208,9 @@ def write_tune_report(setup, study, best, best_run: Path | None = None) -> Path:
         ]
         for t in ranked:
             c = t.user_attrs.get("config", {})
+            start = f" ({t.user_attrs['start']})" if t.user_attrs.get("start") else ""  # queued by --start-from
             lines.append(
-                f"| {t.number}{' (paper)' if t.user_attrs.get('start') else ''} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
+                f"| {t.number}{start} | `{c.get('arch')}` | {c.get('lr', 0):.2g} | {c.get('batch_size')} | {c.get('schedule')} | "
                 f"{c.get('online')} | {c.get('augment')} | {task.format(t.value)} | {t.user_attrs.get('ms_per_step', float('nan')):.1f} | "
                 f"{t.user_attrs.get('params', 0):,} |"
             )

@@ -10,7 +10,8 @@ choices or a range. A space file is TOML, in the form `default_space_dict` retur
     lr = {low = 1e-4, high = 3e-3, log = true}
     batch_size = [50, 100, 200]
 
-Every family, option and value is checked by `parse_space` before any trial.
+Every family, option and value is checked by `parse_space` before any trial. The
+architectures a study queues before it samples (`--start-from`) are `start_archs`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from typing import Any
 
 from sidechannel.config import TrainConfig
 from sidechannel.errors import UserError
+from sidechannel.experiments.compare import default_archs
+from sidechannel.experiments.presets import Preset
 from sidechannel.models import list_models, model_options, parse_arch
 
 try:
@@ -188,3 +191,50 @@ def parse_space(raw: dict, problem, data: str | None, where: str = "the space") 
         if p.name == "augment" and True in p.extremes() and not problem.symmetries:
             raise UserError(f"{where}: [train] augment needs a problem with symmetries; {problem.id} has none")
     return Space(families, train_params)
+
+
+# The known-good set of each task in the order a study runs it, most often best first in the
+# committed comparisons, so that a study of fewer trials than the set runs the likely winners:
+# the project's own architecture that led them, then the paper's families by their rank.
+# classification: activation-deconv first on 2D Block and 2D Indep (the quick budget,
+#   results/2d-block and results/2d-indep) and on 3D Block (1,800 CPU seconds,
+#   results/table2-long); then kernel, activation, stack, mix-in: the kernel and the activation
+#   map lead stacking and mix-in on most classification problems of Table II
+#   (results/table2-cpu, results/table2-fast).
+# regression: FiLM first on Col 2D V (results/col2d-v); then activation (first on all three
+#   regression problems at the fast preset), kernel, stack, mix-in.
+KNOWN_GOOD = {
+    "classification": ("activation-deconv", "kernel", "activation", "stack", "mixin"),
+    "regression": ("film", "activation", "kernel", "stack", "mixin"),
+}
+
+
+def start_archs(problem, preset: Preset, start_from: str) -> list[str]:
+    """The architectures a study queues before it samples, in the order it runs them.
+
+    paper:      compare's set at the preset (`default_archs`: the paper's families on
+                Table I's network, the activation map at the preset's widths), in compare's
+                order, so that a study holds compare's runs exactly.
+    known-good: (the default) the same set and the project's best for the problem's task, in
+                the order of `KNOWN_GOOD`, the activation maps narrower than the preset's
+                widest last: compare runs those to show that the width matters (the paper's
+                Fig. 13), and in 12 of the 18 committed comparisons that ran one it erred the
+                most of the side-channel architectures. A family `KNOWN_GOOD` does not rank
+                (a preset's own, beside the best) comes after the ranked ones.
+    none:       nothing; every trial is sampled.
+
+    `tune.paper_start` turns each into a trial's parameters, leaving out what the space lacks."""
+    if start_from == "none":
+        return []
+    paper = default_archs(problem, preset)
+    if start_from == "paper":
+        return paper
+    order = KNOWN_GOOD[problem.task.name]
+
+    def rank(arch: str) -> tuple[bool, int]:
+        family, options = parse_arch(arch)
+        narrow = family == "activation" and options.get("hidden", math.inf) < max(preset.activation_widths)
+        return narrow, order.index(family) if family in order else len(order)
+
+    ordered = [order[0], *sorted(paper, key=rank)]  # sorted is stable: compare's order among equals
+    return list(dict.fromkeys(ordered))  # a preset whose own architectures hold the best lists it once

@@ -17,8 +17,14 @@ Beyond the paper: the extensions its conclusion proposes (Section VI) and two mo
 Plugins add their own after these (entry point group `sidechannel.models`, see
 sidechannel/plugins.py).
 
-Shared pieces: the layer notation (spec.py), conv and FC stages (blocks.py), the common
-interface and input checks (base.py), the registry (registry.py), sizes (summary.py).
+Shared pieces: the layer notation and a grid's default network (spec.py), conv and FC
+stages (blocks.py), the common interface and input checks (base.py), the registry
+(registry.py), sizes (summary.py).
+
+A module built here takes main (B, 1, *grid) float and side (B, d) float, scaled as the
+trainer scales them (sidechannel.normalize), and returns (B, out_dim) logits or a scaled
+value: the one place with a channel axis (docs/guides/using-a-model.md, "Shapes"; a loop
+of your own: docs/guides/own-loop.md).
 """
 
 # Imported in the paper's order, which is the registry's order, then the extensions.
@@ -26,7 +32,7 @@ from sidechannel.models import baseline, activation, mixin, stack, kernel  # noq
 from sidechannel.models import activation_deconv, hybrid, compact_stack, film, coordconv  # noqa: F401,I001  (register)
 from sidechannel.models.base import SideChannelNet
 from sidechannel.models.registry import _REGISTRY, arch_family, build_model, list_models, model_options, parse_arch, register_model
-from sidechannel.models.spec import parse_spec, resolve_spec
+from sidechannel.models.spec import default_spec, parse_spec, resolve_spec
 from sidechannel.plugins import MODELS as _GROUP, PluginError as _PluginError, load_plugins as _load_plugins, what as _what
 
 
@@ -61,6 +67,7 @@ __all__ = [
     "SideChannelNet",
     "arch_family",
     "build_model",
+    "default_spec",
     "is_paper_arch",
     "list_models",
     "model_options",

@@ -11,11 +11,17 @@ import torch
 from torch import nn
 
 from sidechannel.errors import UserError
-from sidechannel.models.spec import ResolvedSpec, resolve_spec
+from sidechannel.models.spec import Conv, ResolvedSpec, resolve_spec
 
 
 class SideChannelNet(nn.Module):
-    """Base class of the architectures. Subclasses implement `fuse(main, side)`."""
+    """Base class of the architectures. Subclasses implement `fuse(main, side)`.
+
+    `needs_conv`: why the architecture means nothing without a convolution in its spec
+    (its side channel enters at one), or "" where it works on a fully connected network.
+    Building it on a spec without one (`F100-F100`) is then a UserError saying why."""
+
+    needs_conv: str = ""
 
     def __init__(self, *, main_shape: tuple[int, ...], side_dim: int, out_dim: int, spec: str):
         super().__init__()
@@ -26,6 +32,12 @@ class SideChannelNet(nn.Module):
         self.out_dim = int(out_dim)
         self.spec = spec
         self.resolved: ResolvedSpec = resolve_spec(spec, self.main_shape)
+        if self.needs_conv and not any(isinstance(layer, Conv) for layer in self.resolved.conv):
+            name = getattr(type(self), "arch_name", type(self).__name__)
+            raise UserError(
+                f"{name} needs a convolution in its network: {self.needs_conv}; spec {spec} has none. Give a spec with a "
+                "C layer (e.g. C3/16-F100-F100), or use mixin, which joins the side channel to the fully connected layers"
+            )
         self.ndim = len(self.main_shape) - 1
         self.check_inputs = True
 

@@ -24,6 +24,8 @@ class CompactStack(SideChannelNet):
     depth:    hidden layers of that net (0: a linear map).
     """
 
+    needs_conv = "its side-channel code is stacked as channels for the convolutions"
+
     def __init__(self, *, main_shape, side_dim, out_dim, spec, channels: int = 2, hidden: int = 32, depth: int = 1):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         if channels < 1:

@@ -25,6 +25,8 @@ def coordinates(spatial: tuple[int, ...]) -> torch.Tensor:
 
 @register_model("coordconv")
 class CoordConv(SideChannelNet):
+    needs_conv = "its coordinate channels are read by the convolutions"
+
     def __init__(self, *, main_shape, side_dim, out_dim, spec):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         spatial = self.main_shape[1:]

@@ -63,6 +63,8 @@ class FiLM(SideChannelNet):
     hidden: width of the hidden layer of each layer's generator net (0: linear in x_s).
     """
 
+    needs_conv = "the side channel scales and shifts each convolution's output, and without one it is unused"
+
     def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 64):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         r = self.resolved

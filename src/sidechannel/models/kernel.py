@@ -16,12 +16,14 @@ to run its per-example convolutions (`impl`):
     auto     (default) per layer: on a CPU, `bmm` while an example's convolution is
              small (< AUTO_LOOP_FLOPS forward FLOPs), else `loop`, since a convolution
              that big already runs at the CPU's convolution rate one example at a time
-             and the batched forms only add copies; on a GPU, `grouped`. Traced for
-             export (torch.jit.trace, torch.onnx.export), `bmm`: `loop` and `grouped`
-             bake the traced batch size into the graph.
+             and the batched forms only add copies; on a GPU, `grouped`.
 
 All four compute the same function (values and gradients agree to float rounding;
 on CUDA, `bmm`'s backward adds with atomics, so it is not bitwise reproducible there).
+So a traced graph (torch.jit.trace, torch.onnx.export: `sidechannel export`) runs `bmm`
+whatever `impl` says: `loop` and `grouped` would bake the traced batch size into the
+graph, and `impl` chooses a speed, not a function. An exported `impl=loop` model is
+checked against the eager loop like any other.
 benchmarks/kernel_speed.py measures them against mix-in.
 
 Kernel nets. Each of a layer's out_ch kernels (with its bias) comes from its own net
@@ -202,11 +204,12 @@ class ModulatedConv(nn.Module):
         return weight.movedim(-1, 2), bias
 
     def resolve_impl(self, x: torch.Tensor) -> str:
-        """The implementation `auto` stands for at this input (B, C, *s)."""
-        if self.impl != "auto":
-            return self.impl
+        """The implementation that runs at this input (B, C, *s): `impl`, what `auto`
+        stands for, or `bmm` in a traced graph."""
         if torch.jit.is_tracing() or torch.compiler.is_exporting():
             return "bmm"  # the one form whose traced graph does not fix the batch size
+        if self.impl != "auto":
+            return self.impl
         if x.device.type != "cpu":
             return "grouped"
         positions = math.prod(conv_output(x.shape[2:], self.kernel, self.stride, self.padding))
@@ -238,8 +241,11 @@ class ModulatedConv(nn.Module):
 class InputModulatedKernel(SideChannelNet):
     """Options:
     hidden: width of the hidden layer of each kernel net (0: kernels linear in the side input).
-    impl:   "auto" (default), "bmm", "grouped" or "loop"; see the module docstring.
+    impl:   "auto" (default), "bmm", "grouped" or "loop"; see the module docstring (a traced
+            or exported graph runs "bmm" whatever it says).
     """
+
+    needs_conv = "the side channel computes each convolution's kernels, and without one it is unused"
 
     def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 32, impl: str = "auto"):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)

@@ -23,6 +23,7 @@ from torch.overrides import TorchFunctionMode
 
 from sidechannel.errors import UserError
 from sidechannel.limits import MAX_MODEL_BYTES, short
+from sidechannel.models.spec import default_spec
 from sidechannel.plugins import DuplicateError, track, valid_name, what
 from sidechannel.values import parse_value
 
@@ -99,12 +100,26 @@ def build_model(
     main_shape: tuple[int, ...],
     side_dim: int,
     out_dim: int,
-    spec: str,
+    spec: str | None = None,
     **options: Any,
 ) -> nn.Module:
-    """Build architecture `arch` for inputs main (B, *main_shape) and side (B, side_dim).
+    """Build architecture `arch` for inputs main (B, *main_shape) and side (B, side_dim);
+    its output is (B, out_dim): logits for classification, the scaled value for regression.
 
-    `arch` may carry options (`"activation:hidden=10"`); keyword options override them."""
+    main_shape is the module's input without the batch axis, channel first: (1, h, w) or
+    (1, l, w, h) for a grid (h, w) or (l, w, h), what `Problem.main_shape` gives. Only the
+    module has that channel axis; grids in arrays, dataset files, the Predictor and
+    exported files have none (docs/guides/using-a-model.md, "Shapes"). spec: the layer
+    string; None gives `default_spec` of the grid. `arch` may carry options
+    (`"activation:hidden=10"`); keyword options override them."""
+    if len(main_shape) == 2:
+        grid = "x".join(map(str, main_shape))
+        raise UserError(
+            f"main_shape {tuple(main_shape)} has no channel axis: the module takes (B, 1, *grid); "
+            f"for a {grid} grid give main_shape=(1, {', '.join(map(str, main_shape))}) (Problem.main_shape)"
+        )
+    if spec is None:
+        spec = default_spec(tuple(main_shape[1:]))
     name, parsed = parse_arch(arch)
     known = model_options(name)
     unknown = sorted(set(options) - set(known))

@@ -212,3 +212,41 @@ def resolve_spec(spec: str | list[Layer], main_shape: tuple[int, ...]) -> Resolv
             conv.append(Pool(r, layer.token))
         shapes.append(shape)
     return ResolvedSpec(conv, fc, shapes)
+
+
+def default_spec(grid_shape: tuple[int, ...]) -> str:
+    """The network for a grid (h, w) or (l, w, h) when none is given (`build_model`
+    without `spec`, `sidechannel import` without `--spec`): the paper's 2D Block network
+    (Table I, `C3/50-M2-C4/30-M2-F100-F100`) grown or shrunk to the grid.
+
+    Rule: conv-pool stages `C3/k-M2` (50 kernels in the first, 30 after, as in that
+    network) are added while the largest side of the feature map is above 8 cells and
+    the smallest is at least 6 (so the next 3-wide kernel and 2x pool fit), at most four
+    stages; then `F100-F100`. Why: every Table I network pools its grid down to a map of
+    3 to 9 cells a side before the fully connected layers (20x20 to 3x3 in two stages,
+    100x100 to 9x9 in three), which keeps the flattened features, and so the parameter
+    count, small whatever the grid size. 20x20 gets `C3/50-M2-C3/30-M2-F100-F100` (a 3x3
+    map, as the paper's), 100x100 four stages down to 4x4, 52x52x34 three down to 4x4x2;
+    a grid whose smallest side is 3 to 5 gets one unpooled `C3/50`.
+
+    A grid with a side below 3 cells has no room for a convolution: a network without
+    one ignores what the grid's cells are next to, and on a grid with a side of 1 it is
+    most often a channel axis taken for a grid axis. It is a UserError asking for a
+    network (a spec such as `F100-F100`), never a silent fully connected default."""
+    sides = [int(s) for s in grid_shape]
+    if len(sides) not in (2, 3) or min(sides) < 1:
+        raise UserError(f"grid shape {tuple(grid_shape)} must be (h, w) or (l, w, h) of positive sizes, without a channel axis")
+    if min(sides) < 3:
+        grid = "x".join(map(str, sides))
+        channel = "; a side of 1 is most often a channel axis, which grids do not have: drop it" if 1 in sides else ""
+        raise UserError(
+            f"a {grid} grid has a side below 3 cells, too small for the default network's first convolution (C3){channel}; "
+            "for a network without a convolution give one, e.g. spec F100-F100 (--spec)"
+        )
+    tokens = []
+    while len(tokens) < 4 and min(sides) >= 6 and (not tokens or max(sides) > 8):
+        tokens.append(f"C3/{50 if not tokens else 30}-M2")
+        sides = [(s - 2) // 2 for s in sides]
+    if not tokens:
+        tokens.append("C3/50")
+    return "-".join([*tokens, "F100-F100"])

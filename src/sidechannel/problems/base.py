@@ -12,6 +12,7 @@ docstring is its spec table.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import re
 from dataclasses import dataclass
 from typing import ClassVar
@@ -245,7 +246,18 @@ def _resolve(problem_id: str) -> str:
     versions = sorted(k for k in _REGISTRY if k.rsplit("-v", 1)[0] == problem_id)
     if versions:
         return versions[-1]
-    raise UserError(f"unknown problem {problem_id!r}; known problems: {', '.join(_REGISTRY) or '(none)'}")
+    raise UserError(f"unknown problem {problem_id!r}{_did_you_mean(problem_id)}; known problems: {', '.join(_REGISTRY) or '(none)'}")
+
+
+def _did_you_mean(problem_id: str) -> str:
+    """` (did you mean 2d-block?)` for a mistyped id: difflib's closest registered id or
+    family, letter case ignored; "" when none is close."""
+    names = {}  # lower-case name -> as registered, families (`2d-block`) beside the ids
+    for pid in _REGISTRY:
+        names.setdefault(pid.lower(), pid)
+        names.setdefault(pid.rsplit("-v", 1)[0].lower(), pid.rsplit("-v", 1)[0])
+    close = difflib.get_close_matches(str(problem_id).lower(), names, n=1, cutoff=0.75)
+    return f" (did you mean {names[close[0]]}?)" if close else ""
 
 
 def problem_class(problem_id: str) -> type[Problem]:

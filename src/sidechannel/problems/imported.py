@@ -15,7 +15,7 @@ from there, so the file alone says what it holds and nothing needs registering.
 | num_classes  | classification: given (`--classes`) or measured (largest label + 1, >= 2)   |
 | target_range | regression: given (`--target-range`) or measured (min and max of the data)  |
 | side_low/high| per entry, given (`--side-range`) or measured; the trainer maps it to [-1, 1] |
-| spec         | the network when `--spec` is not given: `default_spec(grid_shape)`          |
+| spec         | the network when `--spec` is not given: `sidechannel.models.default_spec`   |
 | measured     | which of num_classes, target_range, side_range were measured, not declared   |
 
 Every field is checked, in type and range, when a description is built or read back
@@ -69,29 +69,6 @@ def registered_like(name: str) -> str | None:
         if low == pid.lower() or family == pid.lower().rsplit("-v", 1)[0]:
             return pid
     return None
-
-
-def default_spec(grid_shape: tuple[int, ...]) -> str:
-    """The network for a grid when none is given: the paper's 2D Block network
-    (Table I, `C3/50-M2-C4/30-M2-F100-F100`) grown or shrunk to the grid.
-
-    Rule: conv-pool stages `C3/k-M2` (50 kernels in the first, 30 after, as in that
-    network) are added while the largest side of the feature map is above 8 cells and
-    the smallest is at least 6 (so the next 3-wide kernel and 2x pool fit), at most four
-    stages; then `F100-F100`. Why: every Table I network pools its grid down to a map of
-    3 to 9 cells a side before the fully connected layers (20x20 to 3x3 in two stages,
-    100x100 to 9x9 in three), which keeps the flattened features, and so the parameter
-    count, small whatever the grid size. 20x20 gets `C3/50-M2-C3/30-M2-F100-F100` (a 3x3
-    map, as the paper's), 100x100 four stages down to 4x4, 52x52x34 three down to 4x4x2;
-    a grid whose smallest side is 3 to 5 gets one unpooled `C3/50`, a smaller one none."""
-    sides = list(grid_shape)
-    tokens = []
-    while len(tokens) < 4 and min(sides) >= 6 and (not tokens or max(sides) > 8):
-        tokens.append(f"C3/{50 if not tokens else 30}-M2")
-        sides = [(s - 2) // 2 for s in sides]
-    if not tokens and min(sides) >= 3:
-        tokens.append("C3/50")
-    return "-".join([*tokens, "F100-F100"])
 
 
 # Keyword-only: the fields keep the base class's order of its class variables, where
@@ -295,6 +272,27 @@ def _too_big(values: np.ndarray, what: str) -> None:
             )
 
 
+def refuse_channel_axis(shape: tuple[int, ...], what: str = "main") -> None:
+    """Refuse an array of grids with a channel axis of size 1: (n, 1, h, w) or
+    (n, 1, l, w, h) as torch lays out the module's input, or (n, h, w, 1) channel last.
+
+    Grids have no channel axis anywhere but inside the torch module (the one shape
+    convention, docs/guides/using-a-model.md). Read as a grid axis, the 1 would make a 3D
+    grid of one layer, on which no convolution fits: (n, 1, 16, 16) would train a fully
+    connected network on 1x16x16 "3D" grids. Refused with the fix, never reshaped
+    silently: a 3D grid with a side of 1 is a 2D grid, and saying so costs one index."""
+    if len(shape) in (4, 5) and shape[1] == 1:
+        fix, grid = f"{what}[:, 0]", shape[2:]
+    elif len(shape) == 4 and shape[-1] == 1:
+        fix, grid = f"{what}[..., 0]", shape[1:-1]
+    else:
+        return
+    raise UserError(
+        f"{what} has shape {tuple(shape)}, with an axis of size 1 where a channel axis would be; grids have none "
+        f"(only the torch module's input is (B, 1, *grid)): give {fix}, grids of shape (n, {', '.join(map(str, grid))})"
+    )
+
+
 def from_arrays(
     main: np.ndarray,
     side: np.ndarray,
@@ -309,10 +307,13 @@ def from_arrays(
 ) -> tuple[ImportedProblem, Batch]:
     """Check the user's arrays and describe them: (problem, batch in the dataset dtypes).
 
-    main: (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype; side: (n, d) or
-    (n,) numbers; target: (n,) (or (n, 1)) labels or values. Ranges are strings
-    "LOW,HIGH"; `side_range` holds one for every entry or one per entry. Every problem
-    with the arrays is a one-line UserError naming the array, and a row where it shows;
+    main: (n, h, w) or (n, l, w, h), 0/1 of an integer or bool dtype, with no channel
+    axis (`refuse_channel_axis` refuses one of size 1); side: (n, d) or (n,) numbers;
+    target: (n,) (or (n, 1)) labels or values. Ranges are strings "LOW,HIGH";
+    `side_range` holds one for every entry or one per entry. Without `spec` the network
+    is `sidechannel.models.default_spec` of the grid (imported here on use: the models
+    package loads torch, which `generate` and `show` never need). Every problem with the
+    arrays is a one-line UserError naming the array, and a row where it shows;
     the sizes are bounded by `sidechannel.limits` (module docstring)."""
     if task not in TASKS:
         raise UserError(f"task {short(str(task))} must be classification or regression")
@@ -331,6 +332,7 @@ def from_arrays(
         raise UserError(f"main has {n['main']} rows, side {n['side']}, target {n['target']}; every array needs one row per example")
     main, side, target = arrays["main"], arrays["side"], arrays["target"]
 
+    refuse_channel_axis(main.shape)
     if main.ndim not in (3, 4):
         raise UserError(f"main has shape {main.shape}; expected (n, h, w) or (n, l, w, h) occupancy grids")
     if max(main.shape[1:]) > limits.MAX_GRID_SIDE or math.prod(main.shape[1:]) > limits.MAX_GRID_CELLS:
@@ -435,6 +437,10 @@ def from_arrays(
             measured.append("target_range")
         classes, target = 0, values
 
+    if not spec:
+        from sidechannel.models.spec import default_spec
+
+        spec = default_spec(tuple(grid.shape[1:]))  # a grid with a side below 3 is refused there
     problem = ImportedProblem(
         id=name,
         grid_shape=tuple(int(s) for s in grid.shape[1:]),
@@ -444,7 +450,18 @@ def from_arrays(
         target_range=tuple(float(v) for v in t_range),
         side_low=tuple(float(v) for v in low),
         side_high=tuple(float(v) for v in high),
-        spec=spec or default_spec(tuple(grid.shape[1:])),
+        spec=spec,
         measured=tuple(measured),
     )
     return problem, Batch(grid, side, target)
+
+
+def __getattr__(name: str):
+    # `default_spec` lived here until 0.3; it is the models' now (build_model's default
+    # too). Looked up on use: the models package imports torch, which `generate` and
+    # `show`, reaching this module through the data files, never need.
+    if name == "default_spec":
+        from sidechannel.models.spec import default_spec
+
+        return default_spec
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
