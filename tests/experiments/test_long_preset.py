@@ -10,11 +10,13 @@ import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from timed import table2_variant, use_tiny_timed_preset
 
+import sidechannel.experiments.equal_time as equal_time
 from sidechannel.experiments.compare import compare, plan
 from sidechannel.experiments.presets import PAPER_PROBLEMS
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP
 from sidechannel.experiments.report import table_rows, write_table2
 from sidechannel.problems import get_problem
+from sidechannel.runs import read_summary, run_name
 
 SECONDS = {"2d-block": 600, "2d-indep": 600, "3d-block": 1800, "simulation": 1800, "col2d-f": 1800, "col2d-v": 1800, "col-arm": 3600}
 
@@ -74,3 +76,20 @@ def test_a_timed_comparison_probes_once_and_table2_chooses_among_all(tmp_path, m
     ours = line.split(" | ")[6]  # problem, five families, then ours
     assert f"`{best['arch']}`" in ours and "[" in ours
     assert "1.5 CPU s" in line
+
+
+def test_the_equal_time_runs_of_a_timed_comparison_probe_and_plan(tmp_path, monkeypatch):
+    # The long preset's runs decay over their CPU seconds (cosine-time), so the equal-time
+    # probe must carry the time budget too: without it the probe's config was refused
+    # ("cosine-time ... give a time_limit too") after all of 3D Block's runs had finished.
+    use_tiny_timed_preset(monkeypatch)
+    folder = tmp_path / "c"
+    overrides = {"spec": "C2/4s2-F8"}  # an "efficient" network: any spec but the toy's Table I one
+    compare("toy-lookup-v1", folder, preset="tiny-long", archs=["mixin"], overrides=overrides, progress=False, isolate=False, device="cpu")
+    t_meta, runs = equal_time.plan_table1(folder, threads=1, device="cpu")  # the real probe, not a stand-in
+    (run,) = runs
+    efficient = read_summary(folder / run_name("toy-lookup-v1", "mixin", 0))
+    assert run.config.spec == get_problem("toy-lookup-v1").spec
+    assert run.config.schedule == "cosine-time" and run.config.clock == "cpu"
+    assert run.config.time_limit == pytest.approx(efficient["cpu_seconds"])
+    assert t_meta["equal_time"]["rule"] == "cpu-time"

@@ -68,8 +68,11 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     out = table1_folder(folder)
     saved = read_comparison(out).get("equal_time") if has_comparison(out) else None
     if saved is None or saved["arch"] != best["arch"]:
+        # The probe sizes its own data sets; a schedule over the clock needs the clock's budget
+        # beside it (a config of `cosine-time` without a `time_limit` is refused).
         kept = ("batch_size", "eval_subset", "online", "augment", "schedule", "warmup", "precision", "problem_params", "spec", "steps")
-        fields = {k: c[k] for k in kept}  # the probe sizes its own data sets
+        kept += ("time_limit", "clock")
+        fields = {k: c[k] for k in kept if k in c}
         costs = {
             "efficient": probe_costs(problem.id, best["arch"], fields, threads, "cpu"),
             "table1": probe_costs(problem.id, best["arch"], {**fields, "spec": problem.spec}, threads, "cpu"),
