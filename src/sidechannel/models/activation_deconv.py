@@ -11,6 +11,16 @@ to the exact size, so any grid works: non-square, 3D, odd sizes. Neighbouring ce
 the map share the kernels that produced them, so the map is spatially coherent, and the
 parameter count no longer grows with c * h * w the way the FC map's last layer does.
 
+The transposed convolutions start from He initialization with their true fan-in and zero
+biases (`init_deconv`), not torch's default: that default divides by the wrong fan and
+keeps a random bias, so each doubling shrank the side channel's part of the map 3 to 5x
+while the biases' fixed pattern stayed; after the 5 doublings of a 100x100 grid the map
+was the same for every side input (its spread over a batch 1/300 of the pattern's), and
+Simulation never left chance (docs/results/plateaus.md). There the default sigmoid still
+keeps it at chance: its 0.5 passes the grid through unmodulated, and on Simulation the
+grid alone says next to nothing; `out_act=relu` (or `none`) leaves chance within a few
+hundred steps.
+
     main 1x20x20:     code 32 x 3x3    -> 6x6 -> 12x12 -> 24x24, cropped to 20x20
     main 1x100x100:   code 32 x 4x4    -> ... (5 doublings) -> 128x128 -> 100x100
     main 1x52x52x34:  code 32 x 4x4x3  -> ... (4 doublings) -> 64x64x48 -> 52x52x34
@@ -40,6 +50,19 @@ def deconv_plan(spatial: tuple[int, ...], base: int) -> tuple[tuple[int, ...], i
     return code, doublings
 
 
+def init_deconv(layer: nn.Module, *, relu: bool) -> None:
+    """He initialization of a transposed convolution, in place: weights normal with
+    variance gain^2 / fan_in, bias 0, where fan_in = in_channels * prod(kernel / stride) is
+    how many inputs each output cell sums (kernel 4, stride 2: 2 per axis) and gain is
+    sqrt(2) before a ReLU, 1 before the map's output nonlinearity. Torch's default takes
+    fan_in from the weight's second axis (the output channels, times the whole kernel) and
+    ignores the stride, so a stack of them loses the input signal geometrically."""
+    taps = math.prod(k // s for k, s in zip(layer.kernel_size, layer.stride))
+    std = (2.0 if relu else 1.0) ** 0.5 / math.sqrt(layer.in_channels * taps)
+    nn.init.normal_(layer.weight, 0.0, std)
+    nn.init.zeros_(layer.bias)
+
+
 class DeconvMap(nn.Module):
     """side (B, d) -> map (B, c, *spatial), before the output nonlinearity."""
 
@@ -57,11 +80,13 @@ class DeconvMap(nn.Module):
             last = i == doublings - 1
             out = c if last else max(_MIN_WIDTH, ch // 2)
             layers.append(deconv(ch, out, 4, stride=2, padding=1))  # doubles every axis
+            init_deconv(layers[-1], relu=not last)
             if not last:
                 layers.append(nn.ReLU())
             ch = out
         if doublings == 0:  # the code grid already covers the map: mix its channels only
             layers.append(deconv(ch, c, 1))
+            init_deconv(layers[-1], relu=False)
         self.grow = nn.Sequential(*layers)
 
     def forward(self, side: torch.Tensor) -> torch.Tensor:
