@@ -8,18 +8,20 @@ It is the runner for every check that is not about a process. `fresh_process` ru
 starts it and returns), for what only a real process shows: a signal, a resource limit, a
 lock another process holds, what a process loads at start-up. (`cli_batch.run_many` runs a
 table of cases in one fresh process.) `children`, `alive` and `wait_until` read processes
-from /proc.
+from /proc; `end_all` leaves none of a started command's running. `stand_in` replaces a
+library entry point under a command, to see what the command passed it.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import pytest
 
@@ -112,3 +114,29 @@ def wait_until(condition: Callable[[], bool], timeout: float) -> bool:
             return True
         time.sleep(0.05)
     return condition()
+
+
+def end_all(proc: subprocess.Popen, workers: list[int]) -> None:
+    """Kill `proc` if it still runs and each of its `workers` still alive: a test that
+    failed half-way leaves no orphan of it training on."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    for pid in workers:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def stand_in(seen: dict, name: str, folder: Path, keep: str, report: str = "") -> Callable[..., Path]:
+    """A stand-in for a library entry point a command calls (compare, reproduce, tune,
+    recipe_comparison): it keeps its call's keyword argument `keep` in `seen[name]` and,
+    as the real one does, returns the path of the report it wrote (`folder/NAME.md`,
+    holding `report`)."""
+
+    def fake(*args: Any, **kw: Any) -> Path:
+        seen[name] = kw[keep]
+        path = folder / f"{name}.md"
+        path.write_text(report)
+        return path
+
+    return fake

@@ -30,6 +30,8 @@ write time, since a path may have changed since:
   without following a link.
 - `folder_lock`: one writer per folder, by an OS-level lock (`flock` on POSIX,
   `msvcrt.locking` on Windows) that the kernel releases when the process dies, however it dies.
+  The holder writes its process id into the lock file, so that a second process is
+  refused naming it; `folder_locks` holds the locks of several folders at once.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from sidechannel.errors import UserError
@@ -387,10 +389,15 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
     `UserError`; the kernel drops the lock when the holder exits or is killed, so a
     lock file left behind by a dead process is no obstacle. A folder this call
     created and that holds nothing but the lock file afterwards (the run was refused
-    before writing) is removed again, with the parents this call created."""
+    before writing) is removed again, with the parents this call created; so is a
+    lock file this call created in a folder there before, where the block raised (a
+    refused command leaves no file in another command's folder). It is unlinked while
+    still held, so that no process can take a lock on a file that is already gone."""
     folder = check_folder_target(folder)
     created = [p for p in (folder, *folder.parents) if not p.exists()]  # innermost first
     lock_path = folder / LOCK_NAME
+    new_lock = not os.path.lexists(lock_path)
+    held = False
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)  # never a link's target
@@ -398,11 +405,17 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
         raise os_error(lock_path, err, "create") from None
     try:
         if not _try_lock(fd):
-            raise UserError(
-                f"{folder} is in use by another sidechannel process (it holds the lock {lock_path}); "
-                f"wait for it to finish or choose another {what}"
-            )
+            holder = _lock_holder(fd)
+            by = f"process {holder}" if holder else "another sidechannel process"
+            raise UserError(f"{folder} is in use by {by} (it holds the lock {lock_path}); wait for it to finish or choose another {what}")
+        held = True
+        _say_holder(fd)
         yield folder
+    except BaseException:
+        if held and new_lock and not created:
+            with contextlib.suppress(OSError):
+                lock_path.unlink()
+        raise
     finally:
         os.close(fd)  # releases the lock
         if created:
@@ -411,6 +424,35 @@ def folder_lock(folder: str | Path, what: str = "run folder") -> Iterator[Path]:
                     lock_path.unlink(missing_ok=True)
                     for p in created:  # fails (and stops) at the first folder not empty
                         p.rmdir()
+
+
+def _say_holder(fd: int) -> None:
+    """Write this process's id into the lock file it holds (best effort: the lock, not the
+    text, is what excludes a second writer; the text only names the holder)."""
+    with contextlib.suppress(OSError, AttributeError):  # AttributeError: no pwrite (Windows)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+
+
+def _lock_holder(fd: int) -> int | None:
+    """The process id the holder wrote into the lock file, where it wrote one."""
+    try:
+        text = os.pread(fd, 32, 0).decode().strip()
+    except (OSError, UnicodeDecodeError, AttributeError):  # AttributeError: no pread (Windows)
+        return None
+    return int(text) if text.isdigit() else None
+
+
+@contextlib.contextmanager
+def folder_locks(folders: Iterable[str | Path], what: str = "folder") -> Iterator[list[Path]]:
+    """`folder_lock` on each of `folders` (in order, each once) for the block: a command
+    that writes into several folders (a reproduction's problem folders) holds all of them,
+    so that no other command writes into one meanwhile."""
+    with contextlib.ExitStack() as stack:
+        held = []
+        for folder in dict.fromkeys(Path(f) for f in folders):
+            held.append(stack.enter_context(folder_lock(folder, what)))
+        yield held
 
 
 @contextlib.contextmanager
@@ -449,8 +491,10 @@ def lock_is_held(folder: str | Path) -> bool:
         os.close(fd)
 
 
-def locks_folder(arg: str, what: str = "folder") -> Callable:
-    """Decorator: hold `folder_lock` on the folder passed as argument `arg` for the call."""
+def locks_folder(arg: str, what: str = "folder", check: Callable[[Path], object] | None = None) -> Callable:
+    """Decorator: hold `folder_lock` on the folder passed as argument `arg` for the call;
+    `check(folder)` first, so that a folder refused by it gets no lock file either (the
+    call checks it again under the lock)."""
     import functools
     import inspect
 
@@ -460,6 +504,8 @@ def locks_folder(arg: str, what: str = "folder") -> Callable:
         @functools.wraps(func)
         def locked(*args, **kwargs):
             folder = sig.bind(*args, **kwargs).arguments[arg]
+            if check is not None:
+                check(Path(folder))
             with folder_lock(folder, what):
                 return func(*args, **kwargs)
 

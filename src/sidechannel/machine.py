@@ -1,7 +1,7 @@
 """What machine this is, in the words a report uses: the CPU model, its cores, the vector
 and bf16 units a step's speed depends on, and the GPU; and the torch threads a run takes
-of its cores. A leaf: it imports only torch, `sidechannel.precision`'s flag reader and
-`UserError`."""
+of its cores. A leaf: it imports only torch, `sidechannel.precision`'s flag reader,
+`UserError` and the bound on threads (`sidechannel.limits.MAX_THREADS`)."""
 
 from __future__ import annotations
 
@@ -16,9 +16,8 @@ from collections.abc import Iterator
 import torch
 
 from sidechannel.errors import UserError
+from sidechannel.limits import MAX_THREADS
 from sidechannel.precision import cpu_flags
-
-THREADS_MAX = 256  # torch threads per run (a Ray task's node may have more cores than this machine)
 
 # The CPU flags that decide a training step's speed, as lscpu spells them, and as a report names them.
 SPEED_FLAGS = {"avx2": "AVX2", "avx512f": "AVX-512", "avx512_bf16": "AVX512-BF16", "amx_bf16": "AMX-BF16"}
@@ -33,9 +32,9 @@ def cpu_cores() -> int:
 
 
 def check_threads(threads: int | None) -> None:
-    """`--threads` as given: None (not given) or a whole number from 1 to THREADS_MAX."""
-    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= THREADS_MAX):
-        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1 and <= {THREADS_MAX}")
+    """`--threads` as given: None (not given) or a whole number from 1 to MAX_THREADS."""
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= MAX_THREADS):
+        raise UserError(f"--threads {threads}: threads per run must be an integer >= 1 and <= {MAX_THREADS}")
 
 
 def omp_threads() -> int | None:
@@ -47,8 +46,8 @@ def omp_threads() -> int | None:
     if not text:
         return None
     found = re.fullmatch(r"(\d{1,9})(,.*)?", text)
-    if found is None or not 1 <= int(found[1]) <= THREADS_MAX:
-        raise UserError(f"OMP_NUM_THREADS={text[:40]!r}: not a number of threads; give a whole number from 1 to {THREADS_MAX}, or unset it")
+    if found is None or not 1 <= int(found[1]) <= MAX_THREADS:
+        raise UserError(f"OMP_NUM_THREADS={text[:40]!r}: not a number of threads; give a whole number from 1 to {MAX_THREADS}, or unset it")
     return int(found[1])
 
 

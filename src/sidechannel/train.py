@@ -34,7 +34,9 @@ import dataclasses
 import math
 import os
 import resource
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -53,10 +55,13 @@ from sidechannel.fsio import folder_lock
 from sidechannel.limits import MAX_STEPS
 from sidechannel.machine import cpu_features, machine_description
 from sidechannel.models import arch_family, build_model
+from sidechannel.models.registry import warn_flat_grid
 from sidechannel.normalize import Normalizer, predict
 from sidechannel.options import check_error_levels
+from sidechannel.outputs import check_folder_kind
 from sidechannel.precision import autocast, grad_scaler, memory_format, pick_device, resolve_precision, to_memory_format
 from sidechannel.problems import Batch, problem_spec
+from sidechannel.processes import Interrupted
 from sidechannel.runs import load_checkpoint, save_checkpoint
 from sidechannel.streams import STREAM_AUGMENT, STREAM_EVAL, STREAM_TEST_SET, STREAM_TRAIN_SET, STREAM_VAL_SET, seeded
 
@@ -75,6 +80,20 @@ def _rss_mb() -> float:
 
 class TrainingDiverged(UserError):
     """The loss became NaN or inf."""
+
+
+class RunInterrupted(Interrupted):
+    """A run that SIGINT or SIGTERM stopped at a step boundary, its checkpoint saved: one
+    line saying how to continue it, and `exit_code` 130 or 143 (`Interrupted`). A comparison
+    or a study tells a stopped run from a failed one by this class (the run resumes when the
+    command is run again)."""
+
+    def __init__(self, out: str | Path, step: int, signum: int = signal.SIGINT):
+        super().__init__(f"interrupted at step {step:,}; checkpoint saved, continue with: sidechannel train --out {out} --resume", signum)
+        self.out, self.step = str(out), step
+
+    def __reduce__(self):  # sent back from a worker process whole, its fields included
+        return type(self), (self.out, self.step, self.signum)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -146,7 +165,9 @@ class Run:
         check_error_levels(cfg.error_levels, problem.task.classification)
         self.source = runs.data_source(prints, problem)
         if ckpt is not None:
-            self._check_resumed_config(ckpt)
+            self._check_resumed_config(runs.checkpoint_config(ckpt, self.ckpt_path), "its checkpoint")
+        elif resume:
+            self._check_resumed_config(runs.load_config(out), "its config.json")
         if cfg.batch_size % self.world:
             raise UserError(f"batch_size={cfg.batch_size} does not split over {self.world} processes")
         if cfg.augment:
@@ -157,6 +178,8 @@ class Run:
 
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
+        if self.rank == 0:
+            warn_flat_grid(problem.main_shape, cfg.spec)
         to_memory_format(self.model.to(self.device), self.layout)
         opt_class = torch.optim.AdamW if cfg.weight_decay > 0 else torch.optim.Adam
         self.opt = opt_class(self.model.parameters(), lr=cfg.lr, **({"weight_decay": cfg.weight_decay} if cfg.weight_decay > 0 else {}))
@@ -177,17 +200,30 @@ class Run:
         self.label = f"{problem.id} {cfg.arch} [{self.precision}]"
 
     def _checkpoint(self, resume: bool) -> dict | None:
+        """The checkpoint to resume from, or None: a new run, or one resumed that stopped
+        before its first checkpoint (its config.json is there, no checkpoint.pt), which
+        starts again from step 0. Without `resume`, a folder that holds a run (either file)
+        is refused, so that a run is never replaced by accident; with it, a folder that
+        holds none is refused, so that a mistyped --out is not a new run."""
+        started = runs.has_config(self.out)
         if not resume:
             if self.rank == 0 and self.ckpt_path.exists():
                 raise UserError(f"{self.out} already holds a run; pass --resume to continue it or choose another folder")
+            if self.rank == 0 and started:
+                raise UserError(
+                    f"{self.out} holds a run that stopped before its first checkpoint; "
+                    "pass --resume to start it again from step 0, or choose another folder"
+                )
+            return None
+        if not self.ckpt_path.exists() and started:
             return None
         return load_checkpoint(self.ckpt_path)
 
-    def _check_resumed_config(self, ckpt: dict) -> None:
-        saved, cfg = asdict(runs.checkpoint_config(ckpt, self.ckpt_path)), asdict(self.cfg)
+    def _check_resumed_config(self, saved: TrainConfig, what: str) -> None:
+        saved, cfg = asdict(saved), asdict(self.cfg)
         if saved != cfg:
             diff = [k for k in cfg if cfg[k] != saved[k]]
-            raise UserError(f"cannot resume {self.out}: its checkpoint is of another config (differs in {', '.join(diff)})")
+            raise UserError(f"cannot resume {self.out}: {what} is of another config (differs in {', '.join(diff)})")
 
     def _data(self) -> tuple[EpochBatches | OnlineBatches, Examples]:
         """The training batches and the validation set named by the config (the test set
@@ -323,8 +359,10 @@ def train(
 
     Under torchrun (WORLD_SIZE > 1) the process group is initialized here and each rank
     trains on its share of every global mini-batch; rank 0 writes the files and holds
-    the run folder's lock (one writer per folder; a second process is refused)."""
+    the run folder's lock (one writer per folder; a second process is refused). A folder
+    that holds another command's work (a comparison, a study) is refused."""
     out = Path(out)
+    check_folder_kind(out, "run")
     own_group = False
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -372,6 +410,8 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool, on_eval
             log.progress(state.step)
             if writer and state.step % cfg.checkpoint_every == 0:
                 log.checkpoint(state)
+        if writer and status == "time limit" and losses.count:
+            log.evaluation(state, losses.mean())  # steps since the last row: the curve ends where the run stopped
     finally:
         stop.restore()
         log.close()
@@ -381,7 +421,7 @@ def _train(cfg: TrainConfig, out: Path, *, resume: bool, progress: bool, on_eval
     if writer:
         log.checkpoint(state)
     if status == "interrupted":
-        raise UserError(f"interrupted at step {state.step}; checkpoint saved, continue with: sidechannel train ... --out {out} --resume")
+        raise RunInterrupted(out, state.step, stop.signum)
     return _finish(run, state, status, log.peak_memory(), test=test) if writer else {}
 
 
@@ -533,28 +573,29 @@ def _ckpt_step(path: Path) -> int:
 
 class _StopFlag:
     """The first Ctrl-C asks the loop to stop at the next step boundary, where the
-    checkpoint is consistent; a second one interrupts at once."""
+    checkpoint is consistent; a second one interrupts at once. SIGTERM is taken the same
+    way where nothing else handles it (`sidechannel train`, a comparison's worker), so that
+    a run stopped by `kill`, a scheduler or a container's stop keeps its last steps; where a
+    command handles it (`sidechannel.processes.interruptible`, which passes it on to this
+    handler), it is left to the command, which also reports which signal stopped it."""
 
     def __init__(self):
-        import signal
-        import threading
-
-        self.requested = False
-        self._previous = None
+        self.requested, self.signum = False, signal.SIGINT
+        self._previous: dict[int, object] = {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous[signal.SIGINT] = signal.signal(signal.SIGINT, self._handle)
+            if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+                self._previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, self._handle)
 
     def _handle(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
+        self.requested, self.signum = True, signum
 
     def restore(self) -> None:
-        import signal
-
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
 
 
 def _tensorboard(out: Path):
@@ -577,6 +618,18 @@ def progress_note(row: dict, cfg: TrainConfig, task) -> str:
     return f"val {task.format(row['smoothed_error'])}  {used}{limit}"
 
 
+def live_display(console, stream) -> bool:
+    """Whether progress on `stream` is drawn live by rich `console`: the stream itself is a
+    terminal, or the console is a notebook's. Not rich's `console.is_terminal`, which
+    FORCE_COLOR (set by CI services to keep colours in their logs) makes true on a log file
+    or a pipe, where a live display writes frame after frame instead of plain lines."""
+    try:
+        tty = stream is not None and stream.isatty()
+    except (AttributeError, ValueError):  # no isatty, or a closed stream
+        tty = False
+    return tty or console.is_jupyter
+
+
 class _Progress:
     """The run's progress: a rich bar (steps, loss, smoothed error, time left) where stdout
     is a terminal; elsewhere (a log file, a pipe) a plain line on stderr at an evaluation, at
@@ -588,7 +641,7 @@ class _Progress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         console = Console() if enabled else None
-        self.live = console is not None and (console.is_terminal or console.is_jupyter)
+        self.live = console is not None and live_display(console, sys.stdout)
         self.plain = enabled and not self.live and sys.stderr is not None
         self.total, self.label, self.note = total, label, note
         self.held: str | None = None  # the last evaluation's line, not yet said

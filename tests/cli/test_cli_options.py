@@ -7,6 +7,7 @@ import dataclasses
 
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
+from runners import stand_in
 from typer.testing import CliRunner
 
 from sidechannel.cli import app
@@ -35,23 +36,12 @@ def test_every_training_command_takes_the_train_config_fields(command):
         "compare": ("problem", "arch", "seed"),
         "reproduce": ("problem", "arch", "seed", "data", "test_data", "problem_params"),
         "tune": ("problem", "arch"),
+        # Recipes' own --clock, --batch-size, --spec and sizes are in its help too.
         "recipes": (
-            "problem",
-            "arch",
-            "seed",
-            "steps",
-            "epochs",
-            "time_limit",
-            "online",
-            "augment",
-            "schedule",
-            "warmup",
-            "precision",
-            "data",
-            "test_data",
-            "device",
-            "checkpoint_every",
-            "eval_every",
+            *("problem", "arch", "seed"),  # PROBLEM, --arch and --seeds instead
+            *("data", "test_data", "device"),  # fixed: generated data, on the CPU
+            *("online", "augment", "schedule", "warmup", "precision"),  # what a recipe sets
+            *("steps", "epochs", "time_limit", "eval_every", "checkpoint_every"),  # what the time budget sets
         ),
     }[command]
     for f in dataclasses.fields(TrainConfig):
@@ -81,19 +71,10 @@ def test_only_the_options_given_override_the_preset_and_name_the_folder(tmp_path
 
 def test_reproduce_tune_and_recipes_pass_the_given_fields_on(tmp_path, monkeypatch):
     seen = {}
-
-    def record(name):
-        def fake(*args, **kw):
-            seen[name] = kw["overrides"]
-            path = tmp_path / f"{name}.md"
-            path.write_text("Leading trials\n")
-            return path
-
-        return fake
-
-    monkeypatch.setattr(reproduce_module, "reproduce", record("reproduce"))
-    monkeypatch.setattr(tune_module, "tune", record("tune"))
-    monkeypatch.setattr(recipes_module, "recipe_comparison", record("recipes"))
+    monkeypatch.setattr(reproduce_module, "reproduce", stand_in(seen, "reproduce", tmp_path, "overrides"))
+    # tune prints its report up to the table of leading trials
+    monkeypatch.setattr(tune_module, "tune", stand_in(seen, "tune", tmp_path, "overrides", "Leading trials\n"))
+    monkeypatch.setattr(recipes_module, "recipe_comparison", stand_in(seen, "recipes", tmp_path, "overrides"))
     monkeypatch.chdir(tmp_path)
     runner = CliRunner()
     assert runner.invoke(app, ["reproduce", "--problems", "toy-lookup", "--batch-size", "20", "--no-progress"]).exit_code == 0

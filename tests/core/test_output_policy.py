@@ -390,3 +390,34 @@ def test_a_full_device_is_one_line_and_leaves_nothing(tmp_path, run, data, npy, 
     message = _refused(monkeypatch, capsys, *_args(_writers(run, data, npy)[command], out))
     assert message == f"error: cannot write {out}: No space left on device (errno 28)"
     assert _tree(tmp_path) == {"a.npy"}  # no output, no temporary file
+
+
+def test_folder_kind_tells_each_commands_folder_from_the_files_it_writes_first(tmp_path):
+    """A hand-made folder of each kind (the files its command writes before any run ends),
+    and folders of none: missing, empty, other files, a comparison's run folder."""
+    from sidechannel.outputs import folder_kind
+
+    def made(name: str, files: dict[str, str]) -> Path:
+        for rel, text in files.items():
+            (tmp_path / name / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp_path / name / rel).write_text(text)
+        return tmp_path / name
+
+    expected = {
+        made("run", {"config.json": "{}"}): "run",
+        made("ckpt", {"checkpoint.pt": ""}): "run",
+        made("cmp", {"compare.json": "{}", "a__mixin__0/config.json": "{}"}): "comparison",
+        made("tune", {"tune.json": "{}"}): "tune",
+        made("db", {"study.db": ""}): "tune",
+        made("rec", {"plan.json": "{}", "paper/mixin/compare.json": "{}"}): "recipes",
+        made("scal", {"cpu60/compare.json": '{"problem": "p-v1"}'}): "scaling",
+        made("rep", {"p-v1/compare.json": '{"problem": "p-v1"}'}): "reproduction",
+        made("rep2", {"table2.md": ""}): "reproduction",
+        made("other", {"notes.txt": "", "x/compare.json": '{"problem": "p-v1"}'}): None,  # a comparison inside: not one's folder
+        made("cpux", {"cpu/compare.json": '{"problem": "p-v1"}'}): None,
+        tmp_path / "missing": None,
+        made("cmp", {}) / "a__mixin__0": "run",
+    }
+    (tmp_path / "empty").mkdir()
+    expected[tmp_path / "empty"] = None
+    assert {p.name: folder_kind(p) for p in expected} == {p.name: k for p, k in expected.items()}

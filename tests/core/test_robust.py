@@ -217,12 +217,12 @@ def test_a_second_writer_is_refused_until_the_first_dies(tmp_path, monkeypatch, 
         ]
         message = one_line_error(in_process(monkeypatch, capsys, *args))
         assert message == (
-            f"error: {run} is in use by another sidechannel process (it holds the lock {run / '.lock'}); "
+            f"error: {run} is in use by process {holder.pid} (it holds the lock {run / '.lock'}); "
             "wait for it to finish or choose another run folder"
         )
         assert not (run / "metrics.jsonl").exists()
         comparison = one_line_error(in_process(monkeypatch, capsys, "compare", "2d-block", "--out", run, "--steps", "2", "--no-progress"))
-        assert "is in use by another sidechannel process" in comparison and "comparison folder" in comparison
+        assert f"is in use by process {holder.pid} " in comparison and "comparison folder" in comparison
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()

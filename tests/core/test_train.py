@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from runners import start_process
 from toy_problem import ddp_worker, tiny_config  # also registers the toy problems
 
 from sidechannel.batches import batch_indices
@@ -201,23 +200,105 @@ def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
     assert load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")["optim"]["param_groups"][0]["lr"] < 0.05 * cfg.lr
 
 
-def test_ctrl_c_saves_a_consistent_checkpoint_and_says_how_to_resume(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_signal_saves_a_checkpoint_and_train_resume_finishes_the_run(tmp_path, monkeypatch, capsys, sig):
+    """SIGINT or SIGTERM to `sidechannel train` stops it at its next step with a checkpoint
+    (the only one: --checkpoint-every is beyond the run), one line saying how to resume, and
+    exit 130 or 143; `train --out RUN --resume`, no flag repeated, finishes the run from
+    there (its log up to the checkpoint is the stopped run's, times and all). The stopped
+    process trains the paced toy problem, so that the signal finds it training."""
+    import paced_problem
+    from runners import fresh_env, in_process, wait_until
+
+    from sidechannel.runs import last_step, read_metrics, read_summary
+
     run = tmp_path / "run"
-    args = ["train", "--problem", "2d-block", "--arch", "mixin", "--steps", "100000", "--train-size", "1000", "--test-size", "100"]
-    proc = start_process(
-        *args, "--checkpoint-every", "20", "--no-progress", "--device", "cpu", "--out", run, stderr=subprocess.PIPE, text=True
+    args = ["train", "--problem", "toy-paced", "--arch", "mixin", "--steps", "200", "--eval-every", "5", "--online", "--batch-size", "16"]
+    args += ["--train-size", "200", "--val-size", "50", "--test-size", "50", "--eval-subset", "50", "--checkpoint-every", "100000"]
+    env = fresh_env()
+    env.update({paced_problem.PACE: "0.05", "PYTHONPATH": f"{paced_problem.TESTS}:{env['PYTHONPATH']}"})
+    proc = subprocess.Popen(
+        paced_problem.command_line(*args, "--no-progress", "--device", "cpu", "--out", str(run)), env=env, stderr=subprocess.PIPE, text=True
     )
-    deadline = time.time() + 120
-    while not (run / "checkpoint.pt").exists():
-        assert proc.poll() is None and time.time() < deadline, proc.stderr.read() if proc.poll() is not None else "timeout"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2
-    assert "Traceback" not in err
-    step = int(err.split("interrupted at step ")[1].split(";")[0])
-    assert load_checkpoint(run / "checkpoint.pt")["step"] == step
-    assert "--resume" in err
+    try:
+        assert wait_until(lambda: proc.poll() is not None or last_step(run) > 0, 240) and proc.poll() is None
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + sig, err[-2000:]
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and lines[-1].startswith("error: interrupted at step "), lines[-5:]
+    assert lines[-1].endswith(f"continue with: sidechannel train --out {run} --resume")
+    step = load_checkpoint(run / "checkpoint.pt")["step"]
+    assert f"interrupted at step {step:,};" in lines[-1] and 0 < step < 200
+    rows = [r for r in read_metrics(run) if r["step"] <= step]
+    result = in_process(monkeypatch, capsys, "train", "--out", run, "--resume", "--no-progress")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert read_summary(run)["steps"] == 200 and [r for r in read_metrics(run) if r["step"] <= step] == rows
+
+
+def test_run_interrupted_is_a_class_that_survives_a_process_boundary():
+    """A worker sends its exception back pickled: the class, the step and the signal survive
+    (a comparison tells a stopped run from a failed one by the class)."""
+    import pickle
+
+    from sidechannel.processes import Interrupted
+    from sidechannel.train import RunInterrupted
+
+    err = pickle.loads(pickle.dumps(RunInterrupted("runs/x", 1234, signal.SIGTERM)))
+    assert isinstance(err, RunInterrupted) and isinstance(err, Interrupted) and isinstance(err, UserError)
+    assert (err.step, err.signum, err.exit_code) == (1234, signal.SIGTERM, 143)
+    assert str(err) == "interrupted at step 1,234; checkpoint saved, continue with: sidechannel train --out runs/x --resume"
+
+
+def test_a_run_that_died_before_its_first_checkpoint_is_refused_without_resume_and_restarted_with_it(tmp_path, monkeypatch, capsys):
+    """A folder with config.json and metrics but no checkpoint (killed before the first one)
+    is a run: `train` without --resume refuses it in one line, changing nothing; with
+    --resume it starts again from step 0 (nothing to resume from) and finishes."""
+    from runners import in_process, one_line_error
+
+    from sidechannel.problems import get_problem, problem_spec
+    from sidechannel.runs import read_metrics, read_summary, write_config
+
+    run = tmp_path / "run"
+    cfg = tiny_config(steps=8, eval_every=2)
+    write_config(run, replace(cfg, spec=problem_spec(get_problem(cfg.problem), cfg.spec)))  # as train writes it
+    (run / "metrics.jsonl").write_text('{"step": 2, "val_error": 0.5}\n')
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    with pytest.raises(
+        UserError, match="holds a run that stopped before its first checkpoint; pass --resume to start it again from step 0"
+    ):
+        train(cfg, run, progress=False)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.name != ".lock"} == before  # the lock: the refused call held it
+    assert "stopped before its first checkpoint" in one_line_error(in_process(monkeypatch, capsys, "train", "--out", run, "--no-progress"))
+    with pytest.raises(UserError, match="cannot resume .*: its config.json is of another config \\(differs in steps\\)"):
+        train(replace(cfg, steps=9), run, resume=True, progress=False)
+    summary = train(cfg, run, resume=True, progress=False)
+    assert summary["steps"] == 8 and read_summary(run) is not None
+    assert [r["step"] for r in read_metrics(run)] == [2, 4, 6, 8]  # the dead run's row replaced by the new run's
+    with pytest.raises(UserError, match="holds no run to resume|checkpoint"):
+        train(cfg, tmp_path / "nothing", resume=True, progress=False)
+
+
+def test_train_refuses_a_folder_of_another_command(tmp_path, monkeypatch, capsys):
+    """`train --out` a comparison, tune, reproduction, recipe or scaling folder is refused in
+    one line naming what the folder holds, before any file is written."""
+    from runners import in_process, one_line_error
+
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "compare.json").write_text("{}")
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "tune.json").write_text("{}")
+    (tmp_path / "r" / "toy-lookup-v1").mkdir(parents=True)
+    (tmp_path / "r" / "toy-lookup-v1" / "compare.json").write_text('{"problem": "toy-lookup-v1"}')
+    for folder, what in (("c", "a comparison"), ("t", "a tune study"), ("r", "a reproduction")):
+        before = sorted(p.name for p in (tmp_path / folder).rglob("*"))
+        message = one_line_error(in_process(monkeypatch, capsys, "train", "--problem", "toy-lookup", "--out", tmp_path / folder))
+        assert f"holds {what} (made by `sidechannel " in message, message
+        assert sorted(p.name for p in (tmp_path / folder).rglob("*")) == before
 
 
 def test_train_threads_and_its_progress_without_a_terminal(tmp_path, monkeypatch, capsys):

@@ -1,7 +1,9 @@
 """The budget rule (a --steps or --epochs given without --time-limit is the whole budget: a
 preset's time lifts), the line a command prints before its runs, and the progress a log
-gets where there is no terminal: a line per run at its evaluations, at most every
-PLAIN_EVERY seconds, and one at its end with the step it really stopped at."""
+gets where there is no terminal (FORCE_COLOR or not): a line per run at its evaluations, at
+most every PLAIN_EVERY seconds, and one at its end with the step it really stopped at; a run
+the clock stopped logs its last step, and a comparison none of whose runs logged one still
+gets its report."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from dataclasses import replace
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
 from rich.console import Console
+from timed import use_tiny_timed_preset
 
 import sidechannel.experiments.compare as compare_module
 import sidechannel.experiments.launch as launch
@@ -19,7 +22,8 @@ from sidechannel.config import TrainConfig
 from sidechannel.experiments.compare import compare, plan
 from sidechannel.experiments.launch import PlannedRun, RunBoard, budget_line
 from sidechannel.experiments.presets import PRESETS, Budget
-from sidechannel.runs import append_metrics
+from sidechannel.runs import append_metrics, read_metrics
+from sidechannel.train import _Progress, train
 
 CAP = 1e-4  # seconds: a time cap no step fits in, so that a run under it stops at its first or second step on any machine
 
@@ -115,6 +119,7 @@ def test_a_log_gets_a_line_per_evaluation_at_most_every_so_often_and_one_at_the_
 def test_the_live_display_ends_on_the_step_a_run_stopped_at_and_why(tmp_path, monkeypatch):
     screen = io.StringIO()
     monkeypatch.setattr(launch, "Console", lambda **kwargs: Console(file=screen, force_terminal=True, color_system=None, width=200))
+    monkeypatch.setattr(launch, "live_display", lambda console, stream: True)  # stderr a terminal
     run = _planned(tmp_path)
     board = RunBoard([run], live=True)
     assert board.enabled  # a terminal: the live display
@@ -127,3 +132,57 @@ def test_the_live_display_ends_on_the_step_a_run_stopped_at_and_why(tmp_path, mo
     board.close()
     last = screen.getvalue().rsplit("all runs", 1)[1]  # the last frame: not 4000/4000
     assert "1400/4000 time limit" in last and "4000/4000" not in last
+
+
+def test_force_color_on_a_log_keeps_plain_lines(tmp_path, monkeypatch):
+    """FORCE_COLOR (set by CI services) makes rich take any stream for a terminal; the live
+    display would then write frame after frame into the log."""
+    monkeypatch.setenv("FORCE_COLOR", "1")
+    assert Console(stderr=True).is_terminal  # rich's own reading, on pytest's captured stderr
+    board = RunBoard([_planned(tmp_path)], live=True)
+    assert (board.enabled, board.plain) == (False, True)
+    board.close()
+    bar = _Progress(10, 0, enabled=True, label="run", note=str)  # train's own bar reads stdout the same way
+    assert (bar.live, bar.plain) == (False, True)
+
+
+TOY = dict(problem="toy-lookup-v1", arch="mixin", train_size=200, val_size=50, test_size=50, batch_size=16, eval_subset=50, device="cpu")
+
+
+def test_a_run_the_clock_stops_logs_the_step_it_stopped_at(tmp_path):
+    cfg = TrainConfig(**TOY, steps=10**6, eval_every=10**6, time_limit=0.3)  # no evaluation before the clock stops it
+    summary = train(cfg, tmp_path / "r", progress=False)
+    rows = read_metrics(tmp_path / "r")
+    assert summary["status"] == "time limit" and 0 < summary["steps"] < 10**6
+    assert [row["step"] for row in rows] == [summary["steps"]]  # the curve ends where the run did
+
+
+def test_a_comparison_whose_runs_all_stopped_before_their_first_step_gets_its_report(tmp_path):
+    kwargs = dict(archs=["mixin", "baseline"], progress=False, isolate=False, device="cpu", threads=1)
+    fields = {k: v for k, v in TOY.items() if k not in ("problem", "arch", "device")}
+    compare("toy-lookup-v1", tmp_path / "c", overrides={**fields, "steps": 30, "eval_every": 10, "time_limit": 1e-9}, **kwargs)
+    for arch in ("mixin", "baseline"):
+        assert json.loads((tmp_path / "c" / f"toy-lookup-v1__{arch}__0" / "summary.json").read_text())["steps"] == 0
+        assert not (tmp_path / "c" / f"toy-lookup-v1__{arch}__0" / "metrics.jsonl").exists()
+    assert (tmp_path / "c" / "report.md").is_file() and (tmp_path / "c" / "learning_curves.png").is_file()
+
+
+def test_the_probes_of_a_budget_in_cpu_seconds_are_plain_lines_under_no_progress(tmp_path, monkeypatch, capsys):
+    """Before the runs and their board, a line each, --no-progress too (it said nothing there)."""
+    use_tiny_timed_preset(monkeypatch)
+    probed = []
+    monkeypatch.setattr(compare_module, "probe_costs", lambda pid, arch, *a, **k: probed.append(arch) or {"step": 1e-3, "evaluation": 1e-3})
+
+    class Planned(Exception):
+        pass
+
+    def no_runs(runs, **kwargs):
+        raise Planned  # planned and probed: the runs themselves are not this test's
+
+    monkeypatch.setattr(compare_module, "execute", no_runs)
+    with pytest.raises(Planned):
+        compare(
+            "toy-lookup-v1", tmp_path / "c", preset="tiny-long", archs=["mixin"], progress=False, isolate=False, device="cpu", threads=1
+        )
+    assert probed == ["mixin"]
+    assert "toy-lookup-v1: probing a step of mixin (1.5 CPU s a run)" in capsys.readouterr().err.splitlines()

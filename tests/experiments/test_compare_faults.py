@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
-from runners import alive, children, in_process, one_line_error, start_process, wait_until
+from runners import alive, children, end_all, in_process, one_line_error, start_process, wait_until
 from typer.testing import CliRunner
 
 import sidechannel.experiments.compare as cmp
@@ -185,12 +185,7 @@ def test_kill_9_of_compare_ends_its_training_workers(tmp_path):
         assert wait_until(lambda: not any(alive(pid) for pid in workers), 15), [pid for pid in workers if alive(pid)]
         assert not any(lock_is_held(r) for r in runs)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in workers:  # if the test failed: no orphan of it trains on
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        end_all(proc, workers)  # if the test failed: no orphan of it trains on
         proc.stderr.close()
 
 

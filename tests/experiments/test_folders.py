@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import toy_problem  # noqa: F401  (registers the toy problems)
-from runners import in_process, one_line_error
+from runners import fresh_env, in_process, one_line_error
 from timed import use_tiny_timed_preset
 
 import sidechannel.experiments.compare as compare_module
@@ -239,3 +241,129 @@ def test_the_commands_add_flag_reaches_the_library(tmp_path, monkeypatch):
     assert runner.invoke(app, ["compare", "toy-lookup", "--add", "--no-progress"]).exit_code == 0
     assert runner.invoke(app, ["reproduce", "--problems", "toy-lookup", "--no-progress"]).exit_code == 0
     assert seen == {"compare": True, "reproduce": False}
+
+
+# --------------------------------------------------------------------------- one command's folder, one process at a time
+
+
+def _made(tmp_path: Path) -> dict[str, Path]:
+    """A folder of each kind, as its command leaves it before its first run finishes (the
+    marker files it writes first; no training)."""
+    folders = {kind: tmp_path / kind for kind in ("comparison", "tune", "recipes", "scaling", "reproduction")}
+    for folder in folders.values():
+        folder.mkdir()
+    (folders["comparison"] / "compare.json").write_text('{"problem": "toy-lookup-v1"}')
+    (folders["tune"] / "tune.json").write_text("{}")
+    (folders["recipes"] / "plan.json").write_text("{}")
+    (folders["scaling"] / "cpu60").mkdir()
+    (folders["scaling"] / "cpu60" / "compare.json").write_text('{"problem": "toy-lookup-v1"}')
+    (folders["reproduction"] / "toy-lookup-v1").mkdir()
+    (folders["reproduction"] / "toy-lookup-v1" / "compare.json").write_text('{"problem": "toy-lookup-v1"}')
+    return folders
+
+
+def test_a_command_refuses_the_folder_of_another_command(tmp_path, monkeypatch, capsys):
+    """compare into a tune folder, tune into a comparison folder, recipes into a comparison
+    folder, scaling into either, reproduce into a comparison: one line naming what the
+    folder holds, before any work, no byte of the folder changed."""
+    pytest.importorskip("optuna")
+    folders = _made(tmp_path)
+    commands = {
+        "compare": ["compare", "toy-lookup", "--arch", "mixin", "--steps", "5", "--no-progress"],
+        "tune": ["tune", "--problem", "toy-lookup", "--trials", "1", "--steps", "5", "--no-progress"],
+        "recipes": ["recipes", "toy-lookup", "--arch", "mixin", "--seconds", "1"],
+        "scaling": ["scaling", "toy-lookup", "--arch", "mixin", "--budgets", "1,4,16"],
+        "reproduce": ["reproduce", "--problems", "toy-lookup", "--steps", "5", "--no-progress"],
+    }
+    for command, kind, what in [
+        ("compare", "tune", "a tune study (made by `sidechannel tune`)"),
+        ("compare", "recipes", "a recipe comparison (made by `sidechannel recipes`)"),
+        ("tune", "comparison", "a comparison (made by `sidechannel compare`)"),
+        ("recipes", "comparison", "a comparison"),
+        ("scaling", "comparison", "a comparison"),
+        ("scaling", "tune", "a tune study"),
+        ("reproduce", "comparison", "a comparison"),
+        ("compare", "reproduction", "a reproduction"),
+        ("compare", "scaling", "a scaling study"),
+    ]:
+        before = _bytes(folders[kind])
+        message = one_line_error(in_process(monkeypatch, capsys, *commands[command], "--out", folders[kind]))
+        assert f"--out {folders[kind]} holds {what}" in message, (command, kind, message)
+        assert _bytes(folders[kind]) == before, (command, kind)
+
+
+def _hold_lock(folder: Path) -> subprocess.Popen:
+    """A second process holding `folder`'s writer's lock (as a running command does) until
+    its stdin closes; returned once it holds it."""
+    code = (
+        "import sys; from sidechannel.fsio import folder_lock\n"
+        f"with folder_lock({str(folder)!r}):\n    print('held', flush=True); sys.stdin.read()"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], env=fresh_env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+@pytest.mark.parametrize("command", ["reproduce", "recipes", "compare"])
+def test_a_second_process_on_a_folder_in_use_is_refused_naming_it(tmp_path, monkeypatch, capsys, command):
+    """reproduce, recipes and compare hold their folder (and reproduce its problem folders)
+    while they run: another process on it is refused in one line naming the holder's
+    process id, and changes nothing."""
+    out = tmp_path / "out"
+    held = out / "toy-lookup-v1" if command == "reproduce" else out  # reproduce: one of its problem folders
+    args = {
+        "reproduce": ["reproduce", "--problems", "toy-lookup", "--steps", "5", "--no-progress"],
+        "recipes": ["recipes", "toy-lookup", "--arch", "mixin", "--seconds", "1"],
+        "compare": ["compare", "toy-lookup", "--arch", "mixin", "--steps", "5", "--no-progress"],
+    }[command]
+    holder = _hold_lock(held)
+    try:
+        before = _bytes(out)
+        message = one_line_error(in_process(monkeypatch, capsys, *args, "--out", out))
+        assert f"{held} is in use by process {holder.pid} " in message, message
+        # Nothing changed: the holder's lock names it as it wrote it, and the lock file that reproduce
+        # made in its own folder before it met the held one is gone again.
+        assert _bytes(out) == before and before[str(held.relative_to(out) / ".lock")] == f"{holder.pid}\n".encode()
+    finally:
+        holder.stdin.close()
+        holder.wait(30)
+
+
+def test_a_comparison_started_from_python_continues_from_the_command_line(tmp_path, monkeypatch, capsys):
+    """`compare(overrides={"steps": 20, "time_limit": None, ...})` and `--steps 20` plan the
+    same runs (checkpoint_every follows the steps in both): the command line resumes the
+    folder Python started, retraining nothing."""
+    out = tmp_path / "c"
+    sizes = {"train_size": 200, "val_size": 50, "test_size": 50, "eval_subset": 50}
+    compare(
+        "toy-lookup-v1",
+        out,
+        archs=["mixin"],
+        overrides={"steps": 20, **sizes, "time_limit": None},
+        progress=False,
+        isolate=False,
+        device="cpu",
+    )
+    run = out / "toy-lookup-v1__mixin__0"
+    summary = (run / "summary.json").read_bytes()
+    flags = [x for k, v in sizes.items() for x in (f"--{k.replace('_', '-')}", str(v))]
+    monkeypatch.setattr(compare_module, "compare", lambda *a, **kw: compare(*a, **{**kw, "isolate": False}))
+    result = in_process(
+        monkeypatch,
+        capsys,
+        "compare",
+        "toy-lookup",
+        "--arch",
+        "mixin",
+        "--steps",
+        "20",
+        *flags,
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--out",
+        out,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "reused" in result.stderr and (run / "summary.json").read_bytes() == summary
+    assert read_comparison(out)["config"]["checkpoint_every"] == 50  # the quick preset's eval_every: max(50, 20 // 10)

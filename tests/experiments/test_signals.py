@@ -19,7 +19,7 @@ from pathlib import Path
 
 import paced_problem
 import pytest
-from runners import alive, children, fresh_env, in_process, wait_until
+from runners import alive, children, end_all, fresh_env, in_process, wait_until
 
 import sidechannel.experiments.compare as compare_module
 import sidechannel.experiments.recipes as recipes_module
@@ -58,12 +58,7 @@ def _stop(args: list[str], run_of, sig: signal.Signals, log: Path) -> tuple[int,
         proc.wait(EXITED)
         took = time.monotonic() - sent
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in workers:  # if the test failed: no orphan of it trains on
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        end_all(proc, workers)  # if the test failed: no orphan of it trains on
     lines = log.read_text().splitlines()
     assert proc.returncode == 128 + sig, (proc.returncode, lines[-20:])
     said = [line for line in lines if "interrupted" in line]

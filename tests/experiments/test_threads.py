@@ -12,6 +12,7 @@ import toy_problem  # noqa: F401  (registers the toy problems)
 from runners import in_process, one_line_error
 
 import sidechannel.experiments.launch as launch
+import sidechannel.experiments.reproduce as reproduce_module
 from sidechannel.errors import UserError
 from sidechannel.experiments.compare import compare
 from sidechannel.experiments.launch import threads_per_run
@@ -113,3 +114,13 @@ def test_a_study_in_this_process_says_where_a_trial_stops_and_gives_the_threads_
     assert torch.get_num_threads() == 2
     err = capsys.readouterr().err
     assert "each trial stops at 4 steps (or earlier, where the median pruner stops it); 1 torch thread per trial" in err
+
+
+def test_the_equal_time_probe_measures_on_the_threads_its_runs_get(tmp_path, monkeypatch):
+    """reproduce's Table I runs: the probe that sizes them on each run's count (here
+    OMP_NUM_THREADS=3, as threads_per_run gives every run), not on one thread."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    seen = []
+    monkeypatch.setattr(reproduce_module, "plan_table1", lambda folder, *, threads, device: seen.append(threads))
+    assert reproduce_module._equal_time([tmp_path], 2, None, "local", False, False, "cpu") == []
+    assert seen == [3]

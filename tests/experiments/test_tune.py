@@ -355,3 +355,31 @@ def test_a_pruned_trial_spends_only_the_steps_it_ran():
     assert _over_budget(setup, done + live, live)
     setup.total_steps = None
     assert not _over_budget(setup, done + live, live)
+
+
+def test_an_interrupted_trial_runs_first_on_the_rerun(tmp_path, monkeypatch):
+    """The trial a stop interrupted is queued again behind the start's trials; the rerun runs
+    it first (Optuna would take the oldest waiting trial), so that with --trials short of the
+    queue its checkpoint's steps are not lost."""
+    import sidechannel.experiments.tune as tune_module
+    from sidechannel.processes import Interrupted
+    from sidechannel.train import RunInterrupted
+
+    out, real = tmp_path / "s", tune_module.train
+
+    def stopped(cfg, run, **kw):
+        raise RunInterrupted(run, 0)  # as train raises it on SIGINT at a step boundary
+
+    kw = dict(trials=1, steps=10, overrides=SMALL, progress=False, isolate=False, start_from="paper")
+    monkeypatch.setattr(tune_module, "train", stopped)
+    with pytest.raises(Interrupted):
+        tune("toy-lookup", out, **kw)
+    trials = _study(out).trials
+    waiting = [t for t in trials if t.state.name == "WAITING"]
+    assert trials[0].state.name == "FAIL" and trials[0].user_attrs["interrupted"]
+    assert len(waiting) >= 2 and waiting[-1].user_attrs["rerun_of"] == 0  # behind the start's other trials
+    monkeypatch.setattr(tune_module, "train", real)
+    tune("toy-lookup", out, **kw)
+    done = [t for t in _study(out).trials if t.state.name == "COMPLETE"]
+    assert len(done) == 1 and done[0].user_attrs.get("rerun_of") == 0 and done[0].params == trials[0].params
+    assert done[0].number == waiting[-1].number

@@ -11,13 +11,10 @@ import numpy as np
 import typer
 
 from sidechannel.cli import app
-from sidechannel.cli.checks import SEED_MAX, in_range
 from sidechannel.cli.paths import output_path
 from sidechannel.errors import UserError
+from sidechannel.limits import MAX_CHUNK, MAX_EXAMPLES, MAX_WORKERS
 
-N_MAX = 10**12  # examples in one file (the free disk space is checked too)
-CHUNK_MAX = 2**20  # examples per chunk; 2 x workers chunks are in memory at once
-WORKERS_MAX = 256
 _PARAM_HELP = "Generator parameter key=value, e.g. num_boxes=4 or box_size=2,5 (repeatable; see the problem's spec)."
 
 
@@ -31,12 +28,12 @@ def _problem(problem: str, params: Optional[list[str]]):
 @app.command()
 def generate(
     problem: Annotated[str, typer.Argument(help="Problem id, e.g. 2d-block-v1 (or 2d-block for the latest version).")],
-    n: Annotated[int, typer.Option("--n", help=f"Number of examples (1 to {N_MAX:,}).")],
+    n: Annotated[int, typer.Option("--n", help=f"Number of examples (1 to {MAX_EXAMPLES:,}).")],
     out: Annotated[Path, typer.Option(help="HDF5 file to write (replaced atomically when done).", parser=output_path)],
     seed: Annotated[int, typer.Option(help="Seed (>= 0); the file depends only on problem, parameters, seed and chunk.")] = 0,
-    workers: Annotated[int, typer.Option(help=f"Generator processes (1 to {WORKERS_MAX}).")] = 2,
+    workers: Annotated[int, typer.Option(help=f"Generator processes (1 to {MAX_WORKERS}).")] = 2,
     chunk: Annotated[
-        int, typer.Option(help=f"Examples per generator chunk, 1 to {CHUNK_MAX:,} (each chunk has its own derived seed).")
+        int, typer.Option(help=f"Examples per generator chunk, 1 to {MAX_CHUNK:,} (each chunk has its own derived seed).")
     ] = 4096,
     param: Annotated[Optional[list[str]], typer.Option(help=_PARAM_HELP)] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -45,10 +42,6 @@ def generate(
     from sidechannel.data import write_dataset
     from sidechannel.outputs import check_output
 
-    in_range("--n", n, 1, N_MAX)
-    in_range("--seed", seed, 0, SEED_MAX)
-    in_range("--workers", workers, 1, WORKERS_MAX)
-    in_range("--chunk", chunk, 1, CHUNK_MAX)
     check_output(out)
     p = _problem(problem, param)
     start = time.perf_counter()
@@ -76,8 +69,6 @@ def show(
     from sidechannel.fsio import save_figure
     from sidechannel.outputs import check_output
 
-    in_range("--n", n, 1, 64)
-    in_range("--seed", seed, 0, SEED_MAX)
     if out is not None:
         check_output(out, inputs=[data])
     if data is not None:
@@ -142,11 +133,13 @@ def import_(
     A grid is (h, w) or (l, w, h) with no channel axis, in these arrays as in every file,
     the Predictor and exported models; only the torch module takes (B, 1, *grid)."""
     from sidechannel.data import import_arrays, load_arrays
+    from sidechannel.models.registry import warn_flat_grid
     from sidechannel.outputs import check_output
 
     check_output(out, inputs=[main, side, target, npz])
     arrays = load_arrays(main, side, target, npz)
     p = import_arrays(out, *arrays, name=name, task=task, classes=classes, target_range=target_range, side_range=side_range, spec=spec)
+    warn_flat_grid(p.main_shape, p.spec)
     kind = p.task.targets(p.num_classes, p.target_range)
     measured = f"; measured from the data: {', '.join(p.measured)}" if p.measured else ""
     typer.echo(

@@ -11,7 +11,6 @@ import typer
 from rich.table import Table
 
 from sidechannel.cli import app, console
-from sidechannel.cli.checks import in_range
 from sidechannel.cli.paths import output_path
 from sidechannel.errors import UserError
 
@@ -68,13 +67,11 @@ def models(
 
     from sidechannel.fsio import write_text
     from sidechannel.models import build_model, list_models
-    from sidechannel.models.registry import model_class
+    from sidechannel.models.registry import model_class, warn_flat_grid
     from sidechannel.models.spec import Conv, resolve_spec
     from sidechannel.models.summary import model_size
     from sidechannel.outputs import check_output
 
-    in_range("--side", side, 1, 10**6)
-    in_range("--out-dim", out_dim, 1, 10**6)
     if json_out is not None:
         check_output(json_out)
 
@@ -108,6 +105,7 @@ def models(
     for name in arch or [n for n in list_models() if convolves or not model_class(n).needs_conv]:
         model = build_model(name, main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         rows.append({"arch": name, **model_size(model).as_dict()})
+    warn_flat_grid(main_shape, spec)
     table = Table(title=title)
     for col in ("architecture", "parameters", "FLOPs/example (fwd+bwd)", "activation memory/example"):
         table.add_column(col, justify="left" if col == "architecture" else "right")

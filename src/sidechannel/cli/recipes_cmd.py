@@ -10,7 +10,6 @@ import typer
 from sidechannel.cli import app
 from sidechannel.cli.compare_cmd import exit_if_failed
 from sidechannel.cli.config_options import given_overrides, override_parameters, with_parameters
-from sidechannel.errors import UserError
 
 # What the recipes are (precision, online, augment, schedule, warmup), what the time budget
 # sets (steps, epochs, time_limit, clock, eval_every, checkpoint_every), the options below
@@ -84,14 +83,6 @@ def recipes(
     overrides = given_overrides(ctx, fields, p.id)
     for a in arch:
         parse_arch(a)
-    for name, value in (
-        ("batch_size", batch_size),
-        ("test_size", test_size),
-        ("val_size", val_size),
-        ("train_size", train_size),
-    ):
-        if value < 1:
-            raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     check_run_options(preset="quick", jobs=jobs, threads=threads, executor="local", device="cpu")
     out = out or Path("runs") / f"recipes__{p.id}"
     path = recipe_comparison(

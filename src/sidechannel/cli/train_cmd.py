@@ -31,7 +31,10 @@ def train_command(
         typer.Option(help="A JSON TrainConfig (a run's config.json, tune's best.json); flags given beside it override its values."),
     ] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder; default runs/{problem}__{arch}__{seed}__{time}.")] = None,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
+    resume: Annotated[
+        bool,
+        typer.Option(help="Continue the run in --out from its checkpoint, with the config in its config.json (flags given must agree)."),
+    ] = False,
     progress: Annotated[
         bool, typer.Option(help="Show a progress bar (on a terminal; elsewhere a line on stderr per evaluation, at most every 30 s).")
     ] = True,
@@ -49,7 +52,9 @@ def train_command(
 
     check_threads(threads)
 
-    saved = _read_config(config) if config is not None else {}
+    if resume and out is None:
+        raise UserError("--resume needs --out, the run folder to continue")
+    saved = _read_config(config) if config is not None else _run_config(out) if resume else {}
     given = {name for name in fields if ctx.get_parameter_source(name).name != "DEFAULT"}
     for key, value in saved.items():
         if key not in given:
@@ -64,8 +69,6 @@ def train_command(
     fields["error_levels"] = tuple(fields["error_levels"] or ())
     cfg = config_from_dict(fields)
     if out is None:
-        if resume:
-            raise UserError("--resume needs --out, the run folder to continue")
         out = Path("runs") / f"{run_name(problem.id, cfg.arch, cfg.seed)}__{int(time.time())}"
     with torch_threads(threads):
         summary = train(cfg, out, resume=resume, progress=progress)
@@ -100,6 +103,15 @@ def _read_config(path: Path) -> dict:
     except (UserError, TypeError) as err:
         raise UserError(f"--config {path}: {err}") from None
     return data
+
+
+def _run_config(out: Path) -> dict:
+    """The config a run in `out` was started with (its config.json), which `--resume`
+    continues: `sidechannel train --out RUN --resume` needs no flag repeated. A folder
+    without one is left to the trainer to refuse."""
+    from sidechannel.runs import has_config, read_config
+
+    return read_config(out) if has_config(out) else {}
 
 
 def _train_parameters() -> list:

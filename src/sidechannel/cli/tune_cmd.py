@@ -67,8 +67,6 @@ def tune(
 
     if problem is None and data is None:
         raise UserError("give --problem or --data")
-    if seed < 0:
-        raise UserError(f"--seed {seed}: must be >= 0")
     p = resolve_problem(problem, None, data)
     overrides = given_overrides(ctx, fields, p.id)
     path = run_tune(

@@ -36,6 +36,7 @@ from sidechannel.fsio import locks_folder, write_text
 from sidechannel.machine import machine_description
 from sidechannel.models import PAPER_FAMILIES, arch_family, list_models, parse_arch, resolve_spec
 from sidechannel.options import check_error_levels
+from sidechannel.outputs import check_folder_kind, folder_of
 from sidechannel.problems import Problem, problem_spec
 from sidechannel.processes import stops_on_signals
 from sidechannel.runs import (
@@ -173,6 +174,7 @@ def plan(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a comparison folder is a folder")
+    check_folder_kind(out, "comparison")  # a tune, recipe, scaling or run folder is another command's
     if existing not in EXISTING:
         raise ValueError(f"existing must be one of {', '.join(EXISTING)}, not {existing!r}")
     pairs = [(arch, seed) for arch in archs for seed in seeds]
@@ -212,12 +214,12 @@ PROBE_SHARE = 0.05  # of a CPU-second budget, the most one architecture's probe 
 PROBE_ROUNDS_PLAN = 3  # rounds of the probe that plans a CPU-second budget (it shapes only cap, warm-up, evaluations)
 
 
-def plan_on_clock(
-    problem_id: str, out: str | Path, *, threads: int | None, progress: bool = True, **kwargs
-) -> tuple[dict, list[PlannedRun]]:
+def plan_on_clock(problem_id: str, out: str | Path, *, threads: int | None, **kwargs) -> tuple[dict, list[PlannedRun]]:
     """`plan`, and where the preset's budget is in CPU seconds, each architecture's step
     probed (or read from the folder's compare.json, so that a re-run plans the same runs)
-    and the runs planned again with those costs."""
+    and the runs planned again with those costs. threads: the torch threads each run will
+    get (`threads_per_run`), which the probe measures on. Each probe is a plain line on
+    stderr, live board or not: it comes before the runs and their board start."""
     meta, runs = plan(problem_id, out, **kwargs)
     seconds = meta["config"]["time_limit"]
     if meta["preset"]["budget"].get("cpu_seconds") is None:
@@ -231,8 +233,7 @@ def plan_on_clock(
         if arch in saved:
             costs[arch] = saved[arch]
             continue
-        if progress:
-            print(f"{meta['problem']}: probing a step of {arch} ({seconds:g} CPU s a run)", file=sys.stderr, flush=True)
+        print(f"{meta['problem']}: probing a step of {arch} ({seconds:g} CPU s a run)", file=sys.stderr, flush=True)
         fields = {k: v for k, v in asdict(run.config).items() if k not in ("problem", "arch", "device", "seed")}
         costs[arch] = probe_costs(meta["problem"], arch, fields, threads or 1, "cpu", rounds=PROBE_ROUNDS_PLAN, limit=PROBE_SHARE * seconds)
     return plan(problem_id, out, **kwargs, costs=costs)
@@ -320,7 +321,7 @@ def _results(runs: list[PlannedRun], outcomes: dict[Path, dict]) -> list[dict]:
 
 
 @stops_on_signals(INTERRUPTED)
-@locks_folder("out", "comparison folder")
+@locks_folder("out", "comparison folder", check=folder_of("comparison"))
 def compare(
     problem_id: str,
     out: str | Path,
@@ -351,7 +352,6 @@ def compare(
         problem_id,
         out,
         threads=threads_per_run(threads, jobs),
-        progress=progress,
         preset=preset,
         archs=archs,
         seeds=[seed] if seeds is None else seeds,

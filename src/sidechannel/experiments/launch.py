@@ -52,16 +52,19 @@ from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
 from sidechannel.data import config_problem
 from sidechannel.errors import UserError
 from sidechannel.experiments.presets import PRESETS
-from sidechannel.machine import THREADS_MAX, check_threads, cpu_cores, omp_threads, torch_threads  # noqa: F401  (THREADS_MAX: --threads's bound, named here too)
+from sidechannel.limits import MAX_JOBS, MAX_THREADS
+from sidechannel.machine import check_threads, cpu_cores, omp_threads, torch_threads
+from sidechannel.models.registry import warn_flat_grid
 from sidechannel.precision import pick_device
-from sidechannel.problems import get_problem
+from sidechannel.problems import get_problem, problem_spec
 from sidechannel.processes import Interrupted, die_with_parent, own_signals, received_signal, signals_blocked
-from sidechannel.runs import clear_failure, has_checkpoint, last_row, read_summary, started_since, write_failure
-from sidechannel.train import PLAIN_EVERY, progress_note, train
+from sidechannel.runs import clear_failure, has_checkpoint, has_config, last_row, read_summary, started_since, write_failure
+from sidechannel.train import PLAIN_EVERY, RunInterrupted, live_display, progress_note, train
 
 EXECUTORS = ("local", "ray")
 SEEDS_MAX = 1000  # seeds in one comparison; each is a run of every architecture
-JOBS_MAX = 256  # runs at once
+JOBS_MAX = MAX_JOBS  # runs at once; 0.3's name here of the bound in sidechannel.limits
+THREADS_MAX = MAX_THREADS  # torch threads per run; likewise
 RAY_CONNECT_TIMEOUT = 10.0  # seconds for RAY_ADDRESS to answer; Ray itself retries for minutes
 STOP_GRACE = 10.0  # seconds a stopped worker has to reach its next step and save its checkpoint before it is killed
 
@@ -409,7 +412,8 @@ def run_ray(
 
 class Board:
     """Progress on stderr, a row per task: its state, name, bar, count, a note and the time
-    taken. Live (rich) on a terminal or in a notebook; elsewhere (a log file, a pipe, or
+    taken. Live (rich) where stderr itself is a terminal (FORCE_COLOR or not: `live_display`) or in
+    a notebook; elsewhere (a log file, a pipe, or
     `live=False`: --no-progress) plain lines, so that a log shows what is running: a row's
     line when it moved, at most every PLAIN_EVERY seconds, and each line given to `log`.
     Nothing where there is no stderr. Subclasses read their rows' progress in `refresh`,
@@ -418,7 +422,7 @@ class Board:
     def __init__(self, live: bool):
         self.stream = sys.stderr
         console = Console(stderr=True) if self.stream is not None else None
-        self.enabled = live and console is not None and (console.is_terminal or console.is_jupyter)  # live
+        self.enabled = live and console is not None and live_display(console, self.stream)  # live
         self.plain = self.stream is not None and not self.enabled
         self.lock = threading.RLock()
         self.plain_rows: dict[Any, dict] = {}  # each plain row's fields, and what its last line said, when
@@ -657,7 +661,14 @@ def _run_one(cfg_dict: dict, out: str, threads: int | None, module: str = "sidec
     clear_failure(out_path)
     cfg = config_from_dict(cfg_dict)
     with torch_threads(threads):
-        return train(cfg, out_path, resume=has_checkpoint(out_path), progress=False)
+        return train(cfg, out_path, resume=resumable(out_path), progress=False)
+
+
+def resumable(run_dir: Path) -> bool:
+    """Whether a planned run's folder holds a start of it (config.json; a checkpoint, if it
+    got to one): `train` resumes it then, from step 0 where it stopped before its first
+    checkpoint, and refuses to start one anew over it."""
+    return has_config(run_dir) or has_checkpoint(run_dir)
 
 
 def _message(err: BaseException) -> str:
@@ -672,7 +683,7 @@ INTERRUPTED = "interrupted; finished runs are kept and unfinished ones resume fr
 def interrupted_run(error: BaseException | None) -> bool:
     """Whether a run's error is train's answer to a stop request (it stopped at a step
     boundary and saved its checkpoint): the command was stopped, the run did not fail."""
-    return isinstance(error, UserError) and str(error).startswith("interrupted at step")
+    return isinstance(error, RunInterrupted)
 
 
 def execute(
@@ -695,6 +706,7 @@ def execute(
     its next step with a checkpoint and raises `Interrupted`: run again, the comparison
     resumes."""
     threads = threads_per_run(threads, jobs)
+    _warn_flat_grids(runs)
     board = RunBoard(runs, progress)
     board.log(f"{budget_line(runs)}; {threads} torch thread{'s' if threads > 1 else ''} per run, {jobs} at once")
     outcomes: dict[Path, dict] = {}
@@ -738,6 +750,24 @@ def execute(
     finally:
         board.close()
     return outcomes
+
+
+def _warn_flat_grids(runs: list[PlannedRun]) -> None:
+    """Say here, once for each problem and spec, that a network without a convolution reads
+    a grid as a flat vector (`warn_flat_grid`): the runs' own processes, started after it,
+    then stay silent. A problem that does not resolve is left to its run to report."""
+    seen = set()
+    for run in runs:
+        c = run.config
+        key = (c.problem, repr(c.problem_params), c.data, c.spec)
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            problem = config_problem(c)
+            warn_flat_grid(problem.main_shape, problem_spec(problem, c.spec))
+        except UserError:
+            pass
 
 
 def _wants_gpu(runs: list[PlannedRun], ray) -> bool:

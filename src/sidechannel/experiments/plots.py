@@ -18,6 +18,7 @@ from sidechannel.figures import pyplot
 from sidechannel.fsio import save_figure
 from sidechannel.models import is_paper_arch
 from sidechannel.runs import (
+    METRICS,
     data_fingerprints,
     has_comparison,
     load_run,
@@ -46,11 +47,13 @@ def _error_label(run_dir: Path) -> tuple[str, bool]:
 def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     """Fig. 9: the smoothed validation error of every run (the paper's curve was on its test
     pool; ours reads the validation set), against steps and against time.
-    The seeds of one architecture share its colour and its legend entry."""
-    runs = run_dirs(folder)
+    The seeds of one architecture share its colour and its legend entry. A comparison none
+    of whose runs logged an evaluation (each stopped before its first, e.g. by a time limit
+    spent before its first step) gets a figure that says so, so its report is still written."""
+    runs = run_dirs(folder) if not has_comparison(folder) or any(Path(folder).glob(f"*/{METRICS}")) else []
     order = read_comparison(folder).get("archs", []) if has_comparison(folder) else []
     runs.sort(key=lambda r: order.index(_arch(r)) if _arch(r) in order else len(order))
-    ylabel, percent = _error_label(runs[0])
+    ylabel, percent = _error_label(runs[0]) if runs else ("validation error (smoothed)", False)
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     colors = plt.get_cmap("tab20").colors
@@ -71,7 +74,11 @@ def plot_curves(folder: Path, path: Path, title: str | None = None) -> Path:
     axes[0].set_ylabel(ylabel.replace("rate", "rate (%)") if percent else ylabel)
     for ax in axes:
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    if runs:
+        axes[0].legend(fontsize=8)
+    else:
+        note = "no run of this comparison logged an evaluation: each stopped before its first"
+        axes[0].text(0.5, 0.5, note, transform=axes[0].transAxes, ha="center", va="center", wrap=True)
     fig.suptitle(title or f"learning curves: {Path(folder).name}")
     fig.tight_layout()
     save_figure(fig, path, dpi=110)

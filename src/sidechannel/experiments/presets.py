@@ -62,8 +62,11 @@ class Budget:
         `epochs` given without `time_limit` are the whole budget, so `time_limit` and
         `cpu_seconds` lift (where the budget was in CPU seconds, the evaluations then follow
         the steps, about EVALUATIONS a run, not a probe); otherwise the budget as it is,
-        whose steps and time the overrides replace field by field."""
-        if "time_limit" in overrides or not {"steps", "epochs"} & set(overrides):
+        whose steps and time the overrides replace field by field. A time_limit of None
+        beside the steps is the lifted one, so that `compare(overrides={"steps": 20,
+        "time_limit": None})` from Python plans the runs `--steps 20` plans (checkpoint_every
+        following the steps, not the preset's)."""
+        if overrides.get("time_limit") is not None or not {"steps", "epochs"} & set(overrides):
             return self
         lifted = replace(self, time_limit=None, cpu_seconds=None)
         steps = overrides.get("steps")

@@ -56,9 +56,10 @@ from sidechannel.experiments.presets import RECIPES, recipe_overrides
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.experiments.report import fmt_mean_std, mean_std
 from sidechannel.figures import pyplot
-from sidechannel.fsio import check_folder_target, save_figure, write_text
+from sidechannel.fsio import check_folder_target, folder_locks, locks_folder, save_figure, write_text
 from sidechannel.machine import machine_description
 from sidechannel.models import parse_arch
+from sidechannel.outputs import RECIPE_PLAN, check_folder_kind, folder_of
 from sidechannel.precision import cpu_native_bf16
 from sidechannel.problems import get_problem
 from sidechannel.processes import stops_on_signals
@@ -67,7 +68,7 @@ from sidechannel.stats import format_p
 
 PROBE_SHARE = 0.1  # of one run's budget, the most a probe spends measuring beyond its floor
 PAPER_TRAIN_SIZE = 1_000_000  # the paper preset's training set
-PLAN = "plan.json"  # a recipe comparison's plan: budget, machine, architectures, seeds, settings and probed costs
+PLAN = RECIPE_PLAN  # plan.json, a recipe comparison's plan: budget, machine, architectures, seeds, settings and probed costs
 
 
 def _folder(out: Path, recipe: str, arch: str) -> Path:
@@ -120,6 +121,7 @@ def _continued(out: Path, saved: dict, archs: list[str], seeds: list[int], runs:
 
 
 @stops_on_signals(INTERRUPTED)
+@locks_folder("out", "recipe comparison folder", check=folder_of("recipes"))
 def recipe_comparison(
     problem_id: str,
     out: str | Path,
@@ -159,6 +161,7 @@ def recipe_comparison(
     threads = threads_per_run(threads, jobs)  # the probes measure a step on the threads the runs take
     problem = get_problem(problem_id)
     out = check_folder_target(out)
+    check_folder_kind(out, "recipes")
     common = {
         "batch_size": batch_size,
         "val_size": val_size,
@@ -192,43 +195,45 @@ def recipe_comparison(
             if key not in costs:
                 probe = {**common, **recipe_overrides(recipe, problem, 1000), "time_limit": None}
                 costs[key] = probe_costs(problem.id, arch, probe, threads, clock, limit=PROBE_SHARE * seconds)
-    planned = []
-    for recipe in RECIPES:
-        for arch in archs:
-            n = step_budget(seconds, costs[f"{recipe} {arch}"])
-            fields = {**common, **recipe_overrides(recipe, problem, n), "eval_every": max(10, n // EVALUATIONS)}
-            if recipe == "paper":
-                # Constant rate: no schedule to fit, so the clock alone ends the run.
-                fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
-            else:
-                fields.update(schedule="cosine-time", steps=STEP_CAP * n, checkpoint_every=max(10, n // 10))
-            folder = _folder(out, recipe, arch)
-            existing = "add" if add else "refuse"
-            planned.append(
-                plan(problem.id, folder, preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu", existing=existing)
+    # Each arm's folder is a comparison folder too: held, so that no `compare` into one writes meanwhile.
+    with folder_locks([_folder(out, recipe, arch) for recipe in RECIPES for arch in archs], "comparison folder"):
+        planned = []
+        for recipe in RECIPES:
+            for arch in archs:
+                n = step_budget(seconds, costs[f"{recipe} {arch}"])
+                fields = {**common, **recipe_overrides(recipe, problem, n), "eval_every": max(10, n // EVALUATIONS)}
+                if recipe == "paper":
+                    # Constant rate: no schedule to fit, so the clock alone ends the run.
+                    fields.update(steps=10 * n, train_size=train_size, checkpoint_every=max(10, n // 10))
+                else:
+                    fields.update(schedule="cosine-time", steps=STEP_CAP * n, checkpoint_every=max(10, n // 10))
+                folder = _folder(out, recipe, arch)
+                existing = "add" if add else "refuse"
+                planned.append(
+                    plan(problem.id, folder, preset="quick", archs=[arch], seeds=seeds, overrides=fields, device="cpu", existing=existing)
+                )
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(
+            plan_file,
+            json.dumps(
+                {
+                    "seconds": seconds,
+                    "clock": clock,
+                    "machine": machine,
+                    "overrides": overrides or {},
+                    "archs": archs,
+                    "seeds": seeds,
+                    "runs": settings,
+                    "costs": costs,
+                },
+                indent=2,
             )
-    out.mkdir(parents=True, exist_ok=True)
-    write_text(
-        plan_file,
-        json.dumps(
-            {
-                "seconds": seconds,
-                "clock": clock,
-                "machine": machine,
-                "overrides": overrides or {},
-                "archs": archs,
-                "seeds": seeds,
-                "runs": settings,
-                "costs": costs,
-            },
-            indent=2,
+            + "\n",
         )
-        + "\n",
-    )
-    for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
-        write_meta(_folder(out, recipe, arch), meta)
-    execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
-    return write_recipe_report(out, problem, archs, seeds)
+        for (meta, _runs), (recipe, arch) in zip(planned, [(r, a) for r in RECIPES for a in archs]):
+            write_meta(_folder(out, recipe, arch), meta)
+        execute([run for _, runs in planned for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
+        return write_recipe_report(out, problem, archs, seeds)
 
 
 def plan_machine() -> str:

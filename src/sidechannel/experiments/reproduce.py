@@ -22,12 +22,14 @@ from sidechannel.experiments.compare import plan_on_clock, write_meta
 from sidechannel.experiments.equal_time import equal_time_section, plan_table1
 from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_problems, threads_per_run
 from sidechannel.experiments.report import write_report, write_table2
-from sidechannel.fsio import check_file_target
+from sidechannel.fsio import check_file_target, folder_locks, locks_folder
+from sidechannel.outputs import TABLE2, check_folder_kind, folder_of
 from sidechannel.processes import stops_on_signals
 from sidechannel.runs import check_comparison_files
 
 
 @stops_on_signals(INTERRUPTED)
+@locks_folder("out", "reproduction folder", check=folder_of("reproduction"))
 def reproduce(
     problem_ids: list[str],
     out: str | Path,
@@ -50,38 +52,42 @@ def reproduce(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder; a reproduction folder is a folder")
+    check_folder_kind(out, "reproduction")
     problem_ids = parse_problems(",".join(problem_ids))  # registered ids with their version: the folders' names
-    plans = [
-        plan_on_clock(
-            pid,
-            out / pid,
-            threads=threads_per_run(threads, jobs),
-            progress=progress,
-            preset=preset,
-            seeds=list(seeds),
-            overrides=overrides,
-            device=device,
-            existing="add" if add else "refuse",
-        )
-        for pid in problem_ids
-    ]
-    check_file_target(out / "table2.md")
-    for meta, _ in plans:
-        check_comparison_files(out / meta["problem"])
-    for meta, _ in plans:
-        write_meta(out / meta["problem"], meta)
-    every = [run for _, runs in plans for run in runs]
-    execute(every, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
-    folders = [out / meta["problem"] for meta, _ in plans]
-    for folder in folders:
-        write_report(folder)
-    return write_table2(folders, out / "table2.md", sections=[_equal_time(folders, jobs, threads, executor, progress, isolate, device)])
+    # Each problem's folder is a comparison folder too: held, so that no `compare` into one writes meanwhile.
+    with folder_locks([out / pid for pid in problem_ids], "comparison folder"):
+        plans = [
+            plan_on_clock(
+                pid,
+                out / pid,
+                threads=threads_per_run(threads, jobs),
+                preset=preset,
+                seeds=list(seeds),
+                overrides=overrides,
+                device=device,
+                existing="add" if add else "refuse",
+            )
+            for pid in problem_ids
+        ]
+        check_file_target(out / TABLE2)
+        for meta, _ in plans:
+            check_comparison_files(out / meta["problem"])
+        for meta, _ in plans:
+            write_meta(out / meta["problem"], meta)
+        every = [run for _, runs in plans for run in runs]
+        execute(every, jobs=jobs, threads=threads, executor=executor, progress=progress, isolate=isolate)
+        folders = [out / meta["problem"] for meta, _ in plans]
+        for folder in folders:
+            write_report(folder)
+        return write_table2(folders, out / TABLE2, sections=[_equal_time(folders, jobs, threads, executor, progress, isolate, device)])
 
 
 def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate, device) -> list[str]:
     """Where a comparison ran on an efficient network, its best architecture on the Table I
     network at equal CPU time; the lines of Table II's section on it."""
-    planned = [(folder, t) for folder in folders if (t := plan_table1(folder, threads=threads or 1, device=device)) is not None]
+    planned = [
+        (folder, t) for folder in folders if (t := plan_table1(folder, threads=threads_per_run(threads, jobs), device=device)) is not None
+    ]
     if not planned:
         return []
     for _, (meta, runs) in planned:

@@ -39,6 +39,7 @@ from sidechannel.experiments.report import run_records, write_report
 from sidechannel.figures import pyplot
 from sidechannel.fsio import check_file_target, locks_folder, save_figure, write_text
 from sidechannel.models import parse_arch
+from sidechannel.outputs import SCALING_PREFIX, check_folder_kind, folder_of
 from sidechannel.problems import Problem, get_problem
 from sidechannel.processes import stops_on_signals
 from sidechannel.runs import check_comparison_files, has_comparison, read_comparison, read_predictions
@@ -125,8 +126,8 @@ def parse_budgets(text: str | Sequence[float]) -> list[float]:
 
 
 def budget_name(seconds: float) -> str:
-    """The comparison folder of a budget: `cpu225`, `cpu0.5`."""
-    return f"cpu{int(seconds)}" if float(seconds).is_integer() else f"cpu{seconds!r}"
+    """The comparison folder of a budget: `cpu225`, `cpu0.5` (SCALING_PREFIX, which tells a scaling folder)."""
+    return f"{SCALING_PREFIX}{int(seconds)}" if float(seconds).is_integer() else f"{SCALING_PREFIX}{seconds!r}"
 
 
 def check_scaling(problem_id: str, *, archs: Sequence[str], budgets: str | Sequence[float], preset: str) -> tuple[Problem, list[float]]:
@@ -167,7 +168,6 @@ def plan_scaling(
     preset: str = "long",
     seeds: Sequence[int] = (0,),
     threads: int | None = None,
-    progress: bool = True,
     device: str = "cpu",
 ) -> list[tuple[float, dict, list[PlannedRun]]]:
     """Per budget (ascending): its comparison's meta data (compare.json) and runs, in
@@ -185,7 +185,7 @@ def plan_scaling(
         if all(a in known for a in archs):
             meta, runs = plan(problem_id, folder, **kwargs, costs=known)
         else:
-            meta, runs = plan_on_clock(problem_id, folder, threads=threads, progress=progress, **kwargs)
+            meta, runs = plan_on_clock(problem_id, folder, threads=threads, **kwargs)
         shared = {**meta.get("costs", {}), **shared}
         plans.append((float(seconds), meta, runs))
     return plans
@@ -212,7 +212,7 @@ def _check_same_study(out: Path, budgets: Sequence[float], archs: Sequence[str],
 
 
 @stops_on_signals(INTERRUPTED)
-@locks_folder("out", "scaling folder")
+@locks_folder("out", "scaling folder", check=folder_of("scaling"))
 def scaling(
     problem_id: str,
     out: str | Path,
@@ -236,6 +236,7 @@ def scaling(
     seeds = parse_seeds(list(seeds))
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor="local", device=device)
     out = Path(out)
+    check_folder_kind(out, "scaling")
     _check_same_study(out, budgets, archs, seeds)
     plans = plan_scaling(
         problem.id,
@@ -245,7 +246,6 @@ def scaling(
         preset=preset,
         seeds=seeds,
         threads=threads_per_run(threads, jobs),
-        progress=progress,
         device=device,
     )
     for name in (SCALING_MD, SCALING_JSON, SCALING_PNG):

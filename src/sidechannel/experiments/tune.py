@@ -23,8 +23,8 @@ finished, pruned and failed trials count, so the same command run again after an
 interruption (kill -9 included) finishes the study. A trial whose process died is found
 by its lock (free: its holder is gone), marked failed as interrupted (not counted) and
 queued again with the same parameters and run folder, so that it resumes from its last
-checkpoint; SIGINT or SIGTERM stops each trial at its next step with a checkpoint and
-queues it the same way. Several processes (--jobs, a second `tune`, Ray tasks) claim
+checkpoint, and claimed before the trials still queued at the start; SIGINT or SIGTERM
+stops each trial at its next step with a checkpoint and queues it the same way. Several processes (--jobs, a second `tune`, Ray tasks) claim
 trials one at a time under a lock beside the database, so the total is exact.
 `--storage sqlite://` (in memory) is refused: every trial process would open its own.
 """
@@ -52,6 +52,7 @@ from sidechannel.experiments.launch import (
     check_run_options,
     interrupted_run,
     ray_session,
+    resumable,
     run_local,
     run_ray,
     short,
@@ -64,14 +65,15 @@ from sidechannel.experiments.tune_space import Space, parse_space, read_space, s
 from sidechannel.fsio import check_folder_target, folder_lock, lock_is_held, waiting_lock, write_text
 from sidechannel.machine import machine_description, torch_threads
 from sidechannel.models import model_options, parse_arch
+from sidechannel.models.registry import warn_flat_grid
 from sidechannel.options import check_error_levels
+from sidechannel.outputs import STUDY_DB, TUNE_JSON, check_folder_kind
 from sidechannel.problems import problem_spec
 from sidechannel.processes import stops_on_signals
-from sidechannel.runs import finished_summary, has_checkpoint, load_config
+from sidechannel.runs import finished_summary, load_config
 from sidechannel.train import evaluate_test, train
 
 PRUNERS = ("median", "halving", "none")
-TUNE_JSON = "tune.json"  # a study folder's record of what the study was started with
 
 
 def _optuna():
@@ -244,10 +246,23 @@ def _claim(setup: Setup, trials: int, deadline: float | None):
         if sum(counted(t) for t in everything) + len(live) >= trials or _over_budget(setup, everything, live):
             return None
         study.sampler = _sampler(setup.seed, len(everything), trials)
-        trial = study.ask()
+        trial = _rerun_first(study, everything) or study.ask()
         lock = folder_lock(_trial_dir(setup, trial.number), "trial folder")
         lock.__enter__()
         return study, trial, lock
+
+
+def _rerun_first(study, everything):
+    """The oldest waiting rerun of an interrupted trial (`_requeue`), claimed as `ask` claims
+    a waiting trial, or None. `ask` takes the oldest waiting trial, and a rerun is queued
+    behind the start's trials: with --trials short of that queue it would never run, and
+    its checkpoint's steps would be lost; so a rerun goes first."""
+    optuna = _optuna()
+    for t in everything:
+        if t.state == optuna.trial.TrialState.WAITING and "rerun_of" in t.user_attrs:
+            if study._storage.set_trial_state_values(t._trial_id, state=optuna.trial.TrialState.RUNNING):
+                return optuna.trial.Trial(study, t._trial_id)
+    return None
 
 
 def _objective(setup: Setup, trial, problem) -> float:
@@ -266,8 +281,8 @@ def _objective(setup: Setup, trial, problem) -> float:
             raise optuna.TrialPruned(f"pruned at step {row['step']} (smoothed validation error {row['smoothed_error']:.4g})")
 
     run = setup.run_dir(trial)
-    resume = has_checkpoint(run)  # a rerun of an interrupted trial continues its run
-    summary = train(cfg, run, resume=resume, progress=False, on_evaluation=report, test=False)
+    # A rerun of an interrupted trial continues its run (from step 0 if it stopped before a checkpoint).
+    summary = train(cfg, run, resume=resumable(run), progress=False, on_evaluation=report, test=False)
     trial.set_user_attr("steps", summary["steps"])
     trial.set_user_attr("ms_per_step", 1000 * summary["seconds_per_step"])
     trial.set_user_attr("params", summary["params"])
@@ -346,7 +361,7 @@ def _same_study(saved: dict, name: str, url: str, out: Path) -> bool:
     database counts as the same wherever the folder has moved since."""
 
     def default(storage: str, folder: str | Path) -> bool:
-        return storage == f"sqlite:///{(Path(folder) / 'study.db').resolve()}"
+        return storage == f"sqlite:///{(Path(folder) / STUDY_DB).resolve()}"
 
     storage = saved.get("storage", "")
     return saved.get("study") == name and (storage == url or (default(storage, saved.get("out", "")) and default(url, out)))
@@ -418,6 +433,7 @@ def tune(
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor=executor, device="cpu")
     problem = resolve_problem(problem_id, None, data)
     out = check_folder_target(out)
+    check_folder_kind(out, "tune")
     raw_space = read_space(space, problem, data)
     space_obj = parse_space(
         raw_space, problem, data, "the default space" if space is None else "the space" if isinstance(space, dict) else str(space)
@@ -433,6 +449,7 @@ def tune(
     check_error_levels(base.get("error_levels", ()), problem.task.classification)
     if base.get("spec"):
         base["spec"] = problem_spec(problem, base["spec"])  # a network name the problem lacks fails here, not in every trial
+    warn_flat_grid(problem.main_shape, problem_spec(problem, base.get("spec")))  # once for the study; its trials inherit it said
     if total_steps is not None and total_steps < base["steps"]:
         raise UserError(f"--total-steps {total_steps:,}: less than one trial's {base['steps']:,} steps")
     queue = paper_start(space_obj, problem, base, preset, start_from)
@@ -442,7 +459,7 @@ def tune(
             f"--storage {storage}: an in-memory database lives in one process, and every trial runs in a process of "
             "its own; give a database file (sqlite:///path/study.db, the default in --out) or a database server"
         )
-    url = storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    url = storage or f"sqlite:///{(out / STUDY_DB).resolve()}"
     threads = threads_per_run(threads, jobs)
     data = None if data is None else str(Path(data).resolve())
     base["data"] = data

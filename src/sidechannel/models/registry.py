@@ -9,12 +9,19 @@ Only subclasses of `SideChannelNet` register, under a name of letters, digits, `
 `_` and `-`. While a model is built, the tensors it creates are counted, and the one
 that would take them past `sidechannel.limits.MAX_MODEL_BYTES` (4 GiB) is refused
 before it is allocated: a spec, grid, class count or option too large is one line.
+
+A network without a convolution on a grid with room for one reads the grid as a flat
+vector: allowed, but said once per command on stderr (`warn_flat_grid`), since which
+cells are neighbours, what every network of the paper's Table I reads with its
+convolutions, is then lost.
 """
 
 from __future__ import annotations
 
 import inspect
 import math
+import os
+import sys
 from typing import Any
 
 import torch
@@ -23,7 +30,7 @@ from torch.overrides import TorchFunctionMode
 
 from sidechannel.errors import UserError
 from sidechannel.limits import MAX_MODEL_BYTES, short
-from sidechannel.models.spec import default_spec
+from sidechannel.models.spec import Conv, default_spec, resolve_spec
 from sidechannel.plugins import DuplicateError, track, valid_name, what
 from sidechannel.values import parse_value
 
@@ -128,6 +135,46 @@ def build_model(
     cls = model_class(name)
     with _SizeCap(f"{arch} for main {tuple(main_shape)}, side {side_dim}, output {out_dim}, spec {spec}"):
         return cls(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, **{**parsed, **options})
+
+
+# The (grid, spec) pairs warned about, kept in this process's environment: the processes
+# it starts afterwards (a comparison's runs, each in a fresh process) inherit it and stay
+# silent, so a command says it once however many runs it has.
+_FLAT_SAID = "SIDECHANNEL_FLAT_GRID_SAID"
+
+
+def flat_grid_warning(main_shape: tuple[int, ...], spec: str) -> str | None:
+    """The warning for a network without a convolution on a grid that has room for one
+    (every side at least 3 cells, the default network's first kernel), or None: a grid
+    whose side is below 3 can only take such a network (`default_spec` asks for one), and
+    a spec that does not resolve is the builder's error to report. main_shape: the
+    module's (1, *grid)."""
+    grid = tuple(int(v) for v in main_shape[1:])
+    if len(grid) not in (2, 3) or min(grid) < 3:
+        return None
+    try:
+        if any(isinstance(layer, Conv) for layer in resolve_spec(spec, tuple(main_shape)).conv):
+            return None
+    except UserError:
+        return None
+    shape = "x".join(map(str, grid))
+    return (
+        f"warning: spec {spec} has no convolution, so the {shape} grid is read as a flat vector of {math.prod(grid):,} cells "
+        f"(which cells are neighbours is lost); for a convolutional network give a spec that starts with a C layer, "
+        f"e.g. --spec {default_spec(grid)} (this grid's default)"
+    )
+
+
+def warn_flat_grid(main_shape: tuple[int, ...], spec: str) -> None:
+    """Print `flat_grid_warning` on stderr, once per command for each grid and spec: not
+    again in this process, nor in the processes it starts after it (`_FLAT_SAID`)."""
+    message = flat_grid_warning(main_shape, spec)
+    key = f"{'x'.join(map(str, main_shape[1:]))}:{spec}"
+    said = [k for k in os.environ.get(_FLAT_SAID, "").split(";") if k]
+    if message is None or key in said:
+        return
+    os.environ[_FLAT_SAID] = ";".join([*said, key])
+    print(message, file=sys.stderr, flush=True)
 
 
 # The functions that create a tensor of a size given by their arguments: what a layer's

@@ -177,6 +177,12 @@ def pick_free_cells(free, u):
 
 
 @numba.njit(cache=True)
+def _gap(c, lo):
+    """Distance from the coordinate c to the cell's interval [lo, lo + 1] (0 inside it)."""
+    return max(lo - c, c - (lo + 1), 0.0)
+
+
+@numba.njit(cache=True)
 def rasterize_disks(occ, centers, radii):
     """Mark every cell whose interior meets an open disk (conservative rasterization).
 
@@ -197,16 +203,8 @@ def rasterize_disks(occ, centers, radii):
             j0 = max(int(np.floor(cy - r)), 0)
             j1 = min(int(np.floor(cy + r)), w1 - 1)
             for i in range(i0, i1 + 1):
-                dx = 0.0
-                if cx < i:
-                    dx = i - cx
-                elif cx > i + 1:
-                    dx = cx - (i + 1)
+                dx = _gap(cx, i)
                 for j in range(j0, j1 + 1):
-                    dy = 0.0
-                    if cy < j:
-                        dy = j - cy
-                    elif cy > j + 1:
-                        dy = cy - (j + 1)
+                    dy = _gap(cy, j)
                     if dx * dx + dy * dy < r2:
                         occ[e, i, j] = 1
