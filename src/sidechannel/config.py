@@ -89,6 +89,19 @@ class TrainConfig:
             return max(1, math.ceil(self.epochs * epoch_size / self.batch_size))
         return self.steps
 
+    def file_parts(self, n: int) -> dict[str, range]:
+        """The rows of the training file (`data`, n rows) by their use, the one split the
+        trainer and `evaluate`/`predict` share: in order, the training rows, then `val_size`
+        validation rows, then `test_size` test rows; with a test file (`test_data`) the test
+        set is that file's and the validation rows are the training file's last. Where the
+        held-out rows take the whole file, "training" is empty (its stop is 0 or below),
+        which the trainer refuses."""
+        cut = n - self.val_size - (0 if self.test_data is not None else self.test_size)
+        parts = {"training": range(0, cut), "validation": range(cut, cut + self.val_size)}
+        if self.test_data is None:
+            parts["test"] = range(n - self.test_size, n)
+        return parts
+
     def validate(self) -> None:
         """Check every value before any work: each field against its row of the table in
         `sidechannel.options` (the command line's rules), then the fields together; one

@@ -230,8 +230,9 @@ class Run:
         is `test_set`, made when first asked for: training never touches it).
 
         Generated: each set from its own stream, so none depends on another's size. A data
-        file: its rows in order are training, then `val_size` validation rows, then
-        `test_size` test rows (or the test file, and the validation rows last)."""
+        file: its rows split by `TrainConfig.file_parts` (training, then `val_size`
+        validation rows, then `test_size` test rows; or the test file, and the validation
+        rows last)."""
         cfg, problem = self.cfg, self.problem
         if cfg.data is None:
             check_memory(problem, (0 if cfg.online else cfg.train_size) + cfg.val_size + cfg.test_size, "train_size + val_size + test_size")
@@ -242,13 +243,13 @@ class Run:
             return EpochBatches(train, cfg.seed, cfg.batch_size), val
         self._train_file = open_dataset(cfg.data, problem.id, validate=True)  # every value checked before training
         n = len(self._train_file)
-        held = cfg.val_size + (0 if cfg.test_data is not None else cfg.test_size)
-        if n <= held:
+        parts = cfg.file_parts(n)
+        cut = parts["training"].stop
+        if cut <= 0:
             what = f"val_size={cfg.val_size}" + ("" if cfg.test_data is not None else f" + test_size={cfg.test_size}")
             raise UserError(f"{cfg.data} holds {n} examples, not more than the {what} held out; give a smaller --val-size or --test-size")
         if cfg.test_data is not None:
             open_dataset(cfg.test_data, problem.id, validate=True).close()  # checked now, read at the end
-        cut = n - held
         if cfg.batch_size > cut:
             raise UserError(
                 f"batch_size {cfg.batch_size:,} is larger than the training set ({cut:,} rows of {cfg.data} before the {n - cut:,} "
@@ -258,8 +259,8 @@ class Run:
             raise UserError(
                 f"epochs {cfg.epochs:g} of {cut:,} rows are {cfg.total_steps(cut):,} steps, more than {MAX_STEPS:,}; give fewer epochs"
             )
-        val = Examples(self._train_file, np.arange(cut, cut + cfg.val_size))
-        return EpochBatches(Examples(self._train_file, np.arange(cut)), cfg.seed, cfg.batch_size), val
+        val = Examples(self._train_file, np.asarray(parts["validation"]))
+        return EpochBatches(Examples(self._train_file, np.asarray(parts["training"])), cfg.seed, cfg.batch_size), val
 
     @property
     def test_set(self) -> Examples:
@@ -271,8 +272,7 @@ class Run:
             elif cfg.test_data is not None:
                 self._test_set = Examples(open_dataset(cfg.test_data, self.problem.id))
             else:
-                n = len(self._train_file)
-                self._test_set = Examples(self._train_file, np.arange(n - cfg.test_size, n))
+                self._test_set = Examples(self._train_file, np.asarray(cfg.file_parts(len(self._train_file))["test"]))
         return self._test_set
 
     def train_step(self, step: int, time_used: float = 0.0) -> torch.Tensor:

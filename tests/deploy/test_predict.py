@@ -19,7 +19,6 @@ from toy_problem import tiny_config  # also registers the toy problems
 
 from sidechannel import Predictor
 from sidechannel.data import open_dataset, save_batch
-from sidechannel.deploy.predict import training_parts
 from sidechannel.errors import UserError
 from sidechannel.problems import get_problem
 from sidechannel.runs import load_config
@@ -205,11 +204,11 @@ def file_runs(tmp_path_factory) -> dict[str, Path]:
 
 
 def test_the_row_split_is_the_trainers(file_runs):
-    # training_parts restates the trainer's split of a data file; compared with the trainer's own sets.
+    # TrainConfig.file_parts, the split evaluate and predict use, against the trainer's own sets and a hand count.
     for name in ("data", "test_data"):
         cfg = load_config(file_runs[name])
         run = Run(cfg, file_runs[name].parent / f"unused-{name}", resume=False)
-        parts = training_parts(cfg, FILE_ROWS)
+        parts = cfg.file_parts(FILE_ROWS)
         np.testing.assert_array_equal(run.train_source.examples.rows, np.asarray(parts["training"]))
         np.testing.assert_array_equal(run.val_set.rows, np.asarray(parts["validation"]))
         if name == "data":

@@ -164,20 +164,6 @@ class RowChoice:
     note: str | None
 
 
-def training_parts(cfg: TrainConfig, n: int) -> dict[str, range]:
-    """The rows of a run's training file (`cfg.data`, n rows) by their use, as the trainer
-    splits it (`sidechannel.train.Run._data`; tests/deploy/test_predict.py compares the
-    two): in order, the training rows, then `val_size` validation rows, then `test_size`
-    test rows; with a test file (`test_data`) the test set is that file's, and the
-    validation rows are the training file's last."""
-    held = cfg.val_size + (0 if cfg.test_data is not None else cfg.test_size)
-    cut = n - held
-    parts = {"training": range(0, cut), "validation": range(cut, cut + cfg.val_size)}
-    if cfg.test_data is None:
-        parts["test"] = range(n - cfg.test_size, n)
-    return parts
-
-
 def run_file(run: str | Path, path: str | Path) -> str | None:
     """Which of the run's dataset files `path` is, by content: "data" (the file it trained
     on), "test_data" (its test file) or None. Compared with what the run's source.json
@@ -207,7 +193,7 @@ def rows_to_use(run: str | Path, cfg: TrainConfig, path: str | Path, n: int, *, 
             f"{path} is the test file of the run in {run} (its sha256 is the one the run records): every row is held out" if role else None
         )
         return RowChoice(range(n), {}, note)
-    parts = training_parts(cfg, n)
+    parts = cfg.file_parts(n)
     held = range(parts["training"].stop, n)
     sizes = ", ".join(f"{name} {len(r):,}" for name, r in parts.items() if name != "training")
     same = f"{path} is the file the run in {run} trained on (its sha256 is the one the run records)"
