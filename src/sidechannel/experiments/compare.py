@@ -266,7 +266,7 @@ def _continued(out: Path, saved: dict, preset: str, base: TrainConfig, pairs: li
     if add:
         return had + [p for p in pairs if p not in had]
     raise UserError(
-        f"{out} holds a comparison of {_runs_text(had)}, not {_runs_text(pairs)}; give another --out, "
+        f"{out} holds a comparison of {runs_text(had)}, not {runs_text(pairs)}; give another --out, "
         "or --add to add these runs to it (its report then covers all of them)"
     )
 
@@ -282,7 +282,7 @@ def _config_diff(saved: dict, wanted: dict) -> str:
     )
 
 
-def _runs_text(pairs: list[tuple[str, int]]) -> str:
+def runs_text(pairs: list[tuple[str, int]]) -> str:
     """`mixin, stack (seeds 0, 1)`, or each run where they are not every architecture at every seed."""
     archs, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
     if len(pairs) == len(archs) * len(seeds):

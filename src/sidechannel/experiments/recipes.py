@@ -50,8 +50,8 @@ import numpy as np
 
 from sidechannel.config import CLOCKS
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import plan, write_meta
-from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_seeds, short, threads_per_run
+from sidechannel.experiments.compare import plan, runs_text, write_meta
+from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_seeds, threads_per_run
 from sidechannel.experiments.presets import RECIPES, recipe_overrides
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP, probe_costs, step_budget
 from sidechannel.experiments.report import fmt_mean_std, mean_std
@@ -100,8 +100,9 @@ def _continued(out: Path, saved: dict, archs: list[str], seeds: list[int], runs:
     whose plan.json is `saved`: the same ones (it resumes), or with `add` its own followed
     by the new ones; a comparison of other runs or of other run settings (`runs`: the
     fields every run takes) is refused."""
-    if "runs" in saved and saved["runs"] != json.loads(json.dumps(runs)):
-        diff = [k for k in sorted(set(saved["runs"]) | set(runs)) if saved["runs"].get(k) != json.loads(json.dumps(runs)).get(k)]
+    runs = json.loads(json.dumps(runs))  # as plan.json holds them (tuples as lists)
+    if "runs" in saved and saved["runs"] != runs:
+        diff = [k for k in sorted(set(saved["runs"]) | set(runs)) if saved["runs"].get(k) != runs.get(k)]
         raise UserError(f"{out} holds a recipe comparison with other settings (differs in {', '.join(diff)}); give another --out")
     had_archs, had_seeds = _planned(out, saved)
     if had_seeds is None:  # planned, but stopped before its first comparison folder: nothing ran
@@ -112,7 +113,7 @@ def _continued(out: Path, saved: dict, archs: list[str], seeds: list[int], runs:
         return had_archs + [a for a in archs if a not in had_archs], had_seeds + [s for s in seeds if s not in had_seeds]
 
     def text(a, s):
-        return short(f"{', '.join(a)} (seed{'s' if len(s) > 1 else ''} {', '.join(map(str, s))})", 160)
+        return runs_text([(arch, seed) for arch in a for seed in s])
 
     raise UserError(
         f"{out} holds a recipe comparison of {text(had_archs, had_seeds)}, not {text(archs, seeds)}; give another --out, "
