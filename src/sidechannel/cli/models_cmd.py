@@ -68,7 +68,7 @@ def models(
     from sidechannel.fsio import write_text
     from sidechannel.models import build_model, list_models
     from sidechannel.models.registry import model_class, warn_flat_grid
-    from sidechannel.models.spec import Conv, resolve_spec
+    from sidechannel.models.spec import resolve_spec
     from sidechannel.models.summary import model_size
     from sidechannel.outputs import check_output
 
@@ -100,7 +100,7 @@ def models(
     main_shape = (1, *grid)  # the module's input, channel first
     torch.manual_seed(0)
     # All of them: those that need a convolution (sidechannel.models.base) only where the spec has one.
-    convolves = any(isinstance(layer, Conv) for layer in resolve_spec(spec, main_shape).conv)
+    convolves = resolve_spec(spec, main_shape).has_conv
     rows = []
     for name in arch or [n for n in list_models() if convolves or not model_class(n).needs_conv]:
         model = build_model(name, main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)

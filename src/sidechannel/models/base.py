@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from sidechannel.errors import UserError
-from sidechannel.models.spec import Conv, ResolvedSpec, resolve_spec
+from sidechannel.models.spec import ResolvedSpec, resolve_spec
 
 
 class SideChannelNet(nn.Module):
@@ -32,7 +32,7 @@ class SideChannelNet(nn.Module):
         self.out_dim = int(out_dim)
         self.spec = spec
         self.resolved: ResolvedSpec = resolve_spec(spec, self.main_shape)
-        if self.needs_conv and not any(isinstance(layer, Conv) for layer in self.resolved.conv):
+        if self.needs_conv and not self.resolved.has_conv:
             name = getattr(type(self), "arch_name", type(self).__name__)
             raise UserError(
                 f"{name} needs a convolution in its network: {self.needs_conv}; spec {spec} has none. Give a spec with a "

@@ -30,7 +30,7 @@ from torch.overrides import TorchFunctionMode
 
 from sidechannel.errors import UserError
 from sidechannel.limits import MAX_MODEL_BYTES, short
-from sidechannel.models.spec import Conv, default_spec, resolve_spec
+from sidechannel.models.spec import default_spec, resolve_spec
 from sidechannel.plugins import DuplicateError, track, valid_name, what
 from sidechannel.values import parse_value
 
@@ -153,7 +153,7 @@ def flat_grid_warning(main_shape: tuple[int, ...], spec: str) -> str | None:
     if len(grid) not in (2, 3) or min(grid) < 3:
         return None
     try:
-        if any(isinstance(layer, Conv) for layer in resolve_spec(spec, tuple(main_shape)).conv):
+        if resolve_spec(spec, tuple(main_shape)).has_conv:
             return None
     except UserError:
         return None

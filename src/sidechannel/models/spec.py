@@ -161,6 +161,11 @@ class ResolvedSpec:
         return math.prod(self.shapes[-1])
 
     @property
+    def has_conv(self) -> bool:
+        """Whether the network convolves the grid at all (a spec of F layers alone reads it flat)."""
+        return any(isinstance(layer, Conv) for layer in self.conv)
+
+    @property
     def pool_indices(self) -> list[int]:
         """Position in `conv` of each pooling layer, in order."""
         return [i for i, layer in enumerate(self.conv) if isinstance(layer, Pool)]
