@@ -46,11 +46,9 @@ def train_command(
     """Train one architecture on one problem (see `compare` for all of them)."""
     from sidechannel.config import config_from_dict
     from sidechannel.data import resolve_problem
-    from sidechannel.machine import check_threads, torch_threads
+    from sidechannel.machine import torch_threads
     from sidechannel.runs import run_name
     from sidechannel.train import train
-
-    check_threads(threads)
 
     if resume and out is None:
         raise UserError("--resume needs --out, the run folder to continue")
