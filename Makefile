@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: demo test docs bench gpu-check clean
+.PHONY: demo test unit docs bench gpu-check clean
 
 $(BIN)/sidechannel: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,13 +20,18 @@ $(BIN)/sidechannel: pyproject.toml
 demo: $(BIN)/sidechannel
 	$(BIN)/sidechannel compare 2d-block --preset quick
 
-# Lint and format first (seconds); then two test processes (the CI machine has two cores),
-# the Ray tests going to one of them; then the documentation site, strictly: a broken link
-# or API reference fails the tests.
-test: $(BIN)/sidechannel
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .  # the whole tree: the Markdown pages' code blocks too
-	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1
+# Lint and format first (seconds); then the unit tests on two test processes (the CI machine
+# has two cores); then the tests that run end to end through real processes (signals,
+# kill -9, Ray, DDP, spawned runs: the `processes` marker), the Ray tests going to one
+# worker; then the documentation site, strictly: a broken link or API reference fails.
+# `make unit` is the first two steps alone, for the edit-test loop.
+test: unit
+	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m processes
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
+
+unit: $(BIN)/sidechannel
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .  # the whole tree: the Markdown pages' code blocks too
+	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m "not processes"
 
 # The documentation site (docs/, mkdocs.yml) at http://127.0.0.1:8000, rebuilt on every change.
 docs: $(BIN)/sidechannel

@@ -14,7 +14,7 @@ from typing import Any
 
 from sidechannel.errors import UserError
 from sidechannel.limits import MAX_STEPS, SEED_MAX  # noqa: F401  (SEED_MAX: the commands' bound on a seed)
-from sidechannel.options import CLOCKS, INFERENCE_PRECISIONS, MEMORY_FORMATS, PRECISIONS, SCHEDULES, check_option  # noqa: F401
+from sidechannel.options import CLOCKS, INFERENCE_PRECISIONS, LOSSES, MEMORY_FORMATS, PRECISIONS, SCHEDULES, TARGET_TRANSFORMS, check_option  # noqa: F401
 
 
 @dataclass
@@ -79,6 +79,16 @@ class TrainConfig:
     """Steps of linear learning-rate warm-up from 0 (any schedule)."""
     weight_decay: float = 0.0
     """Decoupled weight decay (AdamW); 0 keeps the paper's Adam."""
+    target_transform: str = "linear"
+    """How a regression target reaches the network: `linear` (the paper's: [0, 1] over the problem's
+    target range), `sqrt` or `log` (the square root, or log(1 + 1000 u) / log(1001), of that u: for a
+    heavy-tailed target, so the many small values are not squeezed next to 0); predictions are mapped
+    back, and the error is in problem units either way. Classification ignores it."""
+    loss: str = "mse"
+    """Regression loss on the transformed target: `mse` (the paper's) or `huber` (quadratic within
+    `huber_delta` of the target, linear beyond, so rare large errors pull less). Classification ignores it."""
+    huber_delta: float = 0.05
+    """Where `huber` turns from quadratic to linear, in the network's units (a fraction of the transformed target's [0, 1])."""
     error_levels: tuple[float, ...] = ()
     """Error levels for time-to-reach; default: the problem's task's (see `Task.default_levels`)."""
     tensorboard: bool = False

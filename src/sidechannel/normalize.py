@@ -4,7 +4,8 @@ score or a value): the one conversion that training, evaluation and prediction s
 
     grid      (B, *grid) 0/1         -> (B, 1, *grid) float 0/1 (the channel axis added)
     side      (B, d) problem units   -> (B, d) float, [-1, 1] over the problem's side range
-    target    regression values      -> [0, 1] over the problem's target range; labels as they are
+    target    regression values      -> [0, 1] over the problem's target range, then the
+                                        run's `target_transform` (sqrt, log); labels as they are
     output    (B, C) logits          -> class index (argmax); (B, 1) -> value in problem units
 
 Your own training loop (docs/guides/own-loop.md) uses the same `Normalizer`, or
@@ -37,20 +38,52 @@ def scale_side(side: np.ndarray, problem: Problem) -> np.ndarray:
     return ((np.asarray(side, dtype=np.float32) - low) * scale - 1).astype(np.float32)
 
 
+# target_transform `log`: u in [0, 1] -> log(1 + LOG_SPAN u) / log(1 + LOG_SPAN), which resolves
+# values down to about 1/LOG_SPAN of the target range.
+LOG_SPAN = 1000.0
+_LOG_NORM = math.log1p(LOG_SPAN)
+
+
+def target_to_network(t: torch.Tensor, low: float, scale: float, transform: str = "linear") -> torch.Tensor:
+    """Regression targets in problem units -> what the network is trained to output:
+    u = (t - low) / scale in [0, 1] over the problem's target range, then `transform`:
+    `linear` u, `sqrt` sqrt(u), `log` log(1 + LOG_SPAN u) / log(1 + LOG_SPAN)."""
+    u = (t.float() - low) / scale
+    if transform == "sqrt":
+        return u.clamp(min=0).sqrt()
+    if transform == "log":
+        return torch.log1p(u.clamp(min=0) * LOG_SPAN) / _LOG_NORM
+    return u
+
+
+def network_to_target(z: torch.Tensor, low: float, scale: float, transform: str = "linear") -> torch.Tensor:
+    """The inverse of `target_to_network` (an output below the transform's 0 maps to the
+    range's low end for sqrt and log); plain tensor arithmetic, so that it traces and exports."""
+    if transform == "sqrt":
+        z = z.clamp(min=0) ** 2
+    elif transform == "log":
+        z = (torch.exp(z.clamp(min=0) * _LOG_NORM) - 1) / LOG_SPAN
+    return z * scale + low
+
+
 class Normalizer:
     """Problem units <-> network units: occupancy as 0/1 floats, side channel to
-    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range.
+    [-1, 1] by the problem's side range, regression targets to [0, 1] by its range and then
+    through `transform` (TrainConfig.target_transform: `target_to_network`).
 
     On CUDA the host arrays go through pinned memory with non-blocking copies, so the
     copy of step t+1 overlaps the compute of step t."""
 
-    def __init__(self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format):
+    def __init__(
+        self, problem: Problem, device: torch.device, layout: torch.memory_format = torch.contiguous_format, transform: str = "linear"
+    ):
         low, scale = side_scaling(*problem.side_range())
         self.side_low = torch.as_tensor(low, device=device)
         self.side_scale = torch.as_tensor(scale, device=device)
         self.regression = not problem.task.classification
         self.t_low, t_high = problem.target_range
         self.t_scale = t_high - self.t_low
+        self.transform = transform
         self.device = device
         self.layout = layout
         self._pin = device.type == "cuda"
@@ -70,12 +103,12 @@ class Normalizer:
 
     def target(self, batch: Batch) -> torch.Tensor:
         t = self._move(batch.target)
-        return ((t.float() - self.t_low) / self.t_scale).unsqueeze(1) if self.regression else t.long()
+        return target_to_network(t, self.t_low, self.t_scale, self.transform).unsqueeze(1) if self.regression else t.long()
 
     def prediction(self, out: torch.Tensor) -> torch.Tensor:
         """Network output -> prediction in problem units (class index or value)."""
         out = out.float()
-        return out[:, 0] * self.t_scale + self.t_low if self.regression else out.argmax(1)
+        return network_to_target(out[:, 0], self.t_low, self.t_scale, self.transform) if self.regression else out.argmax(1)
 
 
 # Cells of main-channel input per inference batch: the first conv stage's output is about

@@ -78,6 +78,8 @@ MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 # The precisions a trained model predicts in (sidechannel.deploy.predict; export and plan go through it).
 INFERENCE_PRECISIONS = ("fp32", "bf16")
 SCHEDULES = ("constant", "cosine", "cosine-time")
+TARGET_TRANSFORMS = ("linear", "sqrt", "log")
+LOSSES = ("mse", "huber")
 CLOCKS = ("wall", "cpu")
 
 
@@ -180,6 +182,9 @@ OPTIONS: dict[str | tuple[str, str], Rule] = {
     "schedule": Choice(SCHEDULES),
     "warmup": Count(0, MAX_STEPS),
     "weight_decay": Real(0, MAX_WEIGHT_DECAY, closed=True),
+    "target_transform": Choice(TARGET_TRANSFORMS),
+    "loss": Choice(LOSSES),
+    "huber_delta": Real(0, 1),
     # In the target's units for regression; a classification level is at most 1 (check_error_levels).
     "error_levels": Real(0, MAX_VALUE),
     "tensorboard": Flag(),

@@ -351,7 +351,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     model = build_model(cfg.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=cfg.spec)
     load_weights(model, state["model"], path, cfg)
     dev = torch.device(device)
-    return model.to(dev).eval(), problem, cfg, Normalizer(problem, dev)
+    return model.to(dev).eval(), problem, cfg, Normalizer(problem, dev, transform=cfg.target_transform)
 
 
 # --------------------------------------------------------------------------- summary.json, predictions.npz

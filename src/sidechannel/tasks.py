@@ -47,11 +47,14 @@ class Task:
         """The network's output size: one score per class, or one value."""
         return num_classes if self.classification else 1
 
-    def loss(self):
-        """The training loss as a torch module: softmax cross-entropy, or mean squared error."""
+    def loss(self, regression: str = "mse", delta: float = 0.05):
+        """The training loss as a torch module: softmax cross-entropy; for regression, mean
+        squared error (`mse`, the paper's) or the Huber loss of `delta` (`huber`)."""
         import torch
 
-        return torch.nn.CrossEntropyLoss() if self.classification else torch.nn.MSELoss()
+        if self.classification:
+            return torch.nn.CrossEntropyLoss()
+        return torch.nn.HuberLoss(delta=delta) if regression == "huber" else torch.nn.MSELoss()
 
     def error(self, pred: np.ndarray, target: np.ndarray) -> float:
         """Error rate, or RMSE in the units of the targets."""

@@ -192,8 +192,8 @@ class Run:
 
         self.train_source, self.val_set = self._data()
         self._test_set: Examples | None = None
-        self.norm = Normalizer(problem, self.device, self.layout)
-        self.criterion = self.task.loss()
+        self.norm = Normalizer(problem, self.device, self.layout, cfg.target_transform)
+        self.criterion = self.task.loss(cfg.loss, cfg.huber_delta)
         self.total = cfg.total_steps(self.train_source.epoch_size)
         self.levels = cfg.error_levels or self.task.default_levels(problem.target_range)
         self.params = sum(p.numel() for p in self.model.parameters())

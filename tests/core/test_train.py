@@ -105,6 +105,7 @@ def _train_in_subprocess(cfg: TrainConfig, run: Path, resume: bool = False) -> s
     [{}, {"precision": "bf16"}, {"online": True, "augment": False, "schedule": "cosine", "warmup": 100, "weight_decay": 0.01}],
     ids=["fp32", "bf16", "online-cosine-adamw"],
 )
+@pytest.mark.processes
 def test_sigkill_then_resume_gives_the_uninterrupted_weights(tmp_path, variant):
     cfg = replace(BASE, steps=800, checkpoint_every=100, eval_every=200, **variant)
     run = tmp_path / "killed"
@@ -175,6 +176,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.processes
 def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     cfg = replace(BASE, steps=20, batch_size=16, eval_every=10, checkpoint_every=10)
     torch.multiprocessing.spawn(ddp_worker, args=(2, _free_port(), asdict(cfg), str(tmp_path / "ddp")), nprocs=2, join=True)
@@ -188,6 +190,7 @@ def test_ddp_two_processes_equal_one_process_on_the_union(tmp_path):
     assert not torch.allclose(init["head.fc.0.weight"], wa["head.fc.0.weight"])
 
 
+@pytest.mark.processes
 def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
     # Each rank's own clock would stop them at different steps and hang the gradient
     # all-reduce; rank 0's reading is broadcast, so both stop together, annealed.
@@ -201,6 +204,7 @@ def test_ddp_ranks_stop_on_rank_zeros_clock_and_agree_on_the_rate(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.processes
 def test_a_stop_signal_saves_a_checkpoint_and_train_resume_finishes_the_run(tmp_path, monkeypatch, capsys, sig):
     """SIGINT or SIGTERM to `sidechannel train` stops it at its next step with a checkpoint
     (the only one: --checkpoint-every is beyond the run), one line saying how to resume, and

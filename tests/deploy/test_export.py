@@ -29,9 +29,9 @@ SMALL = {"activation": ":hidden=16", "hybrid": ":hidden=16", "kernel": ":hidden=
 FAST_ONNX = ("kernel", "activation")  # the per-example convolutions, and the paper's lead architecture
 
 
-def _run(tmp_path: Path, arch: str, problem: str = "toy-lookup-v1") -> Path:
+def _run(tmp_path: Path, arch: str, problem: str = "toy-lookup-v1", **fields) -> Path:
     run = tmp_path / "run"
-    train(replace(TINY, problem=problem, arch=arch), run, progress=False)
+    train(replace(TINY, problem=problem, arch=arch, **fields), run, progress=False)
     return run
 
 
@@ -98,8 +98,9 @@ def test_strided_padded_normalized_layers_export(tmp_path):
     np.testing.assert_allclose(run_torchscript(export_run(run, "torchscript", tmp_path / "m.pt"), main, side), want, rtol=0, atol=1e-5)
 
 
-def test_regression_export_gives_values_in_problem_units(tmp_path):
-    run = _run(tmp_path, "stack", problem="toy-distance-v1")
+@pytest.mark.parametrize("transform", ["linear", "log"])
+def test_regression_export_gives_values_in_problem_units(tmp_path, transform):
+    run = _run(tmp_path, "stack", problem="toy-distance-v1", target_transform=transform)
     predictor = Predictor.from_run(run, device="cpu")
     main, side = _fresh(predictor)
     want = predictor(main, side).value

@@ -38,6 +38,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     for name, cfg in {
         "cls": TINY,
         "reg": replace(TINY, problem="toy-distance-v1"),
+        "reg-log": replace(TINY, problem="toy-distance-v1", target_transform="log", loss="huber"),
         "block": replace(TINY, problem="2d-block-v1", spec="C3/4-M2-F8", steps=3, train_size=100, test_size=50),
     }.items():
         train(cfg, root / name, progress=False)
@@ -51,8 +52,9 @@ def _test_set(run: Path):
 
 
 def test_predictions_equal_the_trainers_own(runs):
-    # predictions.npz comes from the trainer's evaluation path (Normalizer + argmax).
-    for name in ("cls", "reg"):
+    # predictions.npz comes from the trainer's evaluation path (Normalizer + argmax; the
+    # target transform's inverse for "reg-log").
+    for name in ("cls", "reg", "reg-log"):
         p, test = _test_set(runs[name])
         saved = np.load(runs[name] / "predictions.npz")
         got = p(test.main, test.side)

@@ -169,6 +169,7 @@ def test_a_failed_run_is_a_row_and_does_not_stop_the_others(tmp_path, monkeypatc
     assert not (tmp_path / "toy-lookup-v1__mixin__0" / "failed.json").exists()
 
 
+@pytest.mark.processes
 def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
     """Two runs at once in fresh processes give the same runs as one at a time in this one;
     a comparison interrupted in one run resumes it to the uninterrupted result."""
@@ -210,6 +211,7 @@ def test_parallel_jobs_match_one_at_a_time_and_resume(tmp_path, monkeypatch):
 
 
 @pytest.mark.xdist_group("ray")
+@pytest.mark.processes
 def test_ray_executor_gives_the_local_executors_table(tmp_path):
     ray = pytest.importorskip("ray")
     archs = ["baseline", "mixin"]

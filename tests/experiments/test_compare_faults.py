@@ -164,6 +164,7 @@ def test_reproduce_and_recipes_exit_1_when_runs_failed_with_the_report_written(t
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+@pytest.mark.processes
 def test_kill_9_of_compare_ends_its_training_workers(tmp_path):
     """`compare --jobs 2` killed with SIGKILL: both training processes end within seconds,
     and their run locks are free for the next `compare`."""

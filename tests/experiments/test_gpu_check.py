@@ -40,6 +40,7 @@ def script():
     del sys.modules[spec.name]
 
 
+@pytest.mark.processes
 def test_without_a_gpu_every_part_says_it_is_skipped_and_no_results_file_is_written(tmp_path):
     results = SCRIPT.parent / "results" / "gpu_check.json"
     before = results.stat().st_mtime_ns if results.exists() else None
@@ -52,6 +53,7 @@ def test_without_a_gpu_every_part_says_it_is_skipped_and_no_results_file_is_writ
     assert (results.stat().st_mtime_ns if results.exists() else None) == before
 
 
+@pytest.mark.processes
 def test_cpu_smoke_runs_parts_2_and_3_through_the_trainer(tmp_path):
     out = tmp_path / "check.json"
     done = _check("--cpu-smoke", "--json", str(out))

@@ -28,7 +28,10 @@ import sidechannel.train as train_module
 from sidechannel.processes import Interrupted
 from sidechannel.runs import last_step, load_checkpoint, read_comparison, read_metrics, read_summary
 
-pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+pytestmark = [
+    pytest.mark.processes,
+    pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc"),
+]
 
 PACE = "0.05"  # seconds a training step takes at least in the stopped command
 SIZES = ["--train-size", "200", "--val-size", "50", "--test-size", "50", "--eval-subset", "50"]

@@ -88,6 +88,7 @@ def test_a_probe_and_a_failing_block_give_the_callers_count_back(real_threads):
     assert torch.get_num_threads() == 1
 
 
+@pytest.mark.processes
 def test_a_spawned_run_takes_omp_num_threads_not_the_share_of_the_cores(tmp_path, monkeypatch, capsys):
     """The command line end to end (one fresh process for the run): the caller's own count
     no cap here (two, as torch takes two cores), OMP_NUM_THREADS=1 in the environment, the

@@ -114,6 +114,7 @@ def _states_read_only(db: Path) -> list[tuple[int, str]]:
         return []
 
 
+@pytest.mark.processes
 def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     out = tmp_path / "s"
     proc = subprocess.Popen([sys.executable, "-c", _script(out, 4, 400)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -149,6 +150,7 @@ def test_kill_9_mid_study_then_the_same_command_finishes_it(tmp_path):
     assert not any((out / "trials" / f"{r.number:04d}" / "run").exists() for r in reruns)
 
 
+@pytest.mark.processes
 def test_two_processes_on_one_study_reach_the_total_exactly(tmp_path):
     out = tmp_path / "s"
     procs = [subprocess.Popen([sys.executable, "-c", _script(out, 6, 100)], stderr=subprocess.PIPE, text=True) for _ in range(2)]
@@ -161,6 +163,7 @@ def test_two_processes_on_one_study_reach_the_total_exactly(tmp_path):
 
 
 @pytest.mark.xdist_group("ray")
+@pytest.mark.processes
 def test_ray_executor_on_a_local_instance_gives_a_valid_study(tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

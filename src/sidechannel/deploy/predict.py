@@ -32,7 +32,7 @@ from torch import nn
 from sidechannel.config import TrainConfig
 from sidechannel.data import fingerprint
 from sidechannel.errors import UserError
-from sidechannel.normalize import Normalizer
+from sidechannel.normalize import Normalizer, network_to_target
 from sidechannel.precision import autocast, check_inference_precision, pick_device
 from sidechannel.problems import Problem
 from sidechannel.runs import finished_run, load_run, read_source
@@ -49,14 +49,14 @@ class InferenceNet(nn.Module):
         self.regression = not problem.task.classification
         self.register_buffer("side_low", norm.side_low.detach().clone())
         self.register_buffer("side_scale", norm.side_scale.detach().clone())
-        self.t_low, self.t_scale = float(norm.t_low), float(norm.t_scale)
+        self.t_low, self.t_scale, self.transform = float(norm.t_low), float(norm.t_scale), norm.transform
 
     def forward(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
         x = main.float().unsqueeze(1)  # (B, 1, *grid)
         s = (side.float() - self.side_low) * self.side_scale - 1  # (B, d) in [-1, 1]
         out = self.model(x, s).float()
         if self.regression:
-            return out[:, 0] * self.t_scale + self.t_low  # (B,)
+            return network_to_target(out[:, 0], self.t_low, self.t_scale, self.transform)  # (B,)
         return out.softmax(dim=1)  # (B, C)
 
 
