@@ -463,6 +463,7 @@ def _dist(site: Path, name: str, entry_points: str, modules: dict[str, str]) -> 
         path.write_text(text)
 
 
+@pytest.mark.processes
 def test_plugins_are_listed_and_trainable_and_a_broken_one_is_one_line(tmp_path):
     site = tmp_path / "site"
     _dist(

@@ -83,6 +83,7 @@ def test_import_warns_for_a_grid_given_a_network_without_a_convolution(tmp_path,
         assert "the 8x8 grid is read as a flat vector of 64 cells" in result.stderr
 
 
+@pytest.mark.processes
 def test_a_comparison_says_it_once_for_all_its_runs(tmp_path, monkeypatch, capfd):
     """Two runs, each in a fresh process (capfd reads their stderr too): one line."""
     monkeypatch.setenv("OMP_NUM_THREADS", "1")

@@ -220,7 +220,9 @@ _FAST_BUDGETS = {
 #
 # The beyond architectures and their sizes: the transposed-convolution map
 # (`activation-deconv`, the paper's Section VI proposal) and FiLM at their defaults on every
-# problem; the hybrid (activation map + mix-in) with the FC map's hidden width sized so that
+# problem but one: on Simulation the map's default sigmoid keeps the network at chance (its
+# constant 0.5 passes the bare grid through, and there the grid alone says next to nothing;
+# docs/results/plateaus.md), so its map ends in a ReLU there; the hybrid (activation map + mix-in) with the FC map's hidden width sized so that
 # its last layer (hidden x grid cells) holds at most about ten million weights: 1000 on
 # 20x20 (0.4M), 300 on 20^3 and 100x100 (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M).
 _LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film")
@@ -247,7 +249,7 @@ _LONG_BUDGETS = {
     "2d-block": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
     "2d-indep": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
     "3d-block": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
-    "simulation": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "simulation": _long(1800.0, 32, 2000, "efficient", ("activation-deconv:out_act=relu", *_LONG_BEYOND_LARGE[1:])),
     "col2d-f": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
     "col2d-v": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
     "col-arm": _long(3600.0, 16, 1000, "efficient", ("activation-deconv", "hybrid:hidden=100", "film")),
