@@ -39,12 +39,18 @@ VARIANTS = ("linear:mse", "sqrt:mse", "log:mse", "linear:huber")
 BANDS = ((0, 0), (1, 100), (101, 500), (501, 1500), (1501, 4725))  # target values, both ends included
 
 
+def refuse(message: str) -> None:
+    """A bad argument: one line on stderr, exit status 2, before any run starts."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def parse_variants(text: str) -> list[tuple[str, str]]:
     out = []
     for item in text.split(","):
         transform, _, loss = item.partition(":")
         if transform not in TARGET_TRANSFORMS or loss not in LOSSES:
-            sys.exit(f"error: variant {item!r}: give transform:loss, transform one of {TARGET_TRANSFORMS}, loss one of {LOSSES}")
+            refuse(f"variant {item!r}: give transform:loss, transform one of {TARGET_TRANSFORMS}, loss one of {LOSSES}")
         out.append((transform, loss))
     return out
 
@@ -90,7 +96,7 @@ def main() -> None:
     args = ap.parse_args()
     variants = parse_variants(args.variants)
     if not (0 < args.seconds <= 86_400) or not (1 <= args.jobs <= 16):
-        sys.exit("error: --seconds must be in (0, 86400] and --jobs in 1..16")
+        refuse("--seconds must be in (0, 86400] and --jobs in 1..16")
 
     study = args.out / f"{args.arch.replace(':', '_').replace('=', '-')}__{args.seconds:g}s__{args.seed}"
     names = [f"{t}-{loss}" for t, loss in variants]
