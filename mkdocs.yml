@@ -83,7 +83,7 @@ nav:
       - Table II at the fast preset: results/table2-fast.md
       - 2D Block at a longer budget: results/long-runs.md
       - The calibrated variants: results/paperbase.md
-      - "The plateaus explained: Simulation": results/plateaus.md
+      - "The plateaus explained: Simulation, Col Arm": results/plateaus.md
       - Every architecture: results/beyond-the-paper.md
       - Training recipes: results/recipes.md
       - Tuning against comparing: results/tune.md
