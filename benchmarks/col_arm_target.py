@@ -106,9 +106,10 @@ def main() -> None:
             pool.map(lambda nv: train_one(study / nv[0], run_config(args.arch, args.seconds, *nv[1], args.seed)), zip(names, variants))
         )
 
-    rows, reference = [], None
+    rows, reference, machine = [], None, None
     for name, folder in zip(names, folders):
         summary = json.loads((folder / "summary.json").read_text())
+        machine = machine or summary.get("machine", cpu_model())
         saved = np.load(folder / "predictions.npz")
         pred, target = saved["prediction"].astype(np.float64), saved["target"].astype(np.float64)
         err, low, high = REGRESSION.interval(pred, target)
@@ -133,7 +134,7 @@ def main() -> None:
         "arch": args.arch,
         "seconds": args.seconds,
         "seed": args.seed,
-        "machine": json.loads((folders[0] / "summary.json").read_text()).get("machine", cpu_model()),
+        "machine": machine,
         "target": {"zero_share": float(np.mean(target == 0)), "median": float(np.median(target)), "p90": float(np.quantile(target, 0.9))},
         "rows": rows,
         "wall_seconds": time.time() - start,

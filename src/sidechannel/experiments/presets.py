@@ -222,9 +222,10 @@ _FAST_BUDGETS = {
 # (`activation-deconv`, the paper's Section VI proposal) and FiLM at their defaults on every
 # problem but one: on Simulation the map's default sigmoid keeps the network at chance (its
 # constant 0.5 passes the bare grid through, and there the grid alone says next to nothing;
-# docs/results/plateaus.md), so its map ends in a ReLU there; the hybrid (activation map + mix-in) with the FC map's hidden width sized so that
-# its last layer (hidden x grid cells) holds at most about ten million weights: 1000 on
-# 20x20 (0.4M), 300 on 20^3 and 100x100 (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M).
+# docs/results/plateaus.md), so its map ends in a ReLU there; the hybrid (activation map +
+# mix-in) with the FC map's hidden width sized so that its last layer (hidden x grid cells)
+# holds at most about ten million weights: 1000 on 20x20 (0.4M), 300 on 20^3 and 100x100
+# (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M).
 _LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film")
 _LONG_BEYOND_LARGE = ("activation-deconv", "hybrid:hidden=300", "film")
 
