@@ -366,6 +366,21 @@ def read_summary(run_dir: Path) -> dict | None:
     return _json(Path(run_dir) / SUMMARY)
 
 
+def copy_finished_run(src: str | Path, dst: str | Path) -> None:
+    """Copy a finished run's files (its weights too, where it kept them; not the checkpoint
+    before them) from `src` into the run folder `dst`, each atomically and summary.json
+    last: a copy cut off leaves `dst` an unfinished run, never a finished one with files
+    missing."""
+    src, dst = Path(src), Path(dst)
+    if read_summary(src) is None:
+        raise ValueError(f"{src} is not a finished run")
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in (CONFIG, SOURCE, METRICS, PREDICTIONS, CHECKPOINT, SUMMARY):
+        if (src / name).is_file():
+            data = (src / name).read_bytes()
+            atomic_write(dst / name, lambda f, data=data: f.write(data), need=len(data))
+
+
 def finished_summary(run_dir: Path) -> dict:
     """summary.json of a finished run; a folder without one is a UserError."""
     summary = read_summary(run_dir)

@@ -192,3 +192,63 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
     assert sorted(probed) == ["baseline", "mixin"]  # the kept costs plan the re-run: no new probe
     assert {p: p.stat().st_mtime_ns for p in out.glob("cpu*/*/summary.json")} == stamps  # no run trained again
     assert json.loads((out / "scaling.json").read_text())["fits"] == record["fits"] and again == path
+
+
+def test_a_study_reuses_a_finished_comparison_as_one_budget(tmp_path, monkeypatch):
+    from sidechannel.experiments.compare import compare
+
+    probed = use_tiny_timed_preset(monkeypatch)
+    source = tmp_path / "table"
+    compare("toy-lookup-v1", source, preset="tiny-long", archs=["mixin", "baseline", "film"], progress=False, isolate=False, threads=1)
+    assert sorted(probed) == ["baseline", "film", "mixin"]
+    kept = {arch: (source / f"toy-lookup-v1__{arch}__0" / "summary.json").read_bytes() for arch in ("mixin", "baseline")}
+
+    # The comparison's budget (1.5 CPU s) is one of the study's; the other budgets are planned
+    # from its probed costs (no new probe) and trained; its two runs are copied as they are.
+    out = tmp_path / "s"
+    kwargs = dict(archs=["mixin", "baseline"], budgets="0.25,1,2,1.5", preset="tiny-long", progress=False, isolate=False, threads=1)
+    path = scaling("toy-lookup-v1", out, reuse=source, **kwargs)
+    assert sorted(probed) == ["baseline", "film", "mixin"]
+    for arch, summary in kept.items():
+        copied = out / "cpu1.5" / f"toy-lookup-v1__{arch}__0"
+        assert (copied / "summary.json").read_bytes() == summary
+        assert (copied / "predictions.npz").read_bytes() == (source / copied.name / "predictions.npz").read_bytes()
+    assert not (out / "cpu1.5" / "toy-lookup-v1__film__0").exists()  # not one of the study's architectures
+    for seconds in (0.25, 1, 2):
+        assert len(list((out / budget_name(seconds)).glob("*/summary.json"))) == 2  # trained here
+    record = json.loads((out / "scaling.json").read_text())
+    assert record["reused"]["cpu1.5"]["from"] == str(source)
+    assert sorted(record["reused"]["cpu1.5"]["runs"]) == ["toy-lookup-v1__baseline__0", "toy-lookup-v1__mixin__0"]
+    assert sum(p["budget"] == 1.5 and p["state"] == "done" for p in record["runs"]) == 2
+    assert f"trained in {source} and copied here" in path.read_text()
+
+    # A re-run without --reuse keeps the record of where those runs came from.
+    scaling("toy-lookup-v1", out, **kwargs)
+    assert json.loads((out / "scaling.json").read_text())["reused"] == record["reused"]
+
+
+def test_a_reused_comparison_must_be_of_the_study(tmp_path, monkeypatch):
+    from sidechannel.experiments.compare import compare
+
+    use_tiny_timed_preset(monkeypatch)
+    source = tmp_path / "table"
+    compare("toy-lookup-v1", source, preset="tiny-long", archs=["mixin"], progress=False, isolate=False, threads=1)
+    kwargs = dict(archs=["mixin"], preset="tiny-long", progress=False, isolate=False, threads=1)
+    cases = [
+        (dict(reuse=tmp_path, budgets="0.25,1,2"), "not a comparison folder"),
+        (dict(reuse=source, budgets="0.25,1,2"), "its runs had 1.5 CPU s a run, not one of --budgets 0.25,1,2"),
+        (dict(reuse=source, budgets="0.25,1.5,2", preset="long"), "under the tiny-long preset, not long"),
+    ]
+    for i, (given, message) in enumerate(cases):
+        with pytest.raises(UserError, match=message):
+            scaling("toy-lookup-v1", tmp_path / f"s{i}", **{**kwargs, **given})
+        assert not (tmp_path / f"s{i}").exists()
+    with pytest.raises(UserError, match="its runs are of toy-lookup-v1, not"):
+        scaling("toy-distance-v1", tmp_path / "p", reuse=source, budgets="0.25,1.5,2", **kwargs)
+
+    # A source run of another plan (here: another step cap) is refused before anything is copied.
+    config = json.loads((source / "toy-lookup-v1__mixin__0" / "config.json").read_text())
+    (source / "toy-lookup-v1__mixin__0" / "config.json").write_text(json.dumps({**config, "steps": config["steps"] + 1}))
+    with pytest.raises(UserError, match="differs from the study's plan in steps"):
+        scaling("toy-lookup-v1", tmp_path / "d", reuse=source, budgets="0.25,1.5,2", **kwargs)
+    assert not list((tmp_path / "d").glob("cpu*/*/summary.json"))

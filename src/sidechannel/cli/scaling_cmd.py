@@ -38,20 +38,38 @@ def scaling(
             help="Folder, one comparison folder per budget inside; default runs/scaling__{problem}__{preset}__{seeds}. Running again resumes it."
         ),
     ] = None,
+    reuse: Annotated[
+        Optional[Path],
+        typer.Option(
+            help="A finished comparison of PROBLEM under the same preset (e.g. results/table2-long/3d-block-paperbase-v1) "
+            "whose CPU seconds are one of the budgets: its runs of these architectures are copied, not trained again."
+        ),
+    ] = None,
     progress: Annotated[bool, typer.Option(help="Live progress on a terminal; --no-progress: plain lines on stderr.")] = True,
 ) -> None:
     """Train ARCHs on PROBLEM at each CPU-second budget; fit error = a * t^(-b) per architecture; write scaling.md."""
     from sidechannel.experiments.launch import check_run_options, parse_jobs, parse_seeds
-    from sidechannel.experiments.scaling import check_scaling, scaling_folders
+    from sidechannel.experiments.scaling import check_reuse, check_scaling, scaling_folders
     from sidechannel.experiments.scaling import scaling as run_scaling
 
     n_jobs = parse_jobs(jobs)
     seed_list = parse_seeds(seeds)
     check_run_options(preset=preset, jobs=n_jobs, threads=threads, executor="local", device="cpu")
     p, budget_list = check_scaling(problem, archs=arch, budgets=budgets, preset=preset)
+    if reuse is not None:
+        check_reuse(reuse, p, budget_list, preset)
     out = out or Path("runs") / f"scaling__{p.id}__{preset}__{'-'.join(map(str, seed_list))}"
     path = run_scaling(
-        p.id, out, archs=arch, budgets=budget_list, preset=preset, seeds=seed_list, jobs=n_jobs, threads=threads, progress=progress
+        p.id,
+        out,
+        archs=arch,
+        budgets=budget_list,
+        preset=preset,
+        seeds=seed_list,
+        jobs=n_jobs,
+        threads=threads,
+        progress=progress,
+        reuse=reuse,
     )
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")

@@ -292,13 +292,18 @@ def runs_text(pairs: list[tuple[str, int]]) -> str:
     return short(text, 160)
 
 
+def planned_differences(saved: Mapping[str, Any], config: TrainConfig) -> list[str]:
+    """The fields a comparison plans (_PLANNED_FIELDS) in which a run's saved config.json
+    differs from `config`; a field the saved one lacks (written by an older version) agrees."""
+    wanted = asdict(config)
+    return [k for k in _PLANNED_FIELDS if k in saved and saved[k] != wanted[k]]
+
+
 def _check_existing(run: PlannedRun) -> None:
     """A run folder already there is resumed or reused only if it is of the same budget."""
     if not has_config(run.path):
         return
-    saved = read_config(run.path)
-    wanted = asdict(run.config)
-    diff = [k for k in _PLANNED_FIELDS if k in saved and saved[k] != wanted[k]]
+    diff = planned_differences(read_config(run.path), run.config)
     if diff:
         raise UserError(
             f"{run.path} holds a run of another config (differs in {', '.join(diff)}); "

@@ -12,6 +12,12 @@ unfinished ones resume. A folder holds one scaling study: one whose budget folde
 other budgets, architectures or seeds (or another budget's config) is refused before any
 work, so that no report covers only part of what the folder holds.
 
+`reuse` names a finished comparison of the same problem and preset (the `long` preset's
+Table II folder, say) whose CPU seconds are one of the budgets: its runs of the study's
+architectures and seeds are copied into that budget's folder instead of trained again,
+its probed step costs plan every budget (so that the copied runs are the study's own
+plan, which is checked field by field), and the report names where they were trained.
+
 Then scaling.md, scaling.json and scaling.png in the folder: each run's test error with its
 95% interval against the CPU seconds it really took, one curve per architecture, the paper's
 best cell as a line, and per architecture the fit
@@ -25,14 +31,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import plan, plan_on_clock, write_meta
+from sidechannel.experiments.compare import plan, plan_on_clock, planned_differences, write_meta
 from sidechannel.experiments.launch import INTERRUPTED, PlannedRun, check_run_options, execute, parse_seeds, short, threads_per_run
 from sidechannel.experiments.presets import PRESETS
 from sidechannel.experiments.report import run_records, write_report
@@ -42,7 +48,15 @@ from sidechannel.models import parse_arch
 from sidechannel.outputs import SCALING_PREFIX, check_folder_kind, folder_of
 from sidechannel.problems import Problem, get_problem
 from sidechannel.processes import stops_on_signals
-from sidechannel.runs import check_comparison_files, has_comparison, read_comparison, read_predictions
+from sidechannel.runs import (
+    check_comparison_files,
+    copy_finished_run,
+    has_comparison,
+    read_comparison,
+    read_config,
+    read_predictions,
+    read_summary,
+)
 
 SCALING_MD = "scaling.md"
 SCALING_JSON = "scaling.json"
@@ -152,6 +166,47 @@ def check_scaling(problem_id: str, *, archs: Sequence[str], budgets: str | Seque
     return problem, budgets
 
 
+def check_reuse(reuse: str | Path, problem: Problem, budgets: Sequence[float], preset: str) -> dict:
+    """The comparison folder whose runs a study reuses (`reuse`), before any work: one of
+    `problem` under `preset`, on the CPU clock at one of `budgets`, with its probed step
+    costs; returns its compare.json."""
+    reuse = Path(reuse)
+    if not has_comparison(reuse):
+        raise UserError(f"--reuse {reuse}: not a comparison folder (no compare.json); give the folder of a `compare` or `reproduce` run")
+    meta = read_comparison(reuse)
+    config = meta.get("config", {})
+    if meta.get("problem") != problem.id:
+        raise UserError(f"--reuse {reuse}: its runs are of {meta.get('problem')}, not {problem.id}")
+    had = (meta.get("preset") or {}).get("name")
+    if had != preset:
+        raise UserError(f"--reuse {reuse}: its runs are under the {had} preset, not {preset}; give --preset {had}")
+    seconds = config.get("time_limit")
+    if config.get("clock") != "cpu" or seconds not in budgets:
+        had = "no CPU-second budget" if config.get("clock") != "cpu" or seconds is None else f"{seconds:g} CPU s a run"
+        raise UserError(f"--reuse {reuse}: its runs had {had}, not one of --budgets {','.join(f'{b:g}' for b in budgets)}")
+    if not meta.get("costs"):
+        raise UserError(f"--reuse {reuse}: its compare.json keeps no probed step costs, so the study could not plan its runs alike")
+    return meta
+
+
+def _reused(reuse: Path, runs: Sequence[PlannedRun]) -> list[tuple[Path, Path]]:
+    """(source, destination) for each of `runs` not finished yet whose run `reuse` holds
+    finished; a source of another plan (_PLANNED_FIELDS) is refused: it would not be the
+    budget's run."""
+    pairs = []
+    for run in runs:
+        src = reuse / run.path.name
+        if read_summary(run.path) is not None or read_summary(src) is None:
+            continue
+        diff = planned_differences(read_config(src), run.config)
+        if diff:
+            raise UserError(
+                f"--reuse {reuse}: its run {src.name} differs from the study's plan in {', '.join(diff)}; it cannot stand for it"
+            )
+        pairs.append((src, run.path))
+    return pairs
+
+
 # ----------------------------------------------------------------------------- planning and running
 
 
@@ -169,14 +224,15 @@ def plan_scaling(
     seeds: Sequence[int] = (0,),
     threads: int | None = None,
     device: str = "cpu",
+    costs: Mapping[str, dict] | None = None,
 ) -> list[tuple[float, dict, list[PlannedRun]]]:
     """Per budget (ascending): its comparison's meta data (compare.json) and runs, in
     out/cpu{budget}. An architecture's step is probed once, in the smallest budget's plan
     (where the probe's share of the budget is least), and its costs plan the other budgets;
-    a folder that kept costs plans from its own, so that a re-run plans the same runs.
-    Creates nothing."""
+    `costs` (a reused comparison's) are known from the start; a folder that kept costs plans
+    from its own, so that a re-run plans the same runs. Creates nothing."""
     out = Path(out)
-    shared: dict = {}
+    shared: dict = dict(costs or {})
     plans = []
     for seconds in budgets:
         folder = out / budget_name(seconds)
@@ -187,6 +243,8 @@ def plan_scaling(
         else:
             meta, runs = plan_on_clock(problem_id, folder, threads=threads, **kwargs)
         shared = {**meta.get("costs", {}), **shared}
+        if has_comparison(folder) and "reused" in (kept := read_comparison(folder)):
+            meta["reused"] = kept["reused"]  # a re-run without --reuse still says where those runs came from
         plans.append((float(seconds), meta, runs))
     return plans
 
@@ -226,18 +284,22 @@ def scaling(
     progress: bool = True,
     isolate: bool = True,
     device: str = "cpu",
+    reuse: str | Path | None = None,
 ) -> Path:
     """Train `archs` on `problem_id` under `preset` at each of `budgets` CPU seconds per run
     (one comparison folder per budget in `out`, all runs `jobs` at once), then write
     scaling.md, scaling.json and scaling.png; returns scaling.md.
 
-    isolate: train each run in a fresh process (False: one after another in this one)."""
+    isolate: train each run in a fresh process (False: one after another in this one).
+    reuse: a finished comparison whose runs stand for the budget of its CPU seconds (the
+    module's docstring)."""
     problem, budgets = check_scaling(problem_id, archs=archs, budgets=budgets, preset=preset)
     seeds = parse_seeds(list(seeds))
     check_run_options(preset=preset, jobs=jobs, threads=threads, executor="local", device=device)
     out = Path(out)
     check_folder_kind(out, "scaling")
     _check_same_study(out, budgets, archs, seeds)
+    source = None if reuse is None else check_reuse(reuse, problem, budgets, preset)
     plans = plan_scaling(
         problem.id,
         out,
@@ -247,13 +309,24 @@ def scaling(
         seeds=seeds,
         threads=threads_per_run(threads, jobs),
         device=device,
+        costs=None if source is None else source["costs"],
     )
+    copies = []
+    if source is not None:
+        seconds, meta, runs = next(p for p in plans if p[0] == source["config"]["time_limit"])
+        copies = _reused(Path(reuse), runs)
+        if copies:
+            had = meta.get("reused", {}).get("runs", [])
+            names = list(dict.fromkeys([*had, *(dst.name for _, dst in copies)]))
+            meta["reused"] = {"from": str(reuse), "machine": source.get("machine"), "torch": source.get("torch"), "runs": names}
     for name in (SCALING_MD, SCALING_JSON, SCALING_PNG):
         check_file_target(out / name)
     for seconds, _, _ in plans:
         check_comparison_files(out / budget_name(seconds))
     for seconds, meta, _ in plans:
         write_meta(out / budget_name(seconds), meta)
+    for src, dst in copies:
+        copy_finished_run(src, dst)
     execute([run for _, _, runs in plans for run in runs], jobs=jobs, threads=threads, progress=progress, isolate=isolate)
     for seconds, _, _ in plans:
         write_report(out / budget_name(seconds))
@@ -331,6 +404,7 @@ def write_scaling_report(
             "text": _reach_text(law, reach, target, budgets),
         }
     meta = read_comparison(out / budget_name(budgets[0]))
+    reused = {s: m["reused"] for s in budgets if "reused" in (m := read_comparison(out / budget_name(s)))}
 
     names = ", ".join(f"`{budget_name(s)}/`" for s in budgets)
     lines = [
@@ -350,6 +424,11 @@ def write_scaling_report(
             else "The paper has no cell for this problem: no crossing."
         ),
         f"Machine: {meta['machine']}; torch {meta['torch']}.",
+        *[
+            f"Runs in `{budget_name(seconds)}/` trained in {r['from']} and copied here, not trained again "
+            f"({len(r['runs'])} of them; machine: {r['machine']}; torch {r['torch']})."
+            for seconds, r in reused.items()
+        ],
         "",
         "| architecture | budget (CPU s) | seed | CPU s taken | steps | test | 95% interval |",
         "|---|---|---|---|---|---|---|",
@@ -448,6 +527,7 @@ def write_scaling_report(
         },
         "machine": meta["machine"],
         "torch": meta["torch"],
+        "reused": {budget_name(s): r for s, r in reused.items()},
     }
     write_text(out / SCALING_JSON, json.dumps(record, indent=2) + "\n")
     return path
