@@ -211,6 +211,7 @@ OPTIONS: dict[str | tuple[str, str], Rule] = {
     # recipes and scaling
     "seconds": Real(0, MAX_SECONDS),
     "budgets": Text(),
+    "reuse": Text(),  # scaling: a comparison folder whose runs stand for one budget
     # tune
     "trials": Count(1, MAX_TRIALS),
     "total_steps": Count(1, MAX_TOTAL_STEPS),

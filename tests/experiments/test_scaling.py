@@ -95,6 +95,7 @@ CLI_ERRORS = [
     (["2d-block", "--arch", "mixin", "--budgets", "225,900,1800", "--preset", "huge"], "unknown preset 'huge'"),
     (["2d-block", "--arch", "mixin", "--budgets", "225,900,1800", "--jobs", "0"], "--jobs 0"),
     (["2d-block", "--arch", "mixin", "--budgets", "225,900,1800", "--seeds", "x"], "'x' is not a seed"),
+    (["2d-block", "--arch", "mixin", "--budgets", "225,900,1800", "--reuse", "nowhere"], "--reuse nowhere: not a comparison folder"),
 ]
 
 
@@ -122,8 +123,11 @@ def test_the_command_passes_its_options_on(tmp_path, monkeypatch):
 
     monkeypatch.setattr(scaling_module, "scaling", fake)
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "table").mkdir()
+    meta = {"problem": "toy-lookup-v1", "preset": {"name": "long"}, "config": {"time_limit": 900.0, "clock": "cpu"}, "costs": {"mixin": {}}}
+    (tmp_path / "table" / "compare.json").write_text(json.dumps(meta))
     args = ["scaling", "toy-lookup", "--arch", "mixin", "--arch", "film", "--budgets", "1800,225,900", "--seeds", "0,1", "--jobs", "2"]
-    result = CliRunner().invoke(app, [*args, "--threads", "1", "--no-progress"])
+    result = CliRunner().invoke(app, [*args, "--threads", "1", "--no-progress", "--reuse", "table"])
     assert result.exit_code == 0, result.output
     assert seen["problem"] == "toy-lookup-v1" and str(seen["out"]) == "runs/scaling__toy-lookup-v1__long__0-1"
     assert (seen["archs"], seen["budgets"], seen["seeds"], seen["jobs"], seen["threads"]) == (
@@ -133,7 +137,7 @@ def test_the_command_passes_its_options_on(tmp_path, monkeypatch):
         2,
         1,
     )
-    assert seen["preset"] == "long" and seen["progress"] is False
+    assert seen["preset"] == "long" and seen["progress"] is False and str(seen["reuse"]) == "table"
 
 
 # --------------------------------------------------------------------------- a tiny study, end to end
