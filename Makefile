@@ -22,16 +22,17 @@ demo: $(BIN)/sidechannel
 
 # Lint and format first (seconds); then the unit tests on two test processes (the CI machine
 # has two cores); then the tests that run end to end through real processes (signals,
-# kill -9, Ray, DDP, spawned runs: the `processes` marker), the Ray tests going to one
-# worker; then the documentation site, strictly: a broken link or API reference fails.
+# kill -9, Ray, DDP, spawned runs: the `processes` marker) and whole multi-run studies on the
+# toy problems (reproduce, tune, scaling, recipes: the `studies` marker), the Ray tests going
+# to one worker; then the documentation site, strictly: a broken link or API reference fails.
 # `make unit` is the first two steps alone, for the edit-test loop.
 test: unit
-	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m processes
+	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m "processes or studies"
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -q -d build/site
 
 unit: $(BIN)/sidechannel
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .  # the whole tree: the Markdown pages' code blocks too
-	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m "not processes"
+	$(BIN)/pytest -q -n 2 --dist loadgroup --maxschedchunk 1 -m "not processes and not studies"
 
 # The documentation site (docs/, mkdocs.yml) at http://127.0.0.1:8000, rebuilt on every change.
 docs: $(BIN)/sidechannel

@@ -27,13 +27,24 @@ floors  What the side channel alone, and the start-goal segment, tell on a Simul
         (its length, the triangles it meets, the fraction of it inside them, where it
         first enters one). The privileged model is an attainable error, so the Bayes error
         of grid + side is at most about that.
+oracle  Does the efficient network, its stride-4 stem included, see what the label depends
+        on, once it is shown where to look? mix-in (the side channel joins after the convs)
+        trained on the grid itself (the plateau's control) and on the grid times an oracle
+        activation map: 1 on the cells the straight segment start -> goal passes through
+        (sampled at 400 points), or on those and their 8 neighbours, 0 elsewhere; the same
+        on a stem of stride 2 (4 times the cells after it). `--oracle-steps` steps of 32
+        from a pool of `--oracle-pool` examples (Adam 1e-3, no schedule), validation error
+        on 2,000 other examples. An oracle run far below the control means the network can
+        read the obstacles along the path and the plateau is the map that is not learned;
+        one on the control's level means the network (its stem) loses them.
 
 Prints the tables and writes benchmarks/results/simulation_probe.json (with the CPU
 seconds of each section and the machine); with `--only`, the sections run replace theirs
 in that file and the others stay. One torch thread.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/simulation_probe.py [--problem simulation-paperbase]
-        [--queries 200] [--scenes 200] [--train 40000] [--steps 600] [--only map grads train floors]
+        [--queries 200] [--scenes 200] [--train 40000] [--steps 600] [--oracle-steps 3000]
+        [--oracle-pool 30000] [--only map grads train floors oracle]
 """
 
 from __future__ import annotations
@@ -265,7 +276,70 @@ def section_floors(pid: str, queries: int, scenes: int, train: int) -> dict:
     return out
 
 
-SECTIONS = ["map", "grads", "train", "floors"]
+def segment_cells(side: np.ndarray, shape: tuple[int, int], samples: int = 400, near: bool = False) -> np.ndarray:
+    """(n, *shape) uint8: 1 on the cells the segment (x0, y0) -> (x1, y1) passes through
+    (cell (i, j) is [i, i+1) x [j, j+1)), sampled at `samples` points; `near`: those cells
+    and their 8 neighbours."""
+    n = len(side)
+    t = (np.arange(samples) + 0.5) / samples
+    start, goal = side[:, None, :2].astype(np.float64), side[:, None, 2:].astype(np.float64)
+    cells = np.clip(np.floor(start + t[None, :, None] * (goal - start)).astype(np.int64), 0, np.array(shape) - 1)
+    mask = np.zeros((n, *shape), np.uint8)
+    mask[np.repeat(np.arange(n), samples), cells[..., 0].ravel(), cells[..., 1].ravel()] = 1
+    if near:
+        padded = np.pad(mask, ((0, 0), (1, 1), (1, 1)))
+        mask = np.max([padded[:, 1 + di : 1 + di + shape[0], 1 + dj : 1 + dj + shape[1]] for di in (-1, 0, 1) for dj in (-1, 0, 1)], axis=0)
+    return mask
+
+
+ORACLE_VARIANTS = [  # label, what multiplies the grid (None: nothing), network
+    ("grid (control)", None, "efficient"),
+    ("grid x segment cells", "path", "efficient"),
+    ("grid x segment cells and neighbours", "near", "efficient"),
+    ("grid x segment cells, stem stride 2", "path", "C4/16s2n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100"),
+]
+
+
+def section_oracle(pid: str, steps: int, pool_size: int, evals: int = 4) -> list[dict]:
+    p = get_problem(pid)
+    rng = np.random.default_rng(7)
+    pool, val = p.generate(pool_size, rng), p.generate(2000, rng)
+    norm = Normalizer(p, torch.device("cpu"))
+    val_y = torch.as_tensor(val.target)
+    masks = {kind: (segment_cells(pool.side, p.grid_shape, near=kind == "near"), segment_cells(val.side, p.grid_shape, near=kind == "near"))
+             for kind in ("path", "near")}  # fmt: skip
+    rows = []
+    for label, kind, spec in ORACLE_VARIANTS:
+        torch.manual_seed(0)
+        model = build_model("mixin", main_shape=p.main_shape, side_dim=p.side_dim, out_dim=p.out_dim, spec=problem_spec(p, spec))
+        train_main = pool.main if kind is None else pool.main * masks[kind][0]
+        val_main, val_side = norm.inputs(
+            Batch(main=val.main if kind is None else val.main * masks[kind][1], side=val.side, target=val.target)
+        )
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        order = np.random.default_rng(0).permutation(np.resize(np.arange(pool_size), steps * 32))
+        t0, row = time.process_time(), dict(variant=label, spec=spec)
+        for step in range(steps):
+            rows_i = order[32 * step : 32 * step + 32]
+            batch = Batch(main=train_main[rows_i], side=pool.side[rows_i], target=pool.target[rows_i])
+            main, side = norm.inputs(batch)
+            loss = nn.functional.cross_entropy(model(main, side), norm.target(batch))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if (step + 1) % (steps // evals) == 0:
+                model.eval()
+                with torch.no_grad():
+                    out = torch.cat([model(val_main[i : i + 250], val_side[i : i + 250]) for i in range(0, len(val_y), 250)])
+                model.train()
+                row[f"error@{step + 1}"] = float((out.argmax(1) != val_y).float().mean())
+        row["cpu_s"] = time.process_time() - t0
+        rows.append(row)
+        print(rows[-1], flush=True)
+    return rows
+
+
+SECTIONS = ["map", "grads", "train", "floors", "oracle"]
 
 
 def table(rows: list[dict]) -> str:
@@ -283,6 +357,8 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=200, help="side-only Bayes: scenes per query")
     ap.add_argument("--train", type=int, default=40000, help="training examples of the MLPs (a quarter more to test)")
     ap.add_argument("--steps", type=int, default=600, help="train: steps per variant")
+    ap.add_argument("--oracle-steps", type=int, default=3000, help="oracle: steps per variant")
+    ap.add_argument("--oracle-pool", type=int, default=30000, help="oracle: training examples (reused when the steps need more)")
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=SECTIONS)
     ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "simulation_probe.json")
     args = ap.parse_args()
@@ -298,6 +374,8 @@ def main() -> None:
             rows = section_grads(args.problem)
         elif name == "train":
             rows = section_train(args.problem, args.steps)
+        elif name == "oracle":
+            rows = section_oracle(args.problem, args.oracle_steps, args.oracle_pool)
         else:
             rows = [section_floors(args.problem, args.queries, args.scenes, args.train)]
         result[name] = dict(rows=rows, cpu_s=time.process_time() - t0)

@@ -1,5 +1,5 @@
 """How long the test suite takes on this machine: each tier of `make test` (the unit tests,
-then the `processes` tier), its wall time, the CPU seconds of its process tree and the test
+then the tier of the `processes` and `studies` tests), its wall time, the CPU seconds of its process tree and the test
 counts, with the CPU named (`lscpu` model and speed flags). The budget is the unit tier's:
 at most 5 minutes of pytest on a 2-core CPU without bf16 (docs/development.md).
 
@@ -24,7 +24,7 @@ from sidechannel.machine import cpu_features, machine_description
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTEST = [sys.executable, "-m", "pytest", "-q", "-n", "2", "--dist", "loadgroup", "--maxschedchunk", "1", "-p", "no:cacheprovider"]
-TIERS = {"unit": ["-m", "not processes"], "processes": ["-m", "processes"]}
+TIERS = {"unit": ["-m", "not processes and not studies"], "processes": ["-m", "processes or studies"]}
 BUDGET_S = 300.0  # the unit tier's, on a 2-core CPU without bf16
 
 

@@ -138,6 +138,7 @@ def _toy_file(path: Path, seed: int = 0, n: int = 1200) -> Path:
 TINY = {"steps": 120, "eval_every": 20, "eval_subset": 100, "smooth": 3, "time_limit": None, "test_size": 200, "val_size": 200}
 
 
+@pytest.mark.studies
 def test_the_choice_never_reads_the_test_set(tmp_path):
     """Two comparisons on files that differ only in the test rows' labels: the curves, the
     validation errors and the chosen architecture are the same; the test errors are not."""

@@ -97,6 +97,7 @@ def test_the_command_line_refuses_in_one_line_and_exits_2(tmp_path, monkeypatch,
 # --------------------------------------------------------------------------- reproduce
 
 
+@pytest.mark.studies
 def test_reproduce_takes_one_problem_at_a_time_into_one_folder(tmp_path, monkeypatch):
     """As the long campaign runs: one problem, then another, then all of them for the table;
     each problem's runs are trained once. Another budget is refused for a problem there."""
@@ -183,6 +184,7 @@ def test_scaling_refuses_a_folder_of_another_study(tmp_path, monkeypatch):
 SMALL = {"train_size": 300, "val_size": 50, "test_size": 50, "eval_every": 10, "eval_subset": 50, "smooth": 2}
 
 
+@pytest.mark.studies
 def test_two_studies_in_one_folder_keep_their_trials_and_reports_apart(tmp_path):
     optuna = pytest.importorskip("optuna")
     from sidechannel.experiments.tune import tune

@@ -27,6 +27,7 @@ def test_recipes_are_what_they_say():
     assert recipe_overrides("fast", fixed, 100)["augment"] is False  # no symmetry group: no augmentation
 
 
+@pytest.mark.studies
 def test_a_recipe_comparison_writes_its_report(tmp_path):
     path = recipe_comparison(
         "2d-block",

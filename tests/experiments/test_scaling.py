@@ -143,6 +143,7 @@ def test_the_command_passes_its_options_on(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------- a tiny study, end to end
 
 
+@pytest.mark.studies
 def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_path, monkeypatch):
     probed = use_tiny_timed_preset(monkeypatch)
     monkeypatch.setattr(toy_problem.ToyLookup, "paper_errors", {"mixin": 0.3, "kernel": 0.25, "stack": None})
@@ -198,36 +199,40 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
     assert json.loads((out / "scaling.json").read_text())["fits"] == record["fits"] and again == path
 
 
+@pytest.mark.studies
 def test_a_study_reuses_a_finished_comparison_as_one_budget(tmp_path, monkeypatch):
     from sidechannel.experiments.compare import compare
 
     probed = use_tiny_timed_preset(monkeypatch)
     source = tmp_path / "table"
-    compare("toy-lookup-v1", source, preset="tiny-long", archs=["mixin", "baseline", "film"], progress=False, isolate=False, threads=1)
-    assert sorted(probed) == ["baseline", "film", "mixin"]
-    kept = {arch: (source / f"toy-lookup-v1__{arch}__0" / "summary.json").read_bytes() for arch in ("mixin", "baseline")}
+    compare("toy-lookup-v1", source, preset="tiny-long", archs=["mixin", "baseline"], progress=False, isolate=False, threads=1)
+    assert sorted(probed) == ["baseline", "mixin"]
+    kept = source / "toy-lookup-v1__mixin__0"
 
     # The comparison's budget (1.5 CPU s) is one of the study's; the other budgets are planned
-    # from its probed costs (no new probe) and trained; its two runs are copied as they are.
+    # from its probed costs (no new probe) and trained; its run of the study's architecture is
+    # copied as it is, the other architecture's is not.
     out = tmp_path / "s"
-    kwargs = dict(archs=["mixin", "baseline"], budgets="0.25,1,2,1.5", preset="tiny-long", progress=False, isolate=False, threads=1)
+    kwargs = dict(archs=["mixin"], budgets="0.1875,0.5,1.5", preset="tiny-long", progress=False, isolate=False, threads=1)
     path = scaling("toy-lookup-v1", out, reuse=source, **kwargs)
-    assert sorted(probed) == ["baseline", "film", "mixin"]
-    for arch, summary in kept.items():
-        copied = out / "cpu1.5" / f"toy-lookup-v1__{arch}__0"
-        assert (copied / "summary.json").read_bytes() == summary
-        assert (copied / "predictions.npz").read_bytes() == (source / copied.name / "predictions.npz").read_bytes()
-    assert not (out / "cpu1.5" / "toy-lookup-v1__film__0").exists()  # not one of the study's architectures
-    for seconds in (0.25, 1, 2):
-        assert len(list((out / budget_name(seconds)).glob("*/summary.json"))) == 2  # trained here
+    assert sorted(probed) == ["baseline", "mixin"]
+    copied = out / "cpu1.5" / kept.name
+    for name in ("summary.json", "predictions.npz", "metrics.jsonl", "config.json"):
+        assert (copied / name).read_bytes() == (kept / name).read_bytes(), name
+    assert not (out / "cpu1.5" / "toy-lookup-v1__baseline__0").exists()
+    for seconds in (0.1875, 0.5):
+        assert [r.parent.name for r in (out / budget_name(seconds)).glob("*/summary.json")] == [kept.name]  # trained here
     record = json.loads((out / "scaling.json").read_text())
-    assert record["reused"]["cpu1.5"]["from"] == str(source)
-    assert sorted(record["reused"]["cpu1.5"]["runs"]) == ["toy-lookup-v1__baseline__0", "toy-lookup-v1__mixin__0"]
-    assert sum(p["budget"] == 1.5 and p["state"] == "done" for p in record["runs"]) == 2
+    assert record["reused"] == {
+        "cpu1.5": {"from": str(source), "machine": record["machine"], "torch": record["torch"], "runs": [kept.name]}
+    }
+    assert [p["state"] for p in record["runs"]] == ["done"] * 3
     assert f"trained in {source} and copied here" in path.read_text()
 
-    # A re-run without --reuse keeps the record of where those runs came from.
+    # A re-run without --reuse trains nothing and keeps the record of where that run came from.
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("cpu*/*/summary.json")}
     scaling("toy-lookup-v1", out, **kwargs)
+    assert {p: p.stat().st_mtime_ns for p in out.glob("cpu*/*/summary.json")} == stamps
     assert json.loads((out / "scaling.json").read_text())["reused"] == record["reused"]
 
 

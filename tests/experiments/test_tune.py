@@ -36,6 +36,7 @@ def _study(out: Path, name: str = "toy-lookup-v1"):
     return optuna.load_study(study_name=name, storage=f"sqlite:///{out / 'study.db'}")
 
 
+@pytest.mark.studies
 def test_a_small_study_improves_on_its_first_trial(tmp_path):
     report = tune("toy-lookup", tmp_path / "s", trials=6, steps=150, overrides=SMALL, progress=False, isolate=False, start_from="none")
     trials = _study(tmp_path / "s").trials
@@ -54,6 +55,7 @@ def test_a_small_study_improves_on_its_first_trial(tmp_path):
     assert len(_study(tmp_path / "s").trials) == 6
 
 
+@pytest.mark.studies
 def test_the_test_set_is_never_read_before_the_end(tmp_path, monkeypatch):
     """During the trials the test set's targets are NaN: had any trial (or the pruner, or the
     choice) read them, a value would be NaN. The best trial's test error, read at the end
@@ -296,6 +298,7 @@ def test_recover_leaves_alone_a_trial_that_finished_after_the_list_was_read(tmp_
     assert trials[2].user_attrs["run"] == f"trials/{dead.number:04d}/run"  # the rerun resumes the dead trial's run folder
 
 
+@pytest.mark.studies
 def test_start_from_paper_queues_compares_set_first(tmp_path):
     """The first trials are compare's quick-preset set (the baseline aside: the space has no
     grid-only family), written out by hand, at the budget's training settings."""

@@ -67,6 +67,7 @@ def default_study(tmp_path_factory):
     return root
 
 
+@pytest.mark.studies
 def test_the_default_study_runs_the_known_good_set_first(default_study):
     trials = _trials(default_study / "s")
     archs = [t.user_attrs["config"]["arch"] for t in trials]
@@ -80,6 +81,7 @@ def test_the_default_study_runs_the_known_good_set_first(default_study):
     assert cli == inspect.signature(tune_module.tune).parameters["start_from"].default == "known-good"
 
 
+@pytest.mark.studies
 def test_a_study_shorter_than_the_set_runs_its_head_and_says_what_stays_queued(tmp_path):
     tune_module.tune("toy-lookup", tmp_path / "s", trials=2, steps=10, overrides=TINY, progress=False, isolate=False)
     trials = _trials(tmp_path / "s")
