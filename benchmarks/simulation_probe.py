@@ -37,6 +37,9 @@ oracle  Does the efficient network, its stride-4 stem included, see what the lab
         on 2,000 other examples. An oracle run far below the control means the network can
         read the obstacles along the path and the plateau is the map that is not learned;
         one on the control's level means the network (its stem) loses them.
+learned The learned maps on the oracle section's examples, steps and validation set:
+        activation-deconv with `out_act=relu`, and activation-coord (one MLP of a cell's
+        coordinates and the side channel, at every 2x2 block).
 
 Prints the tables and writes benchmarks/results/simulation_probe.json (with the CPU
 seconds of each section and the machine); with `--only`, the sections run replace theirs
@@ -44,7 +47,7 @@ in that file and the others stay. One torch thread.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/simulation_probe.py [--problem simulation-paperbase]
         [--queries 200] [--scenes 200] [--train 40000] [--steps 600] [--oracle-steps 3000]
-        [--oracle-pool 30000] [--only map grads train floors oracle]
+        [--oracle-pool 30000] [--only map grads train floors oracle learned]
 """
 
 from __future__ import annotations
@@ -292,33 +295,38 @@ def segment_cells(side: np.ndarray, shape: tuple[int, int], samples: int = 400, 
     return mask
 
 
-ORACLE_VARIANTS = [  # label, what multiplies the grid (None: nothing), network
-    ("grid (control)", None, "efficient"),
-    ("grid x segment cells", "path", "efficient"),
-    ("grid x segment cells and neighbours", "near", "efficient"),
-    ("grid x segment cells, stem stride 2", "path", "C4/16s2n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100"),
+ORACLE_VARIANTS = [  # label, architecture, what multiplies the grid (None: nothing), network
+    ("grid (control)", "mixin", None, "efficient"),
+    ("grid x segment cells", "mixin", "path", "efficient"),
+    ("grid x segment cells and neighbours", "mixin", "near", "efficient"),
+    ("grid x segment cells, stem stride 2", "mixin", "path", "C4/16s2n-C3/32p-M2-C3/64p-C3/64s2p-F100-F100"),
+]
+LEARNED_VARIANTS = [  # the maps that are learned, on the oracle section's examples and steps
+    ("activation-deconv, relu", "activation-deconv:out_act=relu", None, "efficient"),
+    ("activation-coord, stride 2", "activation-coord:stride=2", None, "efficient"),
 ]
 
 
-def section_oracle(pid: str, steps: int, pool_size: int, evals: int = 4) -> list[dict]:
+def section_oracle(pid: str, steps: int, pool_size: int, variants: list[tuple], evals: int = 4) -> list[dict]:
     p = get_problem(pid)
     rng = np.random.default_rng(7)
     pool, val = p.generate(pool_size, rng), p.generate(2000, rng)
     norm = Normalizer(p, torch.device("cpu"))
     val_y = torch.as_tensor(val.target)
+    kinds = {kind for _, _, kind, _ in variants if kind is not None}
     masks = {kind: (segment_cells(pool.side, p.grid_shape, near=kind == "near"), segment_cells(val.side, p.grid_shape, near=kind == "near"))
-             for kind in ("path", "near")}  # fmt: skip
+             for kind in kinds}  # fmt: skip
     rows = []
-    for label, kind, spec in ORACLE_VARIANTS:
+    for label, arch, kind, spec in variants:
         torch.manual_seed(0)
-        model = build_model("mixin", main_shape=p.main_shape, side_dim=p.side_dim, out_dim=p.out_dim, spec=problem_spec(p, spec))
+        model = build_model(arch, main_shape=p.main_shape, side_dim=p.side_dim, out_dim=p.out_dim, spec=problem_spec(p, spec))
         train_main = pool.main if kind is None else pool.main * masks[kind][0]
         val_main, val_side = norm.inputs(
             Batch(main=val.main if kind is None else val.main * masks[kind][1], side=val.side, target=val.target)
         )
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         order = np.random.default_rng(0).permutation(np.resize(np.arange(pool_size), steps * 32))
-        t0, row = time.process_time(), dict(variant=label, spec=spec)
+        t0, row = time.process_time(), dict(variant=label, arch=arch, spec=spec)
         for step in range(steps):
             rows_i = order[32 * step : 32 * step + 32]
             batch = Batch(main=train_main[rows_i], side=pool.side[rows_i], target=pool.target[rows_i])
@@ -339,7 +347,7 @@ def section_oracle(pid: str, steps: int, pool_size: int, evals: int = 4) -> list
     return rows
 
 
-SECTIONS = ["map", "grads", "train", "floors", "oracle"]
+SECTIONS = ["map", "grads", "train", "floors", "oracle", "learned"]
 
 
 def table(rows: list[dict]) -> str:
@@ -374,8 +382,10 @@ def main() -> None:
             rows = section_grads(args.problem)
         elif name == "train":
             rows = section_train(args.problem, args.steps)
-        elif name == "oracle":
-            rows = section_oracle(args.problem, args.oracle_steps, args.oracle_pool)
+        elif name in ("oracle", "learned"):
+            rows = section_oracle(
+                args.problem, args.oracle_steps, args.oracle_pool, ORACLE_VARIANTS if name == "oracle" else LEARNED_VARIANTS
+            )
         else:
             rows = [section_floors(args.problem, args.queries, args.scenes, args.train)]
         result[name] = dict(rows=rows, cpu_s=time.process_time() - t0)

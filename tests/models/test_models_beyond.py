@@ -79,6 +79,64 @@ def test_deconv_map_parameters_by_hand_and_against_the_fc_map():
     assert n_params(big.map_net) < 1.5 * n_params(deconv.map_net)
 
 
+# --- activation-coord --------------------------------------------------------------
+
+
+def naive_coord_map(model, side: torch.Tensor, centre_of) -> torch.Tensor:
+    """The per-cell MLP evaluated cell by cell, on the concatenation [coordinates, side]
+    with the two first-layer matrices joined into one: a second method for the map."""
+    net = model.map_net
+    first = torch.nn.Linear(net.coord_in.in_features + net.side_in.in_features, net.coord_in.out_features)
+    with torch.no_grad():
+        first.weight.copy_(torch.cat([net.coord_in.weight, net.side_in.weight], dim=1))
+        first.bias.copy_(net.coord_in.bias)
+    c, *spatial = model.main_shape
+    out = torch.empty(side.shape[0], c, *spatial)
+    for index in torch.cartesian_prod(*[torch.arange(n) for n in spatial]).reshape(-1, len(spatial)).tolist():
+        x = torch.tensor(centre_of(index, spatial), dtype=torch.float32).expand(side.shape[0], -1)
+        value = net.rest(torch.relu(first(torch.cat([x, side], dim=1))))  # (B, c)
+        out[(slice(None), slice(None), *index)] = value
+    return out
+
+
+def test_coord_map_equals_the_mlp_evaluated_cell_by_cell():
+    torch.manual_seed(0)
+    model = build_model("activation-coord", main_shape=(1, 5, 4), side_dim=3, out_dim=2, spec="C2/2-F4")
+    side = side_batch(3, 3)
+    centre = lambda index, spatial: [-1 + (2 * i + 1) / n for i, n in zip(index, spatial)]  # noqa: E731
+    with torch.no_grad():
+        torch.testing.assert_close(model.map_net(side), naive_coord_map(model, side, centre))
+    amap = model.activation_map(side)
+    assert amap.shape == (3, 1, 5, 4) and (amap >= 0).all()  # relu by default
+    assert not torch.allclose(amap[0], amap[1])  # it depends on the side input
+
+
+def test_coord_map_with_a_stride_gives_each_block_its_centre_value():
+    """Blocks of 2 cells per axis on a 5x3x3 grid, the last block of each axis one cell:
+    every cell takes the MLP's value at its block's mid-point, counted by hand."""
+    torch.manual_seed(0)
+    model = build_model("activation-coord", main_shape=(1, 5, 3, 3), side_dim=2, out_dim=1, spec="C2/2-F4", stride=2)
+    side = side_batch(2, 2)
+
+    def centre(index, spatial):
+        lo = [2 * (i // 2) for i in index]
+        return [(a + min(a + 2, n)) / n - 1 for a, n in zip(lo, spatial)]
+
+    with torch.no_grad():
+        torch.testing.assert_close(model.map_net(side), naive_coord_map(model, side, centre))
+    # Its parameters do not grow with the grid.
+    big = build_model("activation-coord", main_shape=(1, 100, 100), side_dim=4, out_dim=1, spec="C7/4-M8-F8")
+    small = build_model("activation-coord", main_shape=(1, 20, 20), side_dim=4, out_dim=1, spec="C3/4-M2-F8")
+    assert n_params(big.map_net) == n_params(small.map_net) == (2 * 32 + 32) + 4 * 32 + (32 * 32 + 32) + (32 + 1)
+
+
+def test_coord_map_options_are_checked():
+    with pytest.raises(UserError, match="stride must be >= 1"):
+        build_model("activation-coord", **BLOCK_2D, stride=0)
+    with pytest.raises(UserError, match="out_act must be one of"):
+        build_model("activation-coord", **BLOCK_2D, out_act="tanh")
+
+
 # --- hybrid ------------------------------------------------------------------------
 
 
