@@ -304,6 +304,8 @@ ORACLE_VARIANTS = [  # label, architecture, what multiplies the grid (None: noth
 LEARNED_VARIANTS = [  # the maps that are learned, on the oracle section's examples and steps
     ("activation-deconv, relu", "activation-deconv:out_act=relu", None, "efficient"),
     ("activation-coord, stride 2", "activation-coord:stride=2", None, "efficient"),
+    ("activation-coord, stride 2, bilinear", "activation-coord:stride=2,bilinear=true", None, "efficient"),
+    ("activation-coord, stride 2, bilinear, hidden 64", "activation-coord:stride=2,bilinear=true,hidden=64", None, "efficient"),
 ]
 
 

@@ -94,14 +94,18 @@ def naive_coord_map(model, side: torch.Tensor, centre_of) -> torch.Tensor:
     out = torch.empty(side.shape[0], c, *spatial)
     for index in torch.cartesian_prod(*[torch.arange(n) for n in spatial]).reshape(-1, len(spatial)).tolist():
         x = torch.tensor(centre_of(index, spatial), dtype=torch.float32).expand(side.shape[0], -1)
-        value = net.rest(torch.relu(first(torch.cat([x, side], dim=1))))  # (B, c)
+        h = first(torch.cat([x, side], dim=1))
+        if net.coord_gate is not None:  # the bilinear terms, cell by cell
+            h = h + net.coord_gate(x) * net.side_gate(side)
+        value = net.rest(torch.relu(h))  # (B, c)
         out[(slice(None), slice(None), *index)] = value
     return out
 
 
-def test_coord_map_equals_the_mlp_evaluated_cell_by_cell():
+@pytest.mark.parametrize("bilinear", [False, True])
+def test_coord_map_equals_the_mlp_evaluated_cell_by_cell(bilinear):
     torch.manual_seed(0)
-    model = build_model("activation-coord", main_shape=(1, 5, 4), side_dim=3, out_dim=2, spec="C2/2-F4")
+    model = build_model("activation-coord", main_shape=(1, 5, 4), side_dim=3, out_dim=2, spec="C2/2-F4", bilinear=bilinear)
     side = side_batch(3, 3)
     centre = lambda index, spatial: [-1 + (2 * i + 1) / n for i, n in zip(index, spatial)]  # noqa: E731
     with torch.no_grad():

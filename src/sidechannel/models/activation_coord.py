@@ -53,7 +53,7 @@ class CoordMap(nn.Module):
     the centre of every block of `stride` cells per axis, each block's value given to all
     its cells."""
 
-    def __init__(self, side_dim: int, main_shape: tuple[int, ...], *, hidden: int, depth: int, stride: int = 1):
+    def __init__(self, side_dim: int, main_shape: tuple[int, ...], *, hidden: int, depth: int, stride: int = 1, bilinear: bool = False):
         super().__init__()
         c, *spatial = main_shape
         self.spatial, self.stride = tuple(spatial), stride
@@ -61,10 +61,17 @@ class CoordMap(nn.Module):
         self.register_buffer("centres", block_centres(self.spatial, stride), persistent=False)  # (N, ndim)
         self.coord_in = nn.Linear(len(spatial), hidden)
         self.side_in = nn.Linear(side_dim, hidden, bias=False)
+        # bilinear: each hidden unit also sees (p . x)(q . side), products of a coordinate and a
+        # side input, which a cross product such as (goal - start) x (cell - start) is made of.
+        self.coord_gate = nn.Linear(len(spatial), hidden, bias=False) if bilinear else None
+        self.side_gate = nn.Linear(side_dim, hidden, bias=False) if bilinear else None
         self.rest = mlp(hidden, [hidden] * (depth - 1), c)
 
     def forward(self, side: torch.Tensor) -> torch.Tensor:
-        h = self.coord_in(self.centres.to(side.dtype))[None] + self.side_in(side)[:, None]  # (B, N, hidden)
+        x = self.centres.to(side.dtype)
+        h = self.coord_in(x)[None] + self.side_in(side)[:, None]  # (B, N, hidden)
+        if self.coord_gate is not None:
+            h = h + self.coord_gate(x)[None] * self.side_gate(side)[:, None]
         m = self.rest(torch.relu(h))  # (B, N, c)
         m = m.transpose(1, 2).reshape(side.shape[0], -1, *self.blocks)
         if self.stride > 1:
@@ -80,11 +87,22 @@ class ActivationCoord(SideChannelNet):
     depth:   hidden layers of the per-cell MLP (at least 1).
     stride:  cells per axis that share one value of the map (1: every cell its own; 2
              on a 100x100 grid: the MLP runs on 50x50 block centres, a quarter of the cost).
+    bilinear: also give the first layer products of the coordinates and the side inputs.
     out_act: nonlinearity on the map: "relu" (default), "sigmoid", "none".
     """
 
     def __init__(
-        self, *, main_shape, side_dim, out_dim, spec, hidden: int = 32, depth: int = 2, stride: int = 1, out_act: str = "relu"
+        self,
+        *,
+        main_shape,
+        side_dim,
+        out_dim,
+        spec,
+        hidden: int = 32,
+        depth: int = 2,
+        stride: int = 1,
+        bilinear: bool = False,
+        out_act: str = "relu",
     ):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
         if out_act not in _OUT_ACT:
@@ -92,7 +110,7 @@ class ActivationCoord(SideChannelNet):
         if hidden < 1 or depth < 1 or stride < 1:
             raise UserError(f"activation-coord: hidden, depth and stride must be >= 1, got {hidden}, {depth} and {stride}")
         self.out_act = out_act
-        self.map_net = CoordMap(side_dim, self.main_shape, hidden=hidden, depth=depth, stride=stride)
+        self.map_net = CoordMap(side_dim, self.main_shape, hidden=hidden, depth=depth, stride=stride, bilinear=bilinear)
         r = self.resolved
         self.conv = ConvStage(r.conv, self.main_shape[0])
         self.head = Head(r.flat_features, r.fc, out_dim)
