@@ -150,6 +150,32 @@ TRAIN_VARIANTS = [
 ]
 
 
+def train_steps(
+    model: nn.Module, norm: Normalizer, main: np.ndarray, pool: Batch, order: np.ndarray, val: tuple, steps: int, evals: int
+) -> dict:
+    """`steps` Adam steps (lr 1e-3) of 32 examples, `order`'s rows of `main` (the pool's grids,
+    or what replaces them) with the pool's side channel and labels; the validation error
+    (val: main, side, labels, as the network sees them) `evals` times: {"error@STEP": ...}."""
+    val_main, val_side, val_y = val
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    errors = {}
+    for step in range(steps):
+        rows = order[32 * step : 32 * step + 32]
+        batch = Batch(main=main[rows], side=pool.side[rows], target=pool.target[rows])
+        x, side = norm.inputs(batch)
+        loss = nn.functional.cross_entropy(model(x, side), norm.target(batch))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if (step + 1) % (steps // evals) == 0:
+            model.eval()
+            with torch.no_grad():
+                out = torch.cat([model(val_main[i : i + 250], val_side[i : i + 250]) for i in range(0, len(val_y), 250)])
+            model.train()
+            errors[f"error@{step + 1}"] = float((out.argmax(1) != val_y).float().mean())
+    return errors
+
+
 def section_train(pid: str, steps: int, evals: int = 4) -> list[dict]:
     p = get_problem(pid)
     rng = np.random.default_rng(5)
@@ -165,22 +191,8 @@ def section_train(pid: str, steps: int, evals: int = 4) -> list[dict]:
             torch_default_init(model)
         if centred:
             model.activation_map = lambda side, m=model: torch.sigmoid(m.map_net(side)) - 0.5
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         t0, row = time.process_time(), dict(variant=label)
-        for step in range(steps):
-            rows_i = slice(32 * step, 32 * step + 32)
-            batch = Batch(main=pool.main[rows_i], side=pool.side[rows_i], target=pool.target[rows_i])
-            main, side = norm.inputs(batch)
-            loss = nn.functional.cross_entropy(model(main, side), norm.target(batch))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if (step + 1) % (steps // evals) == 0:
-                model.eval()
-                with torch.no_grad():
-                    out = torch.cat([model(val_main[i : i + 250], val_side[i : i + 250]) for i in range(0, len(val_y), 250)])
-                model.train()
-                row[f"error@{step + 1}"] = float((out.argmax(1) != val_y).float().mean())
+        row.update(train_steps(model, norm, pool.main, pool, np.arange(steps * 32), (val_main, val_side, val_y), steps, evals))
         row["map_spread"] = map_spread(model, val_side[:256])[0]
         row["cpu_s"] = time.process_time() - t0
         rows.append(row)
@@ -326,23 +338,9 @@ def section_oracle(pid: str, steps: int, pool_size: int, variants: list[tuple], 
         val_main, val_side = norm.inputs(
             Batch(main=val.main if kind is None else val.main * masks[kind][1], side=val.side, target=val.target)
         )
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         order = np.random.default_rng(0).permutation(np.resize(np.arange(pool_size), steps * 32))
         t0, row = time.process_time(), dict(variant=label, arch=arch, spec=spec)
-        for step in range(steps):
-            rows_i = order[32 * step : 32 * step + 32]
-            batch = Batch(main=train_main[rows_i], side=pool.side[rows_i], target=pool.target[rows_i])
-            main, side = norm.inputs(batch)
-            loss = nn.functional.cross_entropy(model(main, side), norm.target(batch))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if (step + 1) % (steps // evals) == 0:
-                model.eval()
-                with torch.no_grad():
-                    out = torch.cat([model(val_main[i : i + 250], val_side[i : i + 250]) for i in range(0, len(val_y), 250)])
-                model.train()
-                row[f"error@{step + 1}"] = float((out.argmax(1) != val_y).float().mean())
+        row.update(train_steps(model, norm, train_main, pool, order, (val_main, val_side, val_y), steps, evals))
         row["cpu_s"] = time.process_time() - t0
         rows.append(row)
         print(rows[-1], flush=True)

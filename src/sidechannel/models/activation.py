@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch import nn
 
 from sidechannel.errors import UserError
 from sidechannel.models.base import SideChannelNet
@@ -16,20 +17,21 @@ from sidechannel.models.registry import register_model
 _OUT_ACT = {"sigmoid": torch.sigmoid, "relu": torch.relu, "none": lambda t: t}
 
 
-@register_model("activation")
-class ActivationMap(SideChannelNet):
-    """Options:
-    hidden:  neurons per hidden layer of the map net (the paper's "Activation X": 10, 1000, 2000).
-    depth:   hidden layers of the map net (the paper does not say; 2 here).
-    out_act: nonlinearity on the map: "sigmoid" (default; relevance in (0, 1)), "relu", "none".
-    """
+def check_out_act(name: str, out_act: str) -> None:
+    """An activation map's output nonlinearity is one of _OUT_ACT."""
+    if out_act not in _OUT_ACT:
+        raise UserError(f"{name}: out_act must be one of {', '.join(_OUT_ACT)}, got {out_act!r}")
 
-    def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 1000, depth: int = 2, out_act: str = "sigmoid"):
-        super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
-        if out_act not in _OUT_ACT:
-            raise UserError(f"activation: out_act must be one of {', '.join(_OUT_ACT)}, got {out_act!r}")
+
+class MapModulated(SideChannelNet):
+    """What the activation-map architectures share: `map_net` takes the side channel (B, d)
+    to the map before its nonlinearity `out_act` (any shape with the main channel's
+    elements), which multiplies the main channel before the conv stage and the head.
+    A subclass builds its map net and hands it to `_use_map`."""
+
+    def _use_map(self, map_net: nn.Module, out_act: str, out_dim: int) -> None:
         self.out_act = out_act
-        self.map_net = mlp(side_dim, [hidden] * depth, math.prod(self.main_shape))
+        self.map_net = map_net
         r = self.resolved
         self.conv = ConvStage(r.conv, self.main_shape[0])
         self.head = Head(r.flat_features, r.fc, out_dim)
@@ -40,3 +42,17 @@ class ActivationMap(SideChannelNet):
 
     def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
         return self.head(self.conv(main * self.activation_map(side)))
+
+
+@register_model("activation")
+class ActivationMap(MapModulated):
+    """Options:
+    hidden:  neurons per hidden layer of the map net (the paper's "Activation X": 10, 1000, 2000).
+    depth:   hidden layers of the map net (the paper does not say; 2 here).
+    out_act: nonlinearity on the map: "sigmoid" (default; relevance in (0, 1)), "relu", "none".
+    """
+
+    def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 1000, depth: int = 2, out_act: str = "sigmoid"):
+        super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
+        check_out_act("activation", out_act)
+        self._use_map(mlp(side_dim, [hidden] * depth, math.prod(self.main_shape)), out_act, out_dim)

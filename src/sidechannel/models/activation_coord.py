@@ -31,9 +31,8 @@ import torch
 from torch import nn
 
 from sidechannel.errors import UserError
-from sidechannel.models.activation import _OUT_ACT
-from sidechannel.models.base import SideChannelNet
-from sidechannel.models.blocks import ConvStage, Head, mlp
+from sidechannel.models.activation import MapModulated, check_out_act
+from sidechannel.models.blocks import mlp
 from sidechannel.models.registry import register_model
 
 
@@ -81,7 +80,7 @@ class CoordMap(nn.Module):
 
 
 @register_model("activation-coord")
-class ActivationCoord(SideChannelNet):
+class ActivationCoord(MapModulated):
     """Options:
     hidden:  neurons per hidden layer of the per-cell MLP.
     depth:   hidden layers of the per-cell MLP (at least 1).
@@ -105,19 +104,7 @@ class ActivationCoord(SideChannelNet):
         out_act: str = "relu",
     ):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
-        if out_act not in _OUT_ACT:
-            raise UserError(f"activation-coord: out_act must be one of {', '.join(_OUT_ACT)}, got {out_act!r}")
+        check_out_act("activation-coord", out_act)
         if hidden < 1 or depth < 1 or stride < 1:
             raise UserError(f"activation-coord: hidden, depth and stride must be >= 1, got {hidden}, {depth} and {stride}")
-        self.out_act = out_act
-        self.map_net = CoordMap(side_dim, self.main_shape, hidden=hidden, depth=depth, stride=stride, bilinear=bilinear)
-        r = self.resolved
-        self.conv = ConvStage(r.conv, self.main_shape[0])
-        self.head = Head(r.flat_features, r.fc, out_dim)
-
-    def activation_map(self, side: torch.Tensor) -> torch.Tensor:
-        """(B, d) -> (B, *main_shape): the learned relevance of each main-channel element."""
-        return _OUT_ACT[self.out_act](self.map_net(side))
-
-    def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        return self.head(self.conv(main * self.activation_map(side)))
+        self._use_map(CoordMap(side_dim, self.main_shape, hidden=hidden, depth=depth, stride=stride, bilinear=bilinear), out_act, out_dim)

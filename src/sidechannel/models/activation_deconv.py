@@ -34,9 +34,8 @@ import torch
 from torch import nn
 
 from sidechannel.errors import UserError
-from sidechannel.models.activation import _OUT_ACT
-from sidechannel.models.base import SideChannelNet
-from sidechannel.models.blocks import ConvStage, Head, mlp
+from sidechannel.models.activation import MapModulated, check_out_act
+from sidechannel.models.blocks import mlp
 from sidechannel.models.registry import register_model
 
 _DECONV = {2: nn.ConvTranspose2d, 3: nn.ConvTranspose3d}
@@ -97,7 +96,7 @@ class DeconvMap(nn.Module):
 
 
 @register_model("activation-deconv")
-class ActivationDeconv(SideChannelNet):
+class ActivationDeconv(MapModulated):
     """Options:
     hidden:  neurons per hidden layer of the code net.
     depth:   hidden layers of the code net.
@@ -120,19 +119,7 @@ class ActivationDeconv(SideChannelNet):
         out_act: str = "sigmoid",
     ):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec)
-        if out_act not in _OUT_ACT:
-            raise UserError(f"activation-deconv: out_act must be one of {', '.join(_OUT_ACT)}, got {out_act!r}")
+        check_out_act("activation-deconv", out_act)
         if width < 1 or base < 1:
             raise UserError(f"activation-deconv: width and base must be >= 1, got {width} and {base}")
-        self.out_act = out_act
-        self.map_net = DeconvMap(side_dim, self.main_shape, hidden=hidden, depth=depth, width=width, base=base)
-        r = self.resolved
-        self.conv = ConvStage(r.conv, self.main_shape[0])
-        self.head = Head(r.flat_features, r.fc, out_dim)
-
-    def activation_map(self, side: torch.Tensor) -> torch.Tensor:
-        """(B, d) -> (B, *main_shape): the learned relevance of each main-channel element."""
-        return _OUT_ACT[self.out_act](self.map_net(side))
-
-    def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        return self.head(self.conv(main * self.activation_map(side)))
+        self._use_map(DeconvMap(side_dim, self.main_shape, hidden=hidden, depth=depth, width=width, base=base), out_act, out_dim)
