@@ -492,6 +492,7 @@ def out_of_range_results(tmp_path_factory):
     return {tuple(args): (result, folder) for (args, folder), result in zip(cases, run_many(cases, env=fresh_env()))}
 
 
+@pytest.mark.xdist_group("out_of_range_results")  # one worker runs the batch, not each worker its own copy
 @pytest.mark.parametrize("args, message", OUT_OF_RANGE)
 def test_arguments_out_of_range_are_one_line_before_any_file(out_of_range_results, args, message):
     result, folder = out_of_range_results[tuple(args)]

@@ -78,6 +78,7 @@ def cli_error_results(tmp_path_factory):
     return dict(zip((tuple(args) for args, _ in CLI_ERRORS), run_many([(args, folder) for args, _ in CLI_ERRORS])))
 
 
+@pytest.mark.xdist_group("cli_error_results")  # one worker runs the batch, not each worker its own copy
 @pytest.mark.parametrize("args,message", CLI_ERRORS)
 def test_cli_errors_are_one_line_without_traceback(cli_error_results, args, message):
     result = cli_error_results[tuple(args)]
