@@ -40,6 +40,9 @@ oracle  Does the efficient network, its stride-4 stem included, see what the lab
 learned The learned maps on the oracle section's examples, steps and validation set:
         activation-deconv with `out_act=relu`, and activation-coord (one MLP of a cell's
         coordinates and the side channel, at every 2x2 block).
+points  The same for activation-points (a Gaussian bump around each of 16 or 32 positions
+        computed from the side channel, linearly or through a hidden layer of 64), from
+        torch's random start and from the segment start -> goal (`init=segment`).
 
 Prints the tables and writes benchmarks/results/simulation_probe.json (with the CPU
 seconds of each section and the machine); with `--only`, the sections run replace theirs
@@ -47,7 +50,7 @@ in that file and the others stay. One torch thread.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/simulation_probe.py [--problem simulation-paperbase]
         [--queries 200] [--scenes 200] [--train 40000] [--steps 600] [--oracle-steps 3000]
-        [--oracle-pool 30000] [--only map grads train floors oracle learned]
+        [--oracle-pool 30000] [--only map grads train floors oracle learned points]
 """
 
 from __future__ import annotations
@@ -319,6 +322,12 @@ LEARNED_VARIANTS = [  # the maps that are learned, on the oracle section's examp
     ("activation-coord, stride 2, bilinear", "activation-coord:stride=2,bilinear=true", None, "efficient"),
     ("activation-coord, stride 2, bilinear, hidden 64", "activation-coord:stride=2,bilinear=true,hidden=64", None, "efficient"),
 ]
+POINTS_VARIANTS = [  # the point map (bumps at positions computed from the side channel), same examples and steps
+    ("activation-points (16, linear)", "activation-points", None, "efficient"),
+    ("activation-points (16, hidden 64)", "activation-points:hidden=64", None, "efficient"),
+    ("activation-points (32, linear, width 4)", "activation-points:points=32,width=4", None, "efficient"),
+    ("activation-points (32, started on the segment)", "activation-points:points=32,init=segment", None, "efficient"),
+]
 
 
 def section_oracle(pid: str, steps: int, pool_size: int, variants: list[tuple], evals: int = 4) -> list[dict]:
@@ -347,7 +356,7 @@ def section_oracle(pid: str, steps: int, pool_size: int, variants: list[tuple], 
     return rows
 
 
-SECTIONS = ["map", "grads", "train", "floors", "oracle", "learned"]
+SECTIONS = ["map", "grads", "train", "floors", "oracle", "learned", "points"]
 
 
 def table(rows: list[dict]) -> str:
@@ -382,10 +391,9 @@ def main() -> None:
             rows = section_grads(args.problem)
         elif name == "train":
             rows = section_train(args.problem, args.steps)
-        elif name in ("oracle", "learned"):
-            rows = section_oracle(
-                args.problem, args.oracle_steps, args.oracle_pool, ORACLE_VARIANTS if name == "oracle" else LEARNED_VARIANTS
-            )
+        elif name in ("oracle", "learned", "points"):
+            variants = {"oracle": ORACLE_VARIANTS, "learned": LEARNED_VARIANTS, "points": POINTS_VARIANTS}[name]
+            rows = section_oracle(args.problem, args.oracle_steps, args.oracle_pool, variants)
         else:
             rows = [section_floors(args.problem, args.queries, args.scenes, args.train)]
         result[name] = dict(rows=rows, cpu_s=time.process_time() - t0)

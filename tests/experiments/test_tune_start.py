@@ -125,7 +125,17 @@ def test_start_from_none_samples_every_trial(tmp_path):
         (
             "2d-block-v1",
             "long",
-            ["activation-deconv", "kernel", "activation:hidden=1000", "stack", "mixin", "hybrid:hidden=1000", "film", "baseline"],
+            [
+                "activation-deconv",
+                "kernel",
+                "activation:hidden=1000",
+                "stack",
+                "mixin",
+                "hybrid:hidden=1000",
+                "film",
+                "activation-points:points=32,init=segment",
+                "baseline",
+            ],
         ),
     ],
 )

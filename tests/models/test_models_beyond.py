@@ -6,6 +6,9 @@ the end."""
 
 from __future__ import annotations
 
+import itertools
+import math
+
 import pytest
 import torch
 
@@ -139,6 +142,85 @@ def test_coord_map_options_are_checked():
         build_model("activation-coord", **BLOCK_2D, stride=0)
     with pytest.raises(UserError, match="out_act must be one of"):
         build_model("activation-coord", **BLOCK_2D, out_act="tanh")
+
+
+# --- activation-points -------------------------------------------------------------
+
+
+def naive_points_map(model, side: torch.Tensor) -> torch.Tensor:
+    """The sum of Gaussian bumps evaluated cell by cell, the distance in all axes at once."""
+    net = model.map_net
+    spatial = net.spatial
+    positions = net.positions(side)  # (B, points, ndim)
+    widths = torch.exp(net.log_width)
+    out = torch.zeros(side.shape[0], 1, *spatial)
+    for index in itertools.product(*(range(n) for n in spatial)):
+        centre = torch.tensor([-1 + (2 * i + 1) / n for i, n in zip(index, spatial)])
+        d2 = ((positions - centre) ** 2).sum(-1)  # (B, points)
+        out[(slice(None), 0, *index)] = torch.exp(-d2 / (2 * widths**2)).sum(1)
+    return out
+
+
+@pytest.mark.parametrize(("shape", "hidden"), [((1, 6, 5), 0), ((1, 4, 3, 5), 8), ((1, 2, 7), 0)])
+def test_points_map_equals_the_bumps_summed_cell_by_cell(shape, hidden):
+    torch.manual_seed(0)
+    model = build_model("activation-points", main_shape=shape, side_dim=3, out_dim=2, spec="C2/2-F4", points=5, hidden=hidden)
+    side = side_batch(3, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(model.map_net(side), naive_points_map(model, side))
+    assert not torch.allclose(model.activation_map(side)[0], model.activation_map(side)[1])  # it depends on the side input
+
+
+def test_a_point_at_a_cell_centre_is_one_there_and_falls_by_the_width_in_cells():
+    """One point placed by hand at cell (3, 7)'s centre of a 20x20 grid, width 2 cells: the
+    map is 1 there and exp(-1/2) two cells away along either axis."""
+    model = build_model("activation-points", **BLOCK_2D, points=1, width=2.0)
+    layer = model.map_net.locate[0]
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.copy_(torch.tensor([-1 + 7 / 20, -1 + 15 / 20]))  # cells 3 and 7: -1 + (2 i + 1) / 20
+    amap = model.activation_map(side_batch(1, 4))[0, 0]
+    torch.testing.assert_close(amap[3, 7], torch.tensor(1.0))
+    torch.testing.assert_close(amap[5, 7], torch.tensor(math.exp(-0.5)))
+    torch.testing.assert_close(amap[3, 5], torch.tensor(math.exp(-0.5)))
+    assert amap.argmax() == 3 * 20 + 7
+    # The widths are learned, the map's parameters do not grow with the grid.
+    assert model.map_net.log_width.requires_grad
+    big = build_model("activation-points", main_shape=(1, 100, 100), side_dim=4, out_dim=1, spec="C7/4-M8-F8")
+    assert n_params(big.map_net) == n_params(build_model("activation-points", **BLOCK_2D).map_net) == (4 + 1) * 16 * 2 + 16
+
+
+def test_segment_init_puts_the_points_evenly_between_start_and_goal():
+    """On a 3D grid, side (start, goal) = (a, b): point k of 4 at a + (k + 1/2) / 4 (b - a),
+    so the map's largest cell is on the segment and the grid's far corner sees nothing."""
+    model = build_model("activation-points", main_shape=(1, 20, 20, 20), side_dim=6, out_dim=2, spec="C3/4-M2-F8", points=4, init="segment")
+    a, b = torch.tensor([-0.8, -0.6, -0.4]), torch.tensor([0.6, 0.2, 0.8])
+    side = torch.cat([a, b])[None]
+    expected = torch.stack([a + (k + 0.5) / 4 * (b - a) for k in range(4)])
+    torch.testing.assert_close(model.map_net.positions(side)[0], expected)
+    amap = model.activation_map(side)[0, 0]
+    peak = torch.stack(torch.unravel_index(amap.argmax(), amap.shape))
+    centre = -1 + (2 * peak + 1) / 20
+    distance_to_line = torch.linalg.vector_norm(torch.linalg.cross(centre - a, b - a)) / torch.linalg.vector_norm(b - a)
+    assert distance_to_line < 0.1  # within a cell of the segment
+    assert amap[19, 19, 0] < 1e-6
+
+
+def test_points_map_options_are_checked():
+    with pytest.raises(UserError, match="points must be >= 1"):
+        build_model("activation-points", **BLOCK_2D, points=0)
+    with pytest.raises(UserError, match="width > 0"):
+        build_model("activation-points", **BLOCK_2D, width=0.0)
+    with pytest.raises(UserError, match="out_act must be one of"):
+        build_model("activation-points", **BLOCK_2D, out_act="tanh")
+    with pytest.raises(UserError, match="init must be one of random, segment"):
+        build_model("activation-points", **BLOCK_2D, init="grid")
+    with pytest.raises(
+        UserError, match="init=segment .* needs hidden=0 and a side channel of at least 4 numbers on a 2D grid, got hidden=8 and 4"
+    ):
+        build_model("activation-points", **BLOCK_2D, init="segment", hidden=8)
+    with pytest.raises(UserError, match="at least 6 numbers on a 3D grid, got hidden=0 and 1"):
+        build_model("activation-points", main_shape=(1, 8, 8, 8), side_dim=1, out_dim=1, spec="C3/2-F4", init="segment")
 
 
 # --- hybrid ------------------------------------------------------------------------

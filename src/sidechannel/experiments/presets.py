@@ -225,8 +225,13 @@ _FAST_BUDGETS = {
 # docs/results/plateaus.md), so its map ends in a ReLU there; the hybrid (activation map +
 # mix-in) with the FC map's hidden width sized so that its last layer (hidden x grid cells)
 # holds at most about ten million weights: 1000 on 20x20 (0.4M), 300 on 20^3 and 100x100
-# (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M).
-_LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film")
+# (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M). The point map (`activation-points`) on the
+# four problems whose side channel is a start and a goal in the grid, its 32 positions
+# started along the segment between them (`init=segment`); the other three have no such
+# pair to start from, and from a random start the positions do not find the path
+# (docs/results/plateaus.md).
+_POINTS = "activation-points:points=32,init=segment"
+_LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film", _POINTS)
 _LONG_BEYOND_LARGE = ("activation-deconv", "hybrid:hidden=300", "film")
 
 
@@ -249,8 +254,8 @@ def _long(seconds: float, batch: int, test: int, spec: str | None, beyond: tuple
 _LONG_BUDGETS = {
     "2d-block": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
     "2d-indep": _long(600.0, 100, 5000, None, _LONG_BEYOND_20),
-    "3d-block": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
-    "simulation": _long(1800.0, 32, 2000, "efficient", ("activation-deconv:out_act=relu", *_LONG_BEYOND_LARGE[1:])),
+    "3d-block": _long(1800.0, 32, 2000, "efficient", (*_LONG_BEYOND_LARGE, _POINTS)),
+    "simulation": _long(1800.0, 32, 2000, "efficient", ("activation-deconv:out_act=relu", *_LONG_BEYOND_LARGE[1:], _POINTS)),
     "col2d-f": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
     "col2d-v": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
     "col-arm": _long(3600.0, 16, 1000, "efficient", ("activation-deconv", "hybrid:hidden=100", "film")),

@@ -10,6 +10,7 @@ Beyond the paper: the extensions its conclusion proposes (Section VI) and two mo
 
     activation-deconv  activation map grown by transposed convs   activation_deconv.py
     activation-coord   activation map: one MLP of (cell, side)    activation_coord.py
+    activation-points  activation map: bumps at learned positions activation_points.py
     hybrid             activation map + mix-in                     hybrid.py
     compact-stack      side -> FC net -> k channels, stacked       compact_stack.py
     film               per-channel scale and shift after each conv film.py
@@ -30,7 +31,7 @@ of your own: docs/guides/own-loop.md).
 
 # Imported in the paper's order, which is the registry's order, then the extensions.
 from sidechannel.models import baseline, activation, mixin, stack, kernel  # noqa: F401,I001  (register)
-from sidechannel.models import activation_deconv, activation_coord, hybrid, compact_stack, film, coordconv  # noqa: F401,I001  (register)
+from sidechannel.models import activation_deconv, activation_coord, activation_points, hybrid, compact_stack, film, coordconv  # noqa: F401,I001  (register)
 from sidechannel.models.base import SideChannelNet
 from sidechannel.models.registry import _REGISTRY, arch_family, build_model, list_models, model_options, parse_arch, register_model
 from sidechannel.models.spec import default_spec, parse_spec, resolve_spec
