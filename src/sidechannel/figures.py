@@ -6,6 +6,8 @@ A leaf: nothing of sidechannel is imported here. Figures are saved through
 
 from __future__ import annotations
 
+import math
+
 
 def pyplot():
     """matplotlib.pyplot on the Agg backend (files only; no display is needed or assumed),
@@ -17,3 +19,14 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def label_log_axis(axis, low: float, high: float) -> None:
+    """Plain numbers on a log axis running from `low` to `high` (20 and 0.5, not 2 x 10^1
+    and 5 x 10^-1): the decades and, between them, 2 and 5; every multiple where the axis
+    spans less than a decade, which would otherwise carry no number at all."""
+    from matplotlib.ticker import FuncFormatter
+
+    keep = (2, 5) if high >= 10 * low else tuple(range(2, 10))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if v > 0 and round(v / 10 ** math.floor(math.log10(v))) in keep else ""))

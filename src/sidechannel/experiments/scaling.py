@@ -42,7 +42,7 @@ from sidechannel.experiments.compare import plan, plan_on_clock, planned_differe
 from sidechannel.experiments.launch import INTERRUPTED, PlannedRun, check_run_options, execute, parse_seeds, short, threads_per_run
 from sidechannel.experiments.presets import PRESETS
 from sidechannel.experiments.report import run_records, write_report
-from sidechannel.figures import pyplot
+from sidechannel.figures import label_log_axis, pyplot
 from sidechannel.fsio import check_file_target, locks_folder, save_figure, write_text
 from sidechannel.models import parse_arch
 from sidechannel.outputs import SCALING_PREFIX, check_folder_kind, folder_of
@@ -489,11 +489,8 @@ def write_scaling_report(
         ax.axhline(target * scale, color="k", lw=0.8, ls=":", label="paper's best cell")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    # Plain numbers (20 and 0.5, not 2 x 10^1 and 5 x 10^-1); between the decades only 2 and 5.
-    minor = plt.FuncFormatter(lambda v, _: f"{v:g}" if v > 0 and round(v / 10 ** math.floor(math.log10(v))) in (2, 5) else "")
-    for axis in (ax.xaxis, ax.yaxis):
-        axis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:g}"))
-        axis.set_minor_formatter(minor)
+    label_log_axis(ax.xaxis, *ax.get_xlim())
+    label_log_axis(ax.yaxis, *ax.get_ylim())
     ax.set_xlabel("CPU seconds of the run")
     ax.set_ylabel(f"test {task.error_name}" + (" (%)" if task.classification else ""))
     ax.grid(alpha=0.3, which="both")
