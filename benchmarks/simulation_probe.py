@@ -323,8 +323,8 @@ LEARNED_VARIANTS = [  # the maps that are learned, on the oracle section's examp
     ("activation-coord, stride 2, bilinear, hidden 64", "activation-coord:stride=2,bilinear=true,hidden=64", None, "efficient"),
 ]
 POINTS_VARIANTS = [  # the point map (bumps at positions computed from the side channel), same examples and steps
-    ("activation-points (16, linear)", "activation-points", None, "efficient"),
-    ("activation-points (16, hidden 64)", "activation-points:hidden=64", None, "efficient"),
+    ("activation-points (16, linear)", "activation-points:points=16", None, "efficient"),
+    ("activation-points (16, hidden 64)", "activation-points:points=16,hidden=64", None, "efficient"),
     ("activation-points (32, linear, width 4)", "activation-points:points=32,width=4", None, "efficient"),
     ("activation-points (32, started on the segment)", "activation-points:points=32,init=segment", None, "efficient"),
 ]

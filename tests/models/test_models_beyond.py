@@ -187,7 +187,7 @@ def test_a_point_at_a_cell_centre_is_one_there_and_falls_by_the_width_in_cells()
     # The widths are learned, the map's parameters do not grow with the grid.
     assert model.map_net.log_width.requires_grad
     big = build_model("activation-points", main_shape=(1, 100, 100), side_dim=4, out_dim=1, spec="C7/4-M8-F8")
-    assert n_params(big.map_net) == n_params(build_model("activation-points", **BLOCK_2D).map_net) == (4 + 1) * 16 * 2 + 16
+    assert n_params(big.map_net) == n_params(build_model("activation-points", **BLOCK_2D).map_net) == (4 + 1) * 32 * 2 + 32
 
 
 def test_segment_init_puts_the_points_evenly_between_start_and_goal():

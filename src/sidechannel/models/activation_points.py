@@ -23,9 +23,9 @@ occupied cell under its bump.
 x(cell) is the centre of the cell, each axis scaled to [-1, 1] as `scale_side` scales a
 position over the grid's range (cell i of n at -1 + (2 i + 1) / n), so that a position of
 the side channel whose range is the grid's (the path problems': 0 to n cells) and the
-cell it lies in have the same coordinates. The widths w_k start
-at `width` cells (of the grid's longest axis) and are learned; the map is one value per
-cell shared by the main channel's channels. A Gaussian is a product over the axes, so
+cell it lies in have the same coordinates. The widths w_k start at `width` cells (of the
+grid's longest axis) and are learned; the map is one value per cell shared by the main
+channel's channels. A Gaussian is a product over the axes, so
 the map is a sum of outer products of per-axis factors: B x points x cells multiply-adds
 and exponentials only along the axes.
 """
@@ -115,7 +115,7 @@ class ActivationPoints(MapModulated):
         side_dim,
         out_dim,
         spec,
-        points: int = 16,
+        points: int = 32,
         hidden: int = 0,
         width: float = 2.0,
         init: str = "random",
