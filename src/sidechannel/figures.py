@@ -23,10 +23,11 @@ def pyplot():
 
 def label_log_axis(axis, low: float, high: float) -> None:
     """Plain numbers on a log axis running from `low` to `high` (20 and 0.5, not 2 x 10^1
-    and 5 x 10^-1): the decades and, between them, 2 and 5; every multiple where the axis
-    spans less than a decade, which would otherwise carry no number at all."""
+    and 5 x 10^-1): the decades and, between them, 2 and 5 where the axis spans a decade or
+    more, 2, 3 and 5 where it spans 3 to 10 times, and every multiple where it spans less
+    (which would otherwise carry no number at all, or one)."""
     from matplotlib.ticker import FuncFormatter
 
-    keep = (2, 5) if high >= 10 * low else tuple(range(2, 10))
+    keep = (2, 5) if high >= 10 * low else (2, 3, 5) if high >= 3 * low else tuple(range(2, 10))
     axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
     axis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if v > 0 and round(v / 10 ** math.floor(math.log10(v))) in keep else ""))

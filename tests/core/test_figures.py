@@ -25,3 +25,8 @@ def test_an_axis_within_one_decade_names_every_multiple():
 
 def test_an_axis_over_decades_names_the_decades_and_two_and_five():
     assert tick_labels(150, 25000) == ["1000", "10000", "200", "500", "2000", "5000", "20000"]
+
+
+def test_an_axis_of_a_few_times_names_two_three_and_five():
+    # Simulation's CPU seconds, 225 to 1,800 with the margins: every multiple crowded 900 into 1000.
+    assert tick_labels(205, 1980) == ["1000", "300", "500"]

@@ -496,7 +496,7 @@ def write_scaling_report(
     ax.grid(alpha=0.3, which="both")
     if ax.get_legend_handles_labels()[0]:  # none when every run failed
         ax.legend(fontsize=8)
-    ax.set_title(f"{problem.name}: test error against CPU time (fit dashed beyond the runs)")
+    ax.set_title(f"{problem.name}: test error against CPU time (fit dashed beyond the runs)", fontsize=10)
     fig.tight_layout()
     save_figure(fig, out / SCALING_PNG, dpi=110)
     plt.close(fig)
