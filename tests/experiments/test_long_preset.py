@@ -31,6 +31,8 @@ def test_the_long_plan_gives_every_architecture_the_same_cpu_seconds(tmp_path, p
     assert any(a.startswith("hybrid") for a in archs) and any(a.startswith("stack") for a in archs)
     # The point map where the side channel is a start and a goal in the grid (it starts on their segment).
     assert ("activation-points:points=32,init=segment" in archs) == (pid in {"2d-block", "2d-indep", "3d-block", "simulation"})
+    # Where it is a position and a velocity, the point map started along the ray, the side channel in the head too.
+    assert ("activation-points:init=ray,heights=1,mix=1" in archs) == (pid == "col2d-v")
     # Two architectures whose steps cost 1:4, as a probe would have measured them.
     costs = {a: {"step": 0.01 if i % 2 else 0.04, "evaluation": 0.5} for i, a in enumerate(archs)}
     meta, runs = plan(problem.id, tmp_path / "c", preset="long", costs=costs)

@@ -153,18 +153,22 @@ def naive_points_map(model, side: torch.Tensor) -> torch.Tensor:
     spatial = net.spatial
     positions = net.positions(side)  # (B, points, ndim)
     widths = torch.exp(net.log_width)
+    heights = torch.ones(net.points) if net.height is None else net.height
     out = torch.zeros(side.shape[0], 1, *spatial)
     for index in itertools.product(*(range(n) for n in spatial)):
         centre = torch.tensor([-1 + (2 * i + 1) / n for i, n in zip(index, spatial)])
         d2 = ((positions - centre) ** 2).sum(-1)  # (B, points)
-        out[(slice(None), 0, *index)] = torch.exp(-d2 / (2 * widths**2)).sum(1)
+        out[(slice(None), 0, *index)] = (heights * torch.exp(-d2 / (2 * widths**2))).sum(1)
     return out
 
 
-@pytest.mark.parametrize(("shape", "hidden"), [((1, 6, 5), 0), ((1, 4, 3, 5), 8), ((1, 2, 7), 0)])
-def test_points_map_equals_the_bumps_summed_cell_by_cell(shape, hidden):
+@pytest.mark.parametrize(("shape", "hidden", "heights"), [((1, 6, 5), 0, 0), ((1, 4, 3, 5), 8, 0), ((1, 2, 7), 0, 1), ((1, 3, 4, 2), 0, 1)])
+def test_points_map_equals_the_bumps_summed_cell_by_cell(shape, hidden, heights):
     torch.manual_seed(0)
-    model = build_model("activation-points", main_shape=shape, side_dim=3, out_dim=2, spec="C2/2-F4", points=5, hidden=hidden)
+    model = build_model("activation-points", main_shape=shape, side_dim=3, out_dim=2, spec="C2/2-F4", points=5, hidden=hidden, heights=heights)
+    if heights:  # heights of their own, not the ones they start at
+        with torch.no_grad():
+            model.map_net.height.copy_(torch.tensor([1.0, -0.5, 2.0, 0.25, 3.0]))
     side = side_batch(3, 3)
     with torch.no_grad():
         torch.testing.assert_close(model.map_net(side), naive_points_map(model, side))
@@ -206,6 +210,37 @@ def test_segment_init_puts_the_points_evenly_between_start_and_goal():
     assert amap[19, 19, 0] < 1e-6
 
 
+def test_ray_init_puts_the_points_ahead_of_the_position_along_the_velocity():
+    """Side (position, velocity) = (a, u) on a 2D grid, reach 1.5: point k of 3 at
+    a + 1.5 (k + 1/2) / 3 u; the map is largest ahead of the position, nothing behind it."""
+    model = build_model("activation-points", main_shape=(1, 40, 40), side_dim=4, out_dim=1, spec="C3/4-M2-F8", points=3, init="ray", reach=1.5)
+    a, u = torch.tensor([-0.5, 0.25]), torch.tensor([0.4, -0.2])
+    expected = torch.stack([a + 1.5 * (k + 0.5) / 3 * u for k in range(3)])
+    torch.testing.assert_close(model.map_net.positions(torch.cat([a, u])[None])[0], expected)
+    amap = model.activation_map(torch.cat([a, u])[None])[0, 0]
+    cell = lambda x: ((x + 1) * 20).long()  # [-1, 1] -> the cell it lies in, of 40
+    ahead, behind = a + 0.75 * u, a - 0.75 * u
+    assert amap[cell(ahead[0]), cell(ahead[1])] > 0.9
+    assert amap[cell(behind[0]), cell(behind[1])] < 1e-3
+
+
+def test_heights_are_learned_and_mix_gives_the_head_the_side_channel():
+    torch.manual_seed(0)
+    plain = build_model("activation-points", **BLOCK_2D, points=4)
+    both = build_model("activation-points", **BLOCK_2D, points=4, heights=1, mix=1)
+    assert plain.map_net.height is None
+    torch.testing.assert_close(both.map_net.height, torch.ones(4))
+    assert n_params(both) - n_params(plain) == 4 + 4 * both.head.fc[0].out_features  # 4 heights, 4 side inputs to the first FC layer
+    # An empty grid: the masked main channel is zero whatever the side channel, so only
+    # the head's side inputs can tell two side vectors apart.
+    empty, side = torch.zeros(2, *BLOCK_2D["main_shape"]), side_batch(2, 4)
+    with torch.no_grad():
+        assert torch.allclose(plain(empty, side)[0], plain(empty, side)[1])
+        assert not torch.allclose(both(empty, side)[0], both(empty, side)[1])
+    both(empty, side).sum().backward()
+    assert both.map_net.height.grad is not None
+
+
 def test_points_map_options_are_checked():
     with pytest.raises(UserError, match="points must be >= 1"):
         build_model("activation-points", **BLOCK_2D, points=0)
@@ -213,8 +248,14 @@ def test_points_map_options_are_checked():
         build_model("activation-points", **BLOCK_2D, width=0.0)
     with pytest.raises(UserError, match="out_act must be one of"):
         build_model("activation-points", **BLOCK_2D, out_act="tanh")
-    with pytest.raises(UserError, match="init must be one of random, segment"):
+    with pytest.raises(UserError, match="init must be one of random, segment, ray, got 'grid'"):
         build_model("activation-points", **BLOCK_2D, init="grid")
+    with pytest.raises(UserError, match="heights and mix must be 0 or 1 and reach > 0, got 2, 0 and 2.0"):
+        build_model("activation-points", **BLOCK_2D, heights=2)
+    with pytest.raises(UserError, match="reach > 0, got 0, 0 and -1.0"):
+        build_model("activation-points", **BLOCK_2D, init="ray", reach=-1.0)
+    with pytest.raises(UserError, match="init=ray starts the positions along the ray .* got hidden=4 and 4"):
+        build_model("activation-points", **BLOCK_2D, init="ray", hidden=4)
     with pytest.raises(
         UserError, match="init=segment .* needs hidden=0 and a side channel of at least 4 numbers on a 2D grid, got hidden=8 and 4"
     ):

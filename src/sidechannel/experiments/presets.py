@@ -227,10 +227,14 @@ _FAST_BUDGETS = {
 # holds at most about ten million weights: 1000 on 20x20 (0.4M), 300 on 20^3 and 100x100
 # (2.4M, 3M), 100 on Col Arm's 52x52x34 (9.2M). The point map (`activation-points`) on the
 # four problems whose side channel is a start and a goal in the grid, its 32 positions
-# started along the segment between them (`init=segment`); the other three have no such
-# pair to start from, and from a random start the positions do not find the path
-# (docs/results/plateaus.md).
+# started along the segment between them (`init=segment`); from a random start the
+# positions do not find the path (docs/results/plateaus.md). On Col 2D V, whose side
+# channel is a position and a velocity, the point map started along the ray ahead
+# (`init=ray`) with the side channel in the FC stage too (`mix=1`; `heights=1` chosen on
+# validation, by a hair): docs/results/ray-map.md. Col 2D F (a position on a fixed curve)
+# and Col Arm (a step of a fixed motion) have neither to start from.
 _POINTS = "activation-points:points=32,init=segment"
+_RAY = "activation-points:init=ray,heights=1,mix=1"
 _LONG_BEYOND_20 = ("activation-deconv", "hybrid:hidden=1000", "film", _POINTS)
 _LONG_BEYOND_LARGE = ("activation-deconv", "hybrid:hidden=300", "film")
 
@@ -257,7 +261,7 @@ _LONG_BUDGETS = {
     "3d-block": _long(1800.0, 32, 2000, "efficient", (*_LONG_BEYOND_LARGE, _POINTS)),
     "simulation": _long(1800.0, 32, 2000, "efficient", ("activation-deconv:out_act=relu", *_LONG_BEYOND_LARGE[1:], _POINTS)),
     "col2d-f": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
-    "col2d-v": _long(1800.0, 32, 2000, "efficient", _LONG_BEYOND_LARGE),
+    "col2d-v": _long(1800.0, 32, 2000, "efficient", (*_LONG_BEYOND_LARGE, _RAY)),
     "col-arm": _long(3600.0, 16, 1000, "efficient", ("activation-deconv", "hybrid:hidden=100", "film")),
 }
 
