@@ -84,6 +84,7 @@ nav:
       - 2D Block at a longer budget: results/long-runs.md
       - The calibrated variants: results/paperbase.md
       - "The plateaus explained: Simulation, Col Arm": results/plateaus.md
+      - "Col 2D V: a point map along the ray": results/ray-map.md
       - Every architecture: results/beyond-the-paper.md
       - Training recipes: results/recipes.md
       - Tuning against comparing: results/tune.md
