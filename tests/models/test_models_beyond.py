@@ -165,7 +165,9 @@ def naive_points_map(model, side: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize(("shape", "hidden", "heights"), [((1, 6, 5), 0, 0), ((1, 4, 3, 5), 8, 0), ((1, 2, 7), 0, 1), ((1, 3, 4, 2), 0, 1)])
 def test_points_map_equals_the_bumps_summed_cell_by_cell(shape, hidden, heights):
     torch.manual_seed(0)
-    model = build_model("activation-points", main_shape=shape, side_dim=3, out_dim=2, spec="C2/2-F4", points=5, hidden=hidden, heights=heights)
+    model = build_model(
+        "activation-points", main_shape=shape, side_dim=3, out_dim=2, spec="C2/2-F4", points=5, hidden=hidden, heights=heights
+    )
     if heights:  # heights of their own, not the ones they start at
         with torch.no_grad():
             model.map_net.height.copy_(torch.tensor([1.0, -0.5, 2.0, 0.25, 3.0]))
@@ -213,15 +215,16 @@ def test_segment_init_puts_the_points_evenly_between_start_and_goal():
 def test_ray_init_puts_the_points_ahead_of_the_position_along_the_velocity():
     """Side (position, velocity) = (a, u) on a 2D grid, reach 1.5: point k of 3 at
     a + 1.5 (k + 1/2) / 3 u; the map is largest ahead of the position, nothing behind it."""
-    model = build_model("activation-points", main_shape=(1, 40, 40), side_dim=4, out_dim=1, spec="C3/4-M2-F8", points=3, init="ray", reach=1.5)
+    model = build_model(
+        "activation-points", main_shape=(1, 40, 40), side_dim=4, out_dim=1, spec="C3/4-M2-F8", points=3, init="ray", reach=1.5
+    )
     a, u = torch.tensor([-0.5, 0.25]), torch.tensor([0.4, -0.2])
     expected = torch.stack([a + 1.5 * (k + 0.5) / 3 * u for k in range(3)])
     torch.testing.assert_close(model.map_net.positions(torch.cat([a, u])[None])[0], expected)
     amap = model.activation_map(torch.cat([a, u])[None])[0, 0]
-    cell = lambda x: ((x + 1) * 20).long()  # [-1, 1] -> the cell it lies in, of 40
-    ahead, behind = a + 0.75 * u, a - 0.75 * u
-    assert amap[cell(ahead[0]), cell(ahead[1])] > 0.9
-    assert amap[cell(behind[0]), cell(behind[1])] < 1e-3
+    ahead, behind = (((p + 1) * 20).long() for p in (a + 0.75 * u, a - 0.75 * u))  # [-1, 1] -> the cell it lies in, of 40
+    assert amap[ahead[0], ahead[1]] > 0.9
+    assert amap[behind[0], behind[1]] < 1e-3
 
 
 def test_heights_are_learned_and_mix_gives_the_head_the_side_channel():

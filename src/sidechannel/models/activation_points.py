@@ -48,7 +48,6 @@ from sidechannel.models.activation import MapModulated, check_out_act
 from sidechannel.models.blocks import Head, mlp
 from sidechannel.models.registry import register_model
 
-
 # init: what it needs of the side channel (for the error message).
 _STARTS = {
     "random": "",
@@ -174,7 +173,9 @@ class ActivationPoints(MapModulated):
                 f"activation-points: init={init} starts the positions {_STARTS[init]}, "
                 f"so it needs hidden=0 and a side channel of at least {2 * nd} numbers on a {nd}D grid, got hidden={hidden} and {side_dim}"
             )
-        map_net = PointsMap(side_dim, self.main_shape, points=points, hidden=hidden, width=width, init=init, reach=reach, heights=bool(heights))
+        map_net = PointsMap(
+            side_dim, self.main_shape, points=points, hidden=hidden, width=width, init=init, reach=reach, heights=bool(heights)
+        )
         self._use_map(map_net, out_act, out_dim)
         self.mix = bool(mix)
         if self.mix:
