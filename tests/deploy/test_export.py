@@ -86,6 +86,17 @@ def test_torchscript_file_of_a_trained_run_equals_the_predictor(tmp_path, traine
     assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
 
 
+def test_options_that_change_the_forward_export(tmp_path):
+    # The point map's learned heights and its side channel in the head (`mix`) take another
+    # branch of its forward than the defaults the registry-wide test above trains.
+    run = _run(tmp_path, "activation-points:points=4,heights=1,mix=1")
+    _as_in_a_fresh_process()
+    predictor = Predictor.from_run(run, device="cpu")
+    main, side = _fresh(predictor)
+    ts_file = export_run(run, "torchscript", tmp_path / "m.pt")
+    np.testing.assert_allclose(run_torchscript(ts_file, main, side), predictor.outputs(main, side), rtol=0, atol=1e-5)
+
+
 def test_strided_padded_normalized_layers_export(tmp_path):
     # Batch norm exports on its running statistics; the kernel's bmm gathers its own
     # strided, padded windows, and its traced graph must still take any batch size.
