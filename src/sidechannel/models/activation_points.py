@@ -30,10 +30,10 @@ x(cell) is the centre of the cell, each axis scaled to [-1, 1] as `scale_side` s
 position over the grid's range (cell i of n at -1 + (2 i + 1) / n), so that a position of
 the side channel whose range is the grid's (the path problems': 0 to n cells) and the
 cell it lies in have the same coordinates. The widths w_k start at `width` cells (of the
-grid's longest axis) and are learned; the heights h_k are 1, or learned from 1 (`heights`); the map is one value per cell shared by the main
-channel's channels. A Gaussian is a product over the axes, so
-the map is a sum of outer products of per-axis factors: B x points x cells multiply-adds
-and exponentials only along the axes.
+grid's longest axis) and are learned; the heights h_k are 1, or learned from 1
+(`heights`); the map is one value per cell shared by the main channel's channels. A
+Gaussian is a product over the axes, so the map is a sum of outer products of per-axis
+factors: B x points x cells multiply-adds and exponentials only along the axes.
 """
 
 from __future__ import annotations
