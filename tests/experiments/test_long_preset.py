@@ -15,6 +15,7 @@ from sidechannel.experiments.compare import compare, plan
 from sidechannel.experiments.presets import PAPER_PROBLEMS
 from sidechannel.experiments.probe import EVALUATIONS, STEP_CAP
 from sidechannel.experiments.report import table_rows, write_table2
+from sidechannel.models import build_model
 from sidechannel.problems import get_problem
 from sidechannel.runs import read_summary, run_name
 
@@ -98,3 +99,15 @@ def test_the_equal_time_runs_of_a_timed_comparison_probe_and_plan(tmp_path, monk
     assert run.config.schedule == "cosine-time" and run.config.clock == "cpu"
     assert run.config.time_limit == pytest.approx(efficient["cpu_seconds"])
     assert t_meta["equal_time"]["rule"] == "cpu-time"
+
+
+@pytest.mark.parametrize("pid", PAPER_PROBLEMS)
+def test_every_architecture_of_the_long_plan_builds_on_its_problem(tmp_path, pid):
+    """An option a model refuses for its problem (a point map started on a side channel too
+    short for it, say) fails here, not in a campaign's first probe."""
+    problem = get_problem(table2_variant(pid))
+    _, runs = plan(problem.id, tmp_path / "c", preset="long")
+    for run in runs:
+        c = run.config
+        model = build_model(c.arch, main_shape=problem.main_shape, side_dim=problem.side_dim, out_dim=problem.out_dim, spec=c.spec)
+        assert sum(p.numel() for p in model.parameters()) > 0, c.arch
