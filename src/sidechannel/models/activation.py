@@ -29,6 +29,8 @@ class MapModulated(SideChannelNet):
     elements), which multiplies the main channel before the conv stage and the head.
     A subclass builds its map net and hands it to `_use_map`."""
 
+    mix = False  # the FC stage sees the conv features only
+
     def _use_map(self, map_net: nn.Module, out_act: str, out_dim: int) -> None:
         self.out_act = out_act
         self.map_net = map_net
@@ -36,12 +38,22 @@ class MapModulated(SideChannelNet):
         self.conv = ConvStage(r.conv, self.main_shape[0])
         self.head = Head(r.flat_features, r.fc, out_dim)
 
+    def _mix_side_into_the_head(self, side_dim: int, out_dim: int) -> None:
+        """The FC stage also sees the side channel, as in mix-in (III-C): a head with
+        side_dim more inputs replaces the one `_use_map` built."""
+        r = self.resolved
+        self.head = Head(r.flat_features + side_dim, r.fc, out_dim)
+        self.mix = True
+
     def activation_map(self, side: torch.Tensor) -> torch.Tensor:
         """(B, d) -> (B, *main_shape): the learned relevance of each main-channel element."""
         return _OUT_ACT[self.out_act](self.map_net(side)).view(-1, *self.main_shape)
 
     def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        return self.head(self.conv(main * self.activation_map(side)))
+        features = self.conv(main * self.activation_map(side))
+        if self.mix:
+            features = torch.cat([features.flatten(1), side], dim=1)  # (B, F + d)
+        return self.head(features)
 
 
 @register_model("activation")

@@ -45,7 +45,7 @@ from torch import nn
 
 from sidechannel.errors import UserError
 from sidechannel.models.activation import MapModulated, check_out_act
-from sidechannel.models.blocks import Head, mlp
+from sidechannel.models.blocks import mlp
 from sidechannel.models.registry import register_model
 
 # init: what it needs of the side channel (for the error message).
@@ -177,13 +177,5 @@ class ActivationPoints(MapModulated):
             side_dim, self.main_shape, points=points, hidden=hidden, width=width, init=init, reach=reach, heights=bool(heights)
         )
         self._use_map(map_net, out_act, out_dim)
-        self.mix = bool(mix)
-        if self.mix:
-            r = self.resolved
-            self.head = Head(r.flat_features + side_dim, r.fc, out_dim)  # the FC stage also sees x_s
-
-    def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        if not self.mix:
-            return super().fuse(main, side)
-        features = self.conv(main * self.activation_map(side)).flatten(1)  # (B, F)
-        return self.head(torch.cat([features, side], dim=1))
+        if mix:
+            self._mix_side_into_the_head(side_dim, out_dim)  # the FC stage also sees x_s

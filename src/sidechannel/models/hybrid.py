@@ -4,10 +4,7 @@ III-B and joins the flattened conv features before the FC stage as in mix-in (II
 
 from __future__ import annotations
 
-import torch
-
 from sidechannel.models.activation import ActivationMap
-from sidechannel.models.blocks import Head
 from sidechannel.models.registry import register_model
 
 
@@ -21,9 +18,4 @@ class Hybrid(ActivationMap):
 
     def __init__(self, *, main_shape, side_dim, out_dim, spec, hidden: int = 1000, depth: int = 2, out_act: str = "sigmoid"):
         super().__init__(main_shape=main_shape, side_dim=side_dim, out_dim=out_dim, spec=spec, hidden=hidden, depth=depth, out_act=out_act)
-        r = self.resolved
-        self.head = Head(r.flat_features + side_dim, r.fc, out_dim)  # the FC stage also sees x_s
-
-    def fuse(self, main: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
-        features = self.conv(main * self.activation_map(side)).flatten(1)  # (B, F)
-        return self.head(torch.cat([features, side], dim=1))  # (B, F + d) -> (B, out)
+        self._mix_side_into_the_head(side_dim, out_dim)  # the FC stage also sees x_s
