@@ -208,6 +208,7 @@ OPTIONS: dict[str | tuple[str, str], Rule] = {
     ("scaling", "jobs"): Text(),
     "problems": Text(),
     "add": Flag(),  # compare, reproduce, recipes: add runs to the comparison in --out
+    ("reproduce", "table_only"): Flag(),  # reproduce: Table II over the comparisons in --out, no training
     # recipes and scaling
     "seconds": Real(0, MAX_SECONDS),
     "budgets": Text(),

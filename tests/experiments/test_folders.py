@@ -123,6 +123,59 @@ def test_reproduce_takes_one_problem_at_a_time_into_one_folder(tmp_path, monkeyp
     assert _bytes(out) == before
 
 
+def test_table_only_writes_the_table_reproduce_wrote_from_the_finished_folders(tmp_path, monkeypatch, capsys):
+    """`reproduce --table-only` trains nothing: over the folders reproduce left, its table2.md
+    is byte for byte the one reproduce wrote; a problem with a run left is named and left
+    out; a run option, a missing folder or one with nothing finished is refused in one line
+    (exit 2) and changes no byte."""
+    tiny = replace(PRESETS["quick"], name="tiny", activation_widths=(8,))
+    monkeypatch.setitem(PRESETS, "tiny", tiny)
+    out = tmp_path / "r"
+    wrote = reproduce(["toy-lookup", "toy-distance"], out, preset="tiny", overrides=TINY, device="cpu", progress=False, isolate=False)
+    table = wrote.read_text()
+    wrote.unlink()
+    trained = sorted(out.glob("*/*/summary.json"))
+    code, stdout, stderr = in_process(
+        monkeypatch, capsys, "reproduce", "--table-only", "--out", out, "--problems", "toy-lookup,toy-distance"
+    )
+    assert code == 0, stderr
+    assert wrote.read_text() == table and table in stdout
+    assert sorted(out.glob("*/*/summary.json")) == trained  # nothing trained again
+
+    left = next((out / "toy-distance-v1").glob("*/summary.json"))
+    left.unlink()
+    code, _, stderr = in_process(monkeypatch, capsys, "reproduce", "--table-only", "--out", out)
+    assert code == 0, stderr
+    runs = len(read_comparison(out / "toy-distance-v1")["runs"])
+    assert f"left out: toy-distance-v1: 1 of {runs} runs not finished" in stderr
+    assert wrote.read_text().count("| Toy lookup |") == 1  # toy-lookup's row only (toy-distance shares its name)
+
+    before = _bytes(out)
+    for args, message in [
+        (["--out", out, "--steps", "5"], "--table-only trains nothing and takes no run option; drop --steps"),
+        (["--out", out, "--add"], "drop --add"),
+        (["--out", out, "--problems", "toy-distance"], "no finished comparison in"),
+        (["--out", tmp_path / "none"], "no such folder"),
+        ([], "--table-only needs --out"),
+    ]:
+        assert message in one_line_error(in_process(monkeypatch, capsys, "reproduce", "--table-only", *args))
+    assert _bytes(out) == before and not (tmp_path / "none").exists()
+
+
+@pytest.mark.skipif(not (RESULTS / "table2-long" / "table2.md").exists(), reason="no committed campaign")
+def test_the_committed_long_table_is_what_table_only_writes_over_its_folders(tmp_path):
+    """results/table2-long/table2.md is the tool's, not a hand's: `reproduce --table-only` over
+    a copy of the committed folders (every problem there, in Table II's order) writes it
+    byte for byte."""
+    from sidechannel.experiments.reproduce import table_only
+
+    src = RESULTS / "table2-long"
+    dst = tmp_path / src.name
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("*.png", "*.log", "table2.md"))
+    path, _ = table_only(None, dst)
+    assert path.read_text() == (src / "table2.md").read_text()
+
+
 @pytest.mark.skipif(not (RESULTS / "table2-long" / "3d-block-paperbase-v1" / "compare.json").exists(), reason="no committed campaign")
 def test_the_committed_long_campaign_folder_continues_under_this_code(tmp_path):
     """results/table2-long is continued by `reproduce --preset long` one problem at a time:

@@ -147,6 +147,14 @@ def reproduce(
     threads: _Threads = None,
     progress: _Progress = True,
     add: _Add = False,
+    table_only: Annotated[
+        bool,
+        typer.Option(
+            "--table-only",
+            help="Train nothing: write Table II over the finished comparisons already in --out (--problems picks them; "
+            "default every one there), naming each problem left out. Takes no run option.",
+        ),
+    ] = False,
     **fields,
 ) -> None:
     """Run `compare` over the paper's problems and write Table II, ours beside the paper's."""
@@ -154,6 +162,9 @@ def reproduce(
     from sidechannel.experiments.launch import parse_problems
     from sidechannel.experiments.reproduce import reproduce as run_reproduce
 
+    if table_only:
+        _table_only(ctx, problems, out)
+        return
     n_jobs, seed_list = _check_runs(preset=preset, jobs=jobs, seeds=seeds, threads=threads, executor=executor, device=device)
     ids = parse_problems(problems if problems is not None else ",".join(PAPER_PROBLEMS))
     overrides = given_overrides(ctx, fields)
@@ -174,6 +185,25 @@ def reproduce(
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
     exit_if_failed([out / pid for pid in ids])
+
+
+def _table_only(ctx: typer.Context, problems: str | None, out: Path | None) -> None:
+    """`reproduce --table-only`: Table II over what --out holds; a run option is refused, not ignored."""
+    from sidechannel.experiments.launch import parse_problems
+    from sidechannel.experiments.reproduce import table_only
+
+    given = [
+        name for name in ctx.params if name not in ("problems", "out", "table_only") and ctx.get_parameter_source(name).name != "DEFAULT"
+    ]
+    if given:
+        raise UserError(f"--table-only trains nothing and takes no run option; drop --{given[0].replace('_', '-')}")
+    if out is None:
+        raise UserError("--table-only needs --out, the reproduction folder whose comparisons it tabulates")
+    path, skipped = table_only(parse_problems(problems) if problems is not None else None, out)
+    typer.echo(path.read_text())
+    for line in skipped:
+        typer.echo(f"left out: {line}", err=True)
+    typer.echo(f"wrote {path}")
 
 
 app.command("compare")(with_parameters(compare, override_parameters(_COMPARE_SKIP)))

@@ -11,21 +11,28 @@ Where a comparison ran on a problem's compute-efficient network (`--preset fast`
 best architecture is trained again on the Table I network at equal CPU time
 (`sidechannel.experiments.equal_time`), and table2.md gets a section that sets the two
 side by side.
+
+`table_only` writes Table II over the comparisons already in a folder and trains nothing:
+a campaign run in pieces (one problem at a time, runs added with `compare --add`) gets its
+table from what is finished.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from sidechannel.data.read import config_problem
 from sidechannel.errors import UserError
-from sidechannel.experiments.compare import plan_on_clock, write_meta
-from sidechannel.experiments.equal_time import equal_time_section, plan_table1
+from sidechannel.experiments.compare import failed_runs, plan_on_clock, write_meta
+from sidechannel.experiments.equal_time import equal_time_section, plan_table1, table1_folder
 from sidechannel.experiments.launch import INTERRUPTED, check_run_options, execute, parse_problems, threads_per_run
+from sidechannel.experiments.presets import PAPER_PROBLEMS
 from sidechannel.experiments.report import write_report, write_table2
 from sidechannel.fsio import check_file_target, folder_locks, locks_folder
 from sidechannel.outputs import TABLE2, check_folder_kind, folder_of
+from sidechannel.problems import get_problem
 from sidechannel.processes import stops_on_signals
-from sidechannel.runs import check_comparison_files
+from sidechannel.runs import check_comparison_files, has_comparison, read_comparison
 
 
 @stops_on_signals(INTERRUPTED)
@@ -99,3 +106,42 @@ def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate,
     for _, t_folder in pairs:
         write_report(t_folder)
     return equal_time_section(pairs)
+
+
+def table_only(problem_ids: list[str] | None, out: str | Path) -> tuple[Path, list[str]]:
+    """Table II over the finished comparisons in `out`, training nothing: out/table2.md, and
+    one line per problem left out (no folder, or runs without a summary). `problem_ids`
+    (registered ids) picks and orders the problems; None takes every comparison folder in
+    `out` in Table II's order. A `-table1` folder beside a comparison gives the
+    equal-time section its finished runs."""
+    out = Path(out)
+    if not out.is_dir():
+        raise UserError(f"--out {out}: no such folder; --table-only writes Table II over the comparisons already in one")
+    check_folder_kind(out, "reproduction")
+    return _table_only(problem_ids, out)
+
+
+@locks_folder("out", "reproduction folder", check=folder_of("reproduction"))  # held: no reproduce writes meanwhile
+def _table_only(problem_ids: list[str] | None, out: Path) -> tuple[Path, list[str]]:
+    if problem_ids is None:
+        order = [get_problem(p).id for p in PAPER_PROBLEMS]
+        # Every comparison folder but the equal-time ones (`table1_folder`'s names), which join their problem's.
+        found = [f for f in sorted(out.iterdir()) if has_comparison(f) and not f.name.endswith("-table1")]
+        # A variant (`-paperbase`) sits where the problem it varies does.
+        problems = {f: config_problem(read_comparison(f)["config"]) for f in found}
+        kinds = {f: p.variant_of or p.id for f, p in problems.items()}
+        problem_ids = [f.name for f in sorted(found, key=lambda f: order.index(kinds[f]) if kinds[f] in order else len(order))]
+    finished, skipped = [], []
+    for pid in problem_ids:
+        left, total = failed_runs([out / pid])
+        if not total:
+            skipped.append(f"{pid}: no comparison in {out}")
+        elif left:
+            skipped.append(f"{pid}: {len(left)} of {total} runs not finished")
+        else:
+            finished.append(out / pid)
+    if not finished:
+        raise UserError(f"--table-only: no finished comparison in {out} (" + "; ".join(skipped) + ")")
+    check_file_target(out / TABLE2)
+    pairs = [(f, table1_folder(f)) for f in finished if has_comparison(table1_folder(f))]  # its unfinished runs are left out
+    return write_table2(finished, out / TABLE2, sections=[equal_time_section(pairs)] if pairs else []), skipped
