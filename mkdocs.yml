@@ -81,6 +81,7 @@ nav:
       - results/index.md
       - Table II on a CPU: results/table2.md
       - Table II at the fast preset: results/table2-fast.md
+      - Table II at the long preset: results/table2-long.md
       - 2D Block at a longer budget: results/long-runs.md
       - The calibrated variants: results/paperbase.md
       - "The plateaus explained: Simulation, Col Arm": results/plateaus.md
