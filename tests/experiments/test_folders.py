@@ -151,15 +151,18 @@ def test_table_only_writes_the_table_reproduce_wrote_from_the_finished_folders(t
     assert wrote.read_text().count("| Toy lookup |") == 1  # toy-lookup's row only (toy-distance shares its name)
 
     before = _bytes(out)
+    empty = tmp_path / "empty"
+    empty.mkdir()
     for args, message in [
         (["--out", out, "--steps", "5"], "--table-only trains nothing and takes no run option; drop --steps"),
         (["--out", out, "--add"], "drop --add"),
         (["--out", out, "--problems", "toy-distance"], "no finished comparison in"),
         (["--out", tmp_path / "none"], "no such folder"),
+        (["--out", empty], "no finished comparison in"),
         ([], "--table-only needs --out"),
     ]:
         assert message in one_line_error(in_process(monkeypatch, capsys, "reproduce", "--table-only", *args))
-    assert _bytes(out) == before and not (tmp_path / "none").exists()
+    assert _bytes(out) == before and not (tmp_path / "none").exists() and not any(empty.iterdir())
 
 
 @pytest.mark.skipif(not (RESULTS / "table2-long" / "table2.md").exists(), reason="no committed campaign")

@@ -141,7 +141,8 @@ def _table_only(problem_ids: list[str] | None, out: Path) -> tuple[Path, list[st
         else:
             finished.append(out / pid)
     if not finished:
-        raise UserError(f"--table-only: no finished comparison in {out} (" + "; ".join(skipped) + ")")
+        why = "; ".join(skipped) or "it holds no comparison folder"
+        raise UserError(f"--table-only: no finished comparison in {out} ({why})")
     check_file_target(out / TABLE2)
     pairs = [(f, table1_folder(f)) for f in finished if has_comparison(table1_folder(f))]  # its unfinished runs are left out
     return write_table2(finished, out / TABLE2, sections=[equal_time_section(pairs)] if pairs else []), skipped
