@@ -108,6 +108,14 @@ def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate,
     return equal_time_section(pairs)
 
 
+def _existing_reproduction_folder(out: Path) -> None:
+    """`table_only`'s check before its lock (which would otherwise create a folder a typo named)."""
+    if not out.is_dir():
+        raise UserError(f"--out {out}: no such folder; --table-only writes Table II over the comparisons already in one")
+    check_folder_kind(out, "reproduction")
+
+
+@locks_folder("out", "reproduction folder", check=_existing_reproduction_folder)  # held: no reproduce writes meanwhile
 def table_only(problem_ids: list[str] | None, out: str | Path) -> tuple[Path, list[str]]:
     """Table II over the finished comparisons in `out`, training nothing: out/table2.md, and
     one line per problem left out (no folder, or runs without a summary). `problem_ids`
@@ -115,14 +123,7 @@ def table_only(problem_ids: list[str] | None, out: str | Path) -> tuple[Path, li
     `out` in Table II's order. A `-table1` folder beside a comparison gives the
     equal-time section its finished runs."""
     out = Path(out)
-    if not out.is_dir():
-        raise UserError(f"--out {out}: no such folder; --table-only writes Table II over the comparisons already in one")
-    check_folder_kind(out, "reproduction")
-    return _table_only(problem_ids, out)
-
-
-@locks_folder("out", "reproduction folder", check=folder_of("reproduction"))  # held: no reproduce writes meanwhile
-def _table_only(problem_ids: list[str] | None, out: Path) -> tuple[Path, list[str]]:
+    check_folder_kind(out, "reproduction")  # again, under the lock
     if problem_ids is None:
         order = [get_problem(p).id for p in PAPER_PROBLEMS]
         # Every comparison folder but the equal-time ones (`table1_folder`'s names), which join their problem's.
