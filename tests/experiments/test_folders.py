@@ -158,7 +158,7 @@ def test_table_only_writes_the_table_reproduce_wrote_from_the_finished_folders(t
         (["--out", out, "--add"], "drop --add"),
         (["--out", out, "--problems", "toy-distance"], "no finished comparison in"),
         (["--out", tmp_path / "none"], "no such folder"),
-        (["--out", empty], "no finished comparison in"),
+        (["--out", empty], "(it holds no comparison folder)"),
         ([], "--table-only needs --out"),
     ]:
         assert message in one_line_error(in_process(monkeypatch, capsys, "reproduce", "--table-only", *args))
