@@ -181,8 +181,9 @@ def test_the_committed_long_table_is_what_table_only_writes_over_its_folders(tmp
 
 @pytest.mark.skipif(not (RESULTS / "table2-long" / "3d-block-paperbase-v1" / "compare.json").exists(), reason="no committed campaign")
 def test_the_committed_long_campaign_folder_continues_under_this_code(tmp_path):
-    """results/table2-long is continued by `reproduce --preset long` one problem at a time:
-    its 3D Block folder (the plan and each run's config) must plan as this code plans it."""
+    """results/table2-long is continued by `reproduce --preset long --add` one problem at a
+    time (run.sh): its 3D Block folder (the plan, with the seeds `compare --add` put in it,
+    and each run's config) must plan as this code plans it."""
     src = RESULTS / "table2-long" / "3d-block-paperbase-v1"
     dst = tmp_path / src.name
     dst.mkdir()
@@ -191,7 +192,7 @@ def test_the_committed_long_campaign_folder_continues_under_this_code(tmp_path):
         (dst / cfg.parent.name).mkdir()
         shutil.copy(cfg, dst / cfg.parent.name)
     saved = read_comparison(dst)
-    meta, runs = plan("3d-block-paperbase", dst, preset="long", seeds=[0], device="auto", costs=saved["costs"])
+    meta, runs = plan("3d-block-paperbase", dst, preset="long", seeds=[0], device="auto", costs=saved["costs"], existing="add")
     assert [r.name for r in runs] == [r["run"] for r in saved["runs"]]
 
 
