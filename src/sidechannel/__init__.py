@@ -12,10 +12,8 @@ try:
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-from sidechannel import _moved, hugepages  # noqa: E402
+from sidechannel import _moved  # noqa: E402
 from sidechannel.errors import UserError  # noqa: E402
-
-hugepages.request()  # before anything imports torch: it reads the variable once
 
 _moved.install()  # the import paths of 0.2 that moved (sidechannel.compare, ...) keep working
 

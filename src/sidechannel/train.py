@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from sidechannel import __version__, hugepages, runs
+from sidechannel import __version__, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
 from sidechannel.config import TrainConfig
 from sidechannel.data import check_memory, config_problem, open_dataset
@@ -534,7 +534,6 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test:
         "memory_format": "channels_last" if run.layout is not torch.contiguous_format else "contiguous",
         "threads": torch.get_num_threads(),
         "machine": f"{machine_description()} ({cpu_features()})",
-        "huge_pages": hugepages.requested(),
         "recipe": {k: getattr(cfg, k) for k in ("online", "augment", "schedule", "warmup", "weight_decay")},
         "paper_error": problem.paper_errors.get(arch_family(cfg.arch)),
         "version": __version__,
