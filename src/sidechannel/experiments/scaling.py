@@ -96,14 +96,16 @@ def fit_power_law(seconds: Sequence[float], errors: Sequence[float]) -> PowerLaw
 
 
 def crossing(law: PowerLaw, target: float, largest: float, horizon: float = HORIZON) -> float | None:
-    """The CPU seconds t at which a * t^(-b) = target; None ("does not cross") when the fit
-    does not fall (b <= 0) or t lies beyond `horizon` times the `largest` budget."""
+    """The CPU seconds t at which a * t^(-b) = target; None when the fit does not fall (b <= 0),
+    t lies beyond `horizon` times the `largest` budget ("does not cross"), or t is too small
+    for a float (a nearly flat fit below the target: it was below it before any budget)."""
     if law.b <= 0 or target <= 0:
         return None
     log_t = (math.log(law.a) - math.log(target)) / law.b  # in logs: no overflow on a slope near 0
     if log_t > math.log(horizon * largest):
         return None
-    return math.exp(log_t)
+    t = math.exp(log_t)
+    return t if t > 0 else None  # exp underflows to 0 below about 1e-308 s
 
 
 def paper_best(problem: Problem) -> float | None:
@@ -378,6 +380,8 @@ def _reach_text(law: PowerLaw | None, reach: float | None, target: float | None,
         return _seconds(reach) + (" (before the smallest budget)" if reach < min(budgets) else "")
     if law.b <= 0 and law.error(max(budgets)) <= target:
         return "below it already; the fit does not fall"
+    if law.b > 0 and law.error(min(budgets)) <= target:
+        return "below it already, from before the smallest budget"
     return DOES_NOT_CROSS
 
 
