@@ -50,26 +50,14 @@ def kernel_thp_mode() -> str | None:
 def worker(problem_id: str, arch: str, spec: str | None, steps: int) -> dict:
     """Runs in a fresh process, whose THP_MEM_ALLOC_ENABLE the parent set."""
     import torch
+    from train_speed import trainer  # the same timing run train_speed.py builds (this folder is on sys.path)
 
-    from sidechannel.config import TrainConfig
     from sidechannel.experiments.presets import PRESETS
-    from sidechannel.train import Run
 
     torch.set_num_threads(1)
     batch = PRESETS["long"].budget(problem_id).batch_size
-    cfg = TrainConfig(
-        problem=problem_id,
-        arch=arch,
-        spec=spec,
-        batch_size=batch,
-        train_size=max(4 * batch, 200),
-        test_size=50,
-        device="cpu",
-        precision="fp32",
-        steps=10**6,
-    )
     with tempfile.TemporaryDirectory() as tmp:
-        run = Run(cfg, Path(tmp) / "run", resume=False)
+        run = trainer(problem_id, arch, batch, "fp32", Path(tmp), spec=spec)
         run.train_step(0)  # warm-up: oneDNN builds its kernels on first use
         run.state.step = 1
         r0, times, losses = resource.getrusage(resource.RUSAGE_SELF), [], []

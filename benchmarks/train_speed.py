@@ -61,10 +61,13 @@ def _timed(fn):
     return time.perf_counter() - t0, time.thread_time() - c0, out
 
 
-def trainer(problem_id: str, arch: str, batch: int, precision: str, tmp: Path) -> Run:
+def trainer(problem_id: str, arch: str, batch: int, precision: str, tmp: Path, spec: str | None = None) -> Run:
+    """A run of the trainer for timing steps: a small training set, the given network (None:
+    Table I's), a step cap no timing reaches."""
     cfg = TrainConfig(
         problem=problem_id,
         arch=arch,
+        spec=spec,
         batch_size=batch,
         train_size=max(4 * batch, 200),
         test_size=50,
@@ -72,7 +75,7 @@ def trainer(problem_id: str, arch: str, batch: int, precision: str, tmp: Path) -
         precision=precision,
         steps=10**6,
     )
-    return Run(cfg, tmp / f"{problem_id}-{arch}-{precision}", resume=False)
+    return Run(cfg, tmp / f"{problem_id}-{arch}-{spec or 'table1'}-{precision}", resume=False)
 
 
 def trainer_step(run: Run):
