@@ -61,7 +61,7 @@ def test_a_flat_or_rising_curve_or_a_far_crossing_does_not_cross():
     assert (1.0 / 0.5) ** 10 == 1024 and crossing(slow, 0.5, largest=1024 / (HORIZON / 2)) == pytest.approx(1024)
     assert crossing(slow, 0.5, largest=1024 / (2 * HORIZON)) is None
     assert crossing(PowerLaw(a=1.0, b=1e-300, points=3), 0.5, largest=1.0) is None  # no overflow on a slope near 0
-    # A nearly flat fit below the target "crosses" it at exp(-868) s, which a float holds as 0:
+    # A nearly flat fit below the target "crosses" it at exp(-877) s, which a float holds as 0:
     # no crossing time, and the text says it was below the target before any budget.
     below = PowerLaw(a=0.018, b=0.003, points=3)
     assert math.exp((math.log(0.018) - math.log(0.25)) / 0.003) == 0.0 and crossing(below, 0.25, largest=2.0) is None
@@ -190,7 +190,7 @@ def test_a_tiny_scaling_study_fits_every_arch_and_a_rerun_reuses_its_runs(tmp_pa
         if fit["crossing_seconds"] is not None:
             assert fit["a"] * fit["crossing_seconds"] ** -fit["b"] == pytest.approx(0.25)
             assert fit["crossing_seconds"] <= HORIZON * 2
-        else:  # no fall, a crossing beyond the horizon, or one too early for a float (log t < -708)
+        else:  # no fall, a crossing beyond the horizon, or one too early for a float (log t below about -745)
             log_t = (math.log(fit["a"]) - math.log(0.25)) / fit["b"] if fit["b"] > 0 else None
             assert log_t is None or log_t > math.log(HORIZON * 2) or math.exp(log_t) == 0.0
     report = path.read_text()

@@ -105,7 +105,7 @@ def crossing(law: PowerLaw, target: float, largest: float, horizon: float = HORI
     if log_t > math.log(horizon * largest):
         return None
     t = math.exp(log_t)
-    return t if t > 0 else None  # exp underflows to 0 below about 1e-308 s
+    return t if t > 0 else None  # exp underflows to 0 below log t of about -745 (t of 5e-324 s)
 
 
 def paper_best(problem: Problem) -> float | None:
