@@ -9,6 +9,7 @@ in code written before it was an object still holds."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,13 @@ class Task:
         if value is None:
             return none
         return f"{100 * value:.1f}%" if self.classification else f"{value:.3g}"
+
+    def format_spread(self, spread: float, value: float) -> str:
+        """A spread (a standard deviation) beside `value`, to the decimals `format` gives `value`:
+        12.3% ± 0.4%, 0.94 ± 0.078, 176 ± 12 (not 0.94 ± 0.0784, whose last digit is noise)."""
+        if self.classification or value == 0 or not math.isfinite(value):
+            return self.format(spread)
+        return f"{spread:.{max(2 - math.floor(math.log10(abs(value))), 0)}f}"
 
     def format_level(self, level: float) -> str:
         """An error level as a label: 10% or 0.5 (problem units)."""

@@ -71,7 +71,7 @@ NOT_CONVERGED = "T!"  # the paper's mark for "did not converge in a day"
 def fmt_mean_std(mean, std, task: Task) -> str:
     if mean is None:
         return "-"
-    return task.format(mean) + ("" if std is None else f" ± {task.format(std)}")
+    return task.format(mean) + ("" if std is None else f" ± {task.format_spread(std, mean)}")
 
 
 def mean_std(values: list[float]) -> tuple[float | None, float | None]:
@@ -454,7 +454,7 @@ def write_table2(folders: list[Path], path: Path, sections: list[list[str]] = ()
         "Ours is the full-test-set error (evaluated once per run) of the family's architecture with the lowest "
         "validation error"
         + (
-            ", mean ± standard deviation over seeds " + "; ".join(", ".join(map(str, s)) for s in seeds)
+            ", mean ± standard deviation where a cell has several seeds (seeds " + " or ".join(", ".join(map(str, s)) for s in seeds) + ")"
             if any(len(s) > 1 for s in seeds)
             else ""
         )
