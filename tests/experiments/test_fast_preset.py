@@ -109,3 +109,29 @@ def test_equal_time_trains_the_best_architecture_on_the_table1_network(tmp_path,
 def test_a_comparison_on_the_table1_network_gets_no_equal_time_runs(tmp_path):
     compare("toy-lookup-v1", tmp_path / "c", archs=["mixin"], overrides={**TINY, "steps": 10}, progress=False, isolate=False, device="cpu")
     assert equal_time.plan_table1(tmp_path / "c", threads=1, device="cpu") is None
+
+
+def test_the_table1_runs_take_the_reproductions_seeds_not_every_seed_the_best_cell_gained(tmp_path, monkeypatch):
+    # The best cell gets seeds 1 and 2 later (`compare --add`); a `reproduce` asked for seed 0 again
+    # must not plan two more Table I runs of the efficient run's CPU time each.
+    folder = tmp_path / "toy"
+    for seeds, add in (([0], False), ([1, 2], True)):
+        compare(
+            "toy-lookup-v1",
+            folder,
+            archs=["mixin"],
+            seeds=seeds,
+            overrides={**TINY, "steps": 10, "spec": "C2/4s2-F8"},
+            progress=False,
+            isolate=False,
+            device="cpu",
+            add=add,
+        )
+    monkeypatch.setattr(equal_time, "probe_costs", lambda *a, **k: {"step": 0.01, "evaluation": 0.1})
+    _, runs = equal_time.plan_table1(folder, threads=1, device="cpu", seeds=[0])
+    assert [r.config.seed for r in runs] == [0]
+    _, runs = equal_time.plan_table1(folder, threads=1, device="cpu", seeds=[2, 7])  # 7: never run, left out
+    assert [r.config.seed for r in runs] == [2]
+    _, runs = equal_time.plan_table1(folder, threads=1, device="cpu")
+    assert [r.config.seed for r in runs] == [0, 1, 2]
+    assert equal_time.plan_table1(folder, threads=1, device="cpu", seeds=[7]) is None  # nothing finished to match

@@ -122,6 +122,6 @@ def test_the_equal_time_probe_measures_on_the_threads_its_runs_get(tmp_path, mon
     OMP_NUM_THREADS=3, as threads_per_run gives every run), not on one thread."""
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     seen = []
-    monkeypatch.setattr(reproduce_module, "plan_table1", lambda folder, *, threads, device: seen.append(threads))
-    assert reproduce_module._equal_time([tmp_path], 2, None, "local", False, False, "cpu") == []
+    monkeypatch.setattr(reproduce_module, "plan_table1", lambda folder, *, threads, device, seeds: seen.append(threads))
+    assert reproduce_module._equal_time([tmp_path], [0], 2, None, "local", False, False, "cpu") == []
     assert seen == [3]

@@ -49,9 +49,15 @@ def table1_folder(folder: Path) -> Path:
     return Path(folder).with_name(Path(folder).name + "-table1")
 
 
-def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> tuple[dict, list[PlannedRun]] | None:
+def plan_table1(
+    folder: Path, *, threads: int | None, device: str = "auto", seeds: list[int] | None = None
+) -> tuple[dict, list[PlannedRun]] | None:
     """The equal-time Table I runs of a finished comparison folder, or None where the
-    comparison already ran on the Table I network or has no finished best architecture."""
+    comparison already ran on the Table I network or has no finished best architecture.
+    seeds: those to train on the Table I network (`reproduce --seeds`), of the ones the best
+    architecture finished; None: all of the folder's. A best cell given more seeds later
+    (`compare --add`) does not make its Table I runs grow with it: each costs the CPU time
+    of the efficient run."""
     folder = Path(folder)
     meta, rows, records = table_rows(folder)
     problem = config_problem(meta["config"])
@@ -61,10 +67,12 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     best, basis = choose_best(rows)
     if best is None:
         return None
-    done = [read_summary(folder / run_name(problem.id, best["arch"], seed)) for seed in meta["seeds"]]
-    done = [s for s in done if s is not None and s.get("test_error") is not None]
-    if not done:
+    wanted = meta["seeds"] if seeds is None else [seed for seed in meta["seeds"] if seed in seeds]
+    finished = {seed: read_summary(folder / run_name(problem.id, best["arch"], seed)) for seed in wanted}
+    finished = {seed: s for seed, s in finished.items() if s is not None and s.get("test_error") is not None}
+    if not finished:
         return None
+    wanted, done = list(finished), list(finished.values())
     out = table1_folder(folder)
     saved = read_comparison(out).get("equal_time") if has_comparison(out) else None
     if saved is None or saved["arch"] != best["arch"]:
@@ -90,7 +98,7 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
     steps = max(10, round(saved["efficient_steps"] * ratio))  # what the efficient runs' CPU time should hold
     if saved.get("rule", "steps") == "cpu-time":
         # The best run's own warm-up: under a CPU-second budget each architecture's comes from its probe.
-        warmup = read_config(folder / run_name(problem.id, best["arch"], meta["seeds"][0])).get("warmup", c.get("warmup", 0))
+        warmup = read_config(folder / run_name(problem.id, best["arch"], wanted[0])).get("warmup", c.get("warmup", 0))
         timing = {
             "steps": STEP_CAP * steps,
             "time_limit": saved["efficient_cpu_seconds"],
@@ -114,7 +122,7 @@ def plan_table1(folder: Path, *, threads: int | None, device: str = "auto") -> t
         out,
         preset=meta["preset"]["name"],
         archs=[best["arch"]],
-        seeds=meta["seeds"],
+        seeds=wanted,
         overrides=overrides,
         device=device,
         existing="replan",

@@ -86,15 +86,15 @@ def reproduce(
         folders = [out / meta["problem"] for meta, _ in plans]
         for folder in folders:
             write_report(folder)
-        return write_table2(folders, out / TABLE2, sections=[_equal_time(folders, jobs, threads, executor, progress, isolate, device)])
+        section = _equal_time(folders, list(seeds), jobs, threads, executor, progress, isolate, device)
+        return write_table2(folders, out / TABLE2, sections=[section])
 
 
-def _equal_time(folders: list[Path], jobs, threads, executor, progress, isolate, device) -> list[str]:
+def _equal_time(folders: list[Path], seeds: list[int], jobs, threads, executor, progress, isolate, device) -> list[str]:
     """Where a comparison ran on an efficient network, its best architecture on the Table I
-    network at equal CPU time; the lines of Table II's section on it."""
-    planned = [
-        (folder, t) for folder in folders if (t := plan_table1(folder, threads=threads_per_run(threads, jobs), device=device)) is not None
-    ]
+    network at equal CPU time, on `seeds` (this reproduction's); the lines of Table II's section on it."""
+    per_run = threads_per_run(threads, jobs)
+    planned = [(folder, t) for folder in folders if (t := plan_table1(folder, threads=per_run, device=device, seeds=seeds)) is not None]
     if not planned:
         return []
     for _, (meta, runs) in planned:
