@@ -47,7 +47,7 @@ bench: $(BIN)/sidechannel
 	$(BIN)/python benchmarks/inference_speed.py
 	$(BIN)/python benchmarks/preset_steps.py
 	$(BIN)/python benchmarks/batch_order.py
-	$(BIN)/python benchmarks/huge_pages.py
+	$(BIN)/python benchmarks/page_faults.py
 
 # On a machine with one CUDA GPU (and a CUDA build of torch in .venv): the precision and CUDA
 # tests, steps per second of every architecture in bf16 and fp32, and a paper-length 2D Block

@@ -143,6 +143,7 @@ nav:
       - sidechannel.checkpoints: reference/checkpoints.md
       - sidechannel.outputs: reference/outputs.md
       - sidechannel.fsio: reference/fsio.md
+      - sidechannel.heap: reference/heap.md
       - sidechannel.machine: reference/machine.md
       - sidechannel.processes: reference/processes.md
       - sidechannel.figures: reference/figures.md

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from sidechannel import __version__, runs
+from sidechannel import __version__, heap, runs
 from sidechannel.batches import EpochBatches, Examples, OnlineBatches
 from sidechannel.config import TrainConfig
 from sidechannel.data import check_memory, config_problem, open_dataset
@@ -362,6 +362,7 @@ def train(
     the run folder's lock (one writer per folder; a second process is refused). A folder
     that holds another command's work (a comparison, a study) is refused."""
     out = Path(out)
+    heap.apply()  # before the first buffer; SIDECHANNEL_HEAP refused before any folder
     check_folder_kind(out, "run")
     own_group = False
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not dist.is_initialized():
@@ -533,6 +534,7 @@ def _finish(run: Run, state: RunState, status: str, peak_memory_mb: float, test:
         "precision": run.precision,
         "memory_format": "channels_last" if run.layout is not torch.contiguous_format else "contiguous",
         "threads": torch.get_num_threads(),
+        "heap": heap.in_force(),
         "machine": f"{machine_description()} ({cpu_features()})",
         "recipe": {k: getattr(cfg, k) for k in ("online", "augment", "schedule", "warmup", "weight_decay")},
         "paper_error": problem.paper_errors.get(arch_family(cfg.arch)),

@@ -48,6 +48,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from sidechannel import heap
 from sidechannel.config import SEED_MAX, TrainConfig, config_from_dict
 from sidechannel.data import config_problem
 from sidechannel.errors import UserError
@@ -124,6 +125,7 @@ def check_run_options(*, preset: str, jobs: int, threads: int | None, executor: 
     check_threads(threads)  # 1 to THREADS_MAX
     if threads is None:
         omp_threads()  # an OMP_NUM_THREADS that is no number of threads is refused before any work
+    heap.setting()  # so is a SIDECHANNEL_HEAP that names no setting (each run takes it, `heap.apply`)
     if executor not in EXECUTORS:
         raise UserError(f"--executor {executor!r}: known executors are {', '.join(EXECUTORS)}")
     if executor == "ray" and not ray_module().is_initialized():
