@@ -49,21 +49,20 @@ def kernel_thp_mode() -> str | None:
 
 
 def worker(problem_id: str, arch: str, spec: str | None, steps: int, setting: str) -> dict:
-    """Runs in a fresh process, whose THP_MEM_ALLOC_ENABLE the parent set."""
-    if setting == "keep":
-        from sidechannel.heap import keep_freed_memory
-
-        if not keep_freed_memory():
-            raise SystemExit("error: the setting keep needs glibc's mallopt, which this process has not")
+    """Runs in a fresh process, whose THP_MEM_ALLOC_ENABLE and SIDECHANNEL_HEAP the parent set
+    (the trainer's Run takes the heap setting)."""
     import torch
     from train_speed import trainer  # the same timing run train_speed.py builds (this folder is on sys.path)
 
+    from sidechannel import heap
     from sidechannel.experiments.presets import PRESETS
 
     torch.set_num_threads(1)
     batch = PRESETS["long"].budget(problem_id).batch_size
     with tempfile.TemporaryDirectory() as tmp:
         run = trainer(problem_id, arch, batch, "fp32", Path(tmp), spec=spec)
+        if (heap.in_force() == "keep") != (setting == "keep"):
+            raise SystemExit(f"error: the setting {setting} asked for, the heap is {heap.in_force()} (keep needs glibc's mallopt)")
         run.train_step(0)  # warm-up: oneDNN builds its kernels on first use
         run.state.step = 1
         r0, times, losses = resource.getrusage(resource.RUSAGE_SELF), [], []
@@ -86,7 +85,12 @@ def worker(problem_id: str, arch: str, spec: str | None, steps: int, setting: st
 
 
 def measure(problem_id: str, arch: str, spec: str | None, setting: str, steps: int) -> dict:
-    env = {**os.environ, "THP_MEM_ALLOC_ENABLE": "1" if setting == "thp" else "0", "OMP_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "THP_MEM_ALLOC_ENABLE": "1" if setting == "thp" else "0",
+        "SIDECHANNEL_HEAP": "keep" if setting == "keep" else "default",
+        "OMP_NUM_THREADS": "1",
+    }
     cmd = [sys.executable, __file__, "--worker", problem_id, arch, spec or "", str(steps), setting]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:

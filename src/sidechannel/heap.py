@@ -10,8 +10,9 @@ kernel (docs/guides/speed.md#page-faults). `keep_freed_memory` sets, through `ma
 M_MMAP_MAX to 0 (every buffer from the heap) and M_TRIM_THRESHOLD to -1 (never trimmed): the
 pages a step freed serve the next. The cost: the process keeps its peak heap until it exits,
 which a training run reaches at its first step anyway, plus what the heap's fragments hold (the
-peak grew 0-47% in benchmarks/page_faults.py). Every run takes it (`apply`, from `train`) unless
-SIDECHANNEL_HEAP=default; its summary.json says which (`heap`).
+peak grew 0-47% in benchmarks/page_faults.py). Every run takes it (`apply`) unless
+SIDECHANNEL_HEAP=default: the trainer's `Run` takes it, so runs, probes and benchmarks step alike;
+its summary.json says which (`heap`).
 
 Only glibc has these settings; elsewhere (macOS, Windows, musl) nothing is changed and the
 function says so. A leaf: it imports only `UserError`, where a setting is refused."""

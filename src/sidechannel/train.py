@@ -152,6 +152,7 @@ class Run:
 
     def __init__(self, cfg: TrainConfig, out: Path, *, resume: bool):
         cfg.validate()
+        heap.apply()  # every user of the trainer's step (train, the probes, the benchmarks) steps as a run does
         self.rank, self.world = _dist_info()
         self.out, self.ckpt_path = out, runs.checkpoint_path(out)
         if out.exists() and not out.is_dir():
@@ -362,7 +363,7 @@ def train(
     the run folder's lock (one writer per folder; a second process is refused). A folder
     that holds another command's work (a comparison, a study) is refused."""
     out = Path(out)
-    heap.apply()  # before the first buffer; SIDECHANNEL_HEAP refused before any folder
+    heap.setting()  # a SIDECHANNEL_HEAP that names no setting is refused before any folder (Run takes it)
     check_folder_kind(out, "run")
     own_group = False
     if int(os.environ.get("WORLD_SIZE", 1)) > 1 and not dist.is_initialized():

@@ -73,3 +73,24 @@ def test_each_run_records_the_setting_in_force(tmp_path, setting):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert read_summary(out)["heap"] == (setting or heap.DEFAULT)
+
+
+BUILD_RUN = """
+import sys, tempfile
+from pathlib import Path
+from sidechannel import heap
+from sidechannel.config import TrainConfig
+from sidechannel.train import Run
+with tempfile.TemporaryDirectory() as tmp:
+    Run(TrainConfig(problem="2d-block", arch="mixin", train_size=200, test_size=50, device="cpu"), Path(tmp) / "r", resume=False)
+print(heap.in_force())
+"""
+
+
+@pytest.mark.skipif(heap._glibc() is None, reason="the allocator settings are glibc's")
+@pytest.mark.parametrize("setting", ["keep", "default"])
+def test_the_trainer_itself_takes_the_setting(setting):
+    # The probes and benchmarks step a `Run` without `train`: they must step as runs do.
+    env = {**fresh_env(), heap.ENV: setting}
+    done = subprocess.run([sys.executable, "-c", BUILD_RUN], capture_output=True, text=True, check=True, timeout=120, env=env)
+    assert done.stdout.split()[-1] == setting
